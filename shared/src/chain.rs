@@ -1,0 +1,221 @@
+//! Clean-candidate estimators (paper Alg. 2 and Table 3) and the nested denoising chains.
+//!
+//! At outer level i, each particle's noisy plan x_i is turned into N clean candidates x̂0 by one of:
+//! - [`CleanEstimator::FullChain`]: N independent stochastic reverse chains from level i to 0
+//!   (the paper's choice; with `stride` > 1 the chains take ⌈i/stride⌉ strided steps instead of i);
+//! - [`CleanEstimator::UStepTweedie`]: u stochastic steps, then the Tweedie estimate;
+//! - [`CleanEstimator::Tweedie`]: the Tweedie estimate at level i (deterministic);
+//! - [`CleanEstimator::Noisy`]: the noisy sample itself.
+
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::denoiser::{Denoiser, NoiseLevel};
+use crate::error::DenoiseError;
+use crate::reverse::{ddim_sigma, ddim_update, eps_from_x0, tweedie};
+use crate::rng::{Lane, fill_normal, stream};
+use crate::schedule::SamplingSchedule;
+
+/// How clean candidates x̂0 are estimated from a noisy sample.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum CleanEstimator {
+    FullChain,
+    UStepTweedie { u: usize },
+    Tweedie,
+    Noisy,
+}
+
+impl CleanEstimator {
+    /// Whether candidates of one particle can differ (otherwise N > 1 only repeats work).
+    pub fn is_stochastic(self) -> bool {
+        matches!(self, Self::FullChain) || matches!(self, Self::UStepTweedie { u } if u > 0)
+    }
+}
+
+/// Everything a chain runner needs besides the rows: the planner's sampling levels, the estimator
+/// and the inner chains' η, stride and clipping. Sent once per request to denoiser workers.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ChainSpec {
+    pub schedule: SamplingSchedule,
+    pub estimator: CleanEstimator,
+    /// η of the inner chains (1 = DDPM, stochastic as Alg. 2 requires).
+    pub eta: f64,
+    /// Levels skipped per inner step (1 = every level).
+    pub stride: usize,
+    /// Clip clean estimates to [−c, c] (the planner's data is min-max normalised to [−1, 1]).
+    pub clip: Option<f32>,
+}
+
+/// A block of chains of one particle at one outer step: chains `chain_begin .. chain_begin + chain_count`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ChainJob {
+    pub seed: u64,
+    /// Outer level i the chains start from (1 ≤ i ≤ I).
+    pub step: usize,
+    pub particle: usize,
+    pub chain_begin: usize,
+    pub chain_count: usize,
+}
+
+/// Scratch rows for [`denoise_rows`], reused across calls of one job.
+#[derive(Debug, Default)]
+pub struct ChainScratch {
+    eps: Vec<f32>,
+    x0: Vec<f32>,
+    z: Vec<f32>,
+    cond: Vec<f32>,
+}
+
+/// Runs the chains of `job` from the particle's noisy row `x_start` (x_dim) with condition `cond`
+/// (cond_dim, the same for every chain) and writes the clean candidates into `out`
+/// (chain_count × x_dim). Chain j draws only from stream (seed, step, particle, Chain(j)), so the
+/// result does not depend on how chains are grouped into jobs.
+pub fn run_chain_job<D: Denoiser + ?Sized>(
+    denoiser: &D,
+    spec: &ChainSpec,
+    job: &ChainJob,
+    x_start: &[f32],
+    cond: &[f32],
+    out: &mut [f32],
+    scratch: &mut ChainScratch,
+) -> Result<(), DenoiseError> {
+    let dim = denoiser.x_dim();
+    let rows = job.chain_count;
+    if out.len() != rows * dim {
+        return Err(DenoiseError::Shape {
+            field: "out",
+            expected: rows * dim,
+            got: out.len(),
+        });
+    }
+    if x_start.len() != dim {
+        return Err(DenoiseError::Shape {
+            field: "x_start",
+            expected: dim,
+            got: x_start.len(),
+        });
+    }
+    if dim == 0 || rows == 0 {
+        return Ok(());
+    }
+    for r in 0..rows {
+        out[r * dim..(r + 1) * dim].copy_from_slice(x_start);
+    }
+    scratch.cond.clear();
+    for _ in 0..rows {
+        scratch.cond.extend_from_slice(cond);
+    }
+    let i = job.step;
+    let (stop_level, stride, tweedie_at_end) = match spec.estimator {
+        CleanEstimator::Noisy => return Ok(()),
+        CleanEstimator::Tweedie => (i, 1, true),
+        CleanEstimator::UStepTweedie { u } => (i.saturating_sub(u), 1, true),
+        CleanEstimator::FullChain => (0, spec.stride.max(1), false),
+    };
+    let mut rngs: Vec<ChaCha8Rng> = (0..rows)
+        .map(|r| {
+            stream(
+                job.seed,
+                job.step,
+                job.particle,
+                Lane::Chain((job.chain_begin + r) as u32),
+            )
+        })
+        .collect();
+    let cond_rows = std::mem::take(&mut scratch.cond);
+    let res = denoise_rows(
+        denoiser,
+        spec,
+        i,
+        stop_level,
+        stride,
+        out,
+        &cond_rows,
+        &mut rngs,
+        scratch,
+        &mut |_, _| Ok(()),
+    );
+    scratch.cond = cond_rows;
+    res?;
+    if tweedie_at_end && stop_level > 0 {
+        let level = NoiseLevel {
+            timestep: spec.schedule.timestep(stop_level),
+            alpha_bar: spec.schedule.alpha(stop_level),
+        };
+        scratch.eps.resize(out.len(), 0.0);
+        scratch.x0.resize(out.len(), 0.0);
+        denoiser.predict_eps(level, out, &scratch.cond, &mut scratch.eps)?;
+        tweedie(
+            out,
+            &scratch.eps,
+            level.alpha_bar,
+            spec.clip,
+            &mut scratch.x0,
+        );
+        out.copy_from_slice(&scratch.x0);
+    }
+    Ok(())
+}
+
+/// Steps rows `x` (rows × x_dim) from level `from` down to level `to` with stride `stride`
+/// (the last step lands exactly on `to`), row r drawing its noise from `rngs[r]`.
+/// `after_step(level, x)` runs after every step (projection baselines hook in here).
+#[allow(clippy::too_many_arguments)]
+pub fn denoise_rows<D: Denoiser + ?Sized>(
+    denoiser: &D,
+    spec: &ChainSpec,
+    from: usize,
+    to: usize,
+    stride: usize,
+    x: &mut [f32],
+    cond: &[f32],
+    rngs: &mut [ChaCha8Rng],
+    scratch: &mut ChainScratch,
+    after_step: &mut dyn FnMut(usize, &mut [f32]) -> Result<(), DenoiseError>,
+) -> Result<(), DenoiseError> {
+    let dim = denoiser.x_dim();
+    if dim == 0 {
+        return Ok(());
+    }
+    scratch.eps.resize(x.len(), 0.0);
+    scratch.x0.resize(x.len(), 0.0);
+    scratch.z.resize(dim, 0.0);
+    let mut m = from;
+    while m > to {
+        let next = m.saturating_sub(stride).max(to);
+        let alpha = spec.schedule.alpha(m);
+        let alpha_prev = spec.schedule.alpha(next);
+        let level = NoiseLevel {
+            timestep: spec.schedule.timestep(m),
+            alpha_bar: alpha,
+        };
+        denoiser.predict_eps(level, x, cond, &mut scratch.eps)?;
+        tweedie(x, &scratch.eps, alpha, spec.clip, &mut scratch.x0);
+        if spec.clip.is_some() {
+            // As diffusers does: the ε used for the direction term is the one implied by the
+            // clipped x̂0, so the step stays consistent with the clean estimate.
+            eps_from_x0(x, &scratch.x0, alpha, &mut scratch.eps);
+        }
+        let sigma = ddim_sigma(alpha, alpha_prev, spec.eta);
+        for (r, rng) in rngs.iter_mut().enumerate() {
+            let span = r * dim..(r + 1) * dim;
+            if sigma > 0.0 {
+                fill_normal(rng, &mut scratch.z);
+            } else {
+                scratch.z.iter_mut().for_each(|v| *v = 0.0);
+            }
+            ddim_update(
+                &mut x[span.clone()],
+                &scratch.x0[span.clone()],
+                &scratch.eps[span],
+                alpha_prev,
+                sigma,
+                &scratch.z,
+            );
+        }
+        after_step(next, x)?;
+        m = next;
+    }
+    Ok(())
+}

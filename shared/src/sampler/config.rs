@@ -1,0 +1,96 @@
+//! JM2D sampler configuration (TOML/serde, unknown keys rejected, every default explicit).
+
+use serde::{Deserialize, Serialize};
+
+use crate::chain::CleanEstimator;
+use crate::error::{ConfigError, check_nonzero, check_range};
+
+/// Settings of a JM2D run. Defaults follow the paper where it states them (I = 25; Alg. 2's full
+/// chains) and DESIGN §2 otherwise.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Jm2dConfig {
+    /// Outer diffusion levels I (the planner's training schedule is strided to these).
+    pub steps: usize,
+    /// Clean plan candidates per particle and step, N.
+    pub n_chains: usize,
+    /// Model-based candidates per particle and step, N_K (must be 1 when k has width 0).
+    pub n_k: usize,
+    /// η of the outer joint update in x (1 = DDPM-like, 0 = deterministic DDIM).
+    pub eta: f64,
+    /// How clean candidates are estimated.
+    pub estimator: CleanEstimator,
+    /// η of the nested chains (Alg. 2 needs stochastic chains: 1).
+    pub inner_eta: f64,
+    /// Levels skipped per inner chain step (1 = the paper; > 1 cuts the I(I+1)/2 cost).
+    pub inner_stride: usize,
+    /// Clip clean plan estimates to [−clip_x, clip_x] (None: no clipping).
+    pub clip_x: Option<f32>,
+    /// Model-based schedule: β linear from `k_beta_start` to `k_beta_end` over the I levels.
+    pub k_beta_start: f64,
+    pub k_beta_end: f64,
+    /// Chains per job/task (performance only; results do not depend on it).
+    pub chain_block: usize,
+    /// Repair a final sample with V = 0 by one model-based step (and report it).
+    pub repair: bool,
+    /// Upper bound on the sample buffers of one request, in bytes.
+    pub max_buffer_bytes: u64,
+}
+
+impl Default for Jm2dConfig {
+    fn default() -> Self {
+        Self {
+            steps: 25,
+            n_chains: 32,
+            n_k: 32,
+            eta: 1.0,
+            estimator: CleanEstimator::FullChain,
+            inner_eta: 1.0,
+            inner_stride: 1,
+            clip_x: Some(1.0),
+            k_beta_start: 1e-4,
+            k_beta_end: 0.2,
+            chain_block: 16,
+            repair: true,
+            max_buffer_bytes: 1 << 30,
+        }
+    }
+}
+
+/// Hard upper limits that protect a long-running service from absurd requests.
+pub const MAX_STEPS: usize = 1000;
+pub const MAX_CANDIDATES: usize = 1 << 16;
+pub const MAX_PARTICLES: usize = 1 << 16;
+
+impl Jm2dConfig {
+    /// Validates every field against its documented range.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        check_nonzero("steps", self.steps)?;
+        check_nonzero("n_chains", self.n_chains)?;
+        check_nonzero("n_k", self.n_k)?;
+        check_nonzero("inner_stride", self.inner_stride)?;
+        check_nonzero("chain_block", self.chain_block)?;
+        check_range("steps", self.steps as f64, 1.0, MAX_STEPS as f64)?;
+        check_range("n_chains", self.n_chains as f64, 1.0, MAX_CANDIDATES as f64)?;
+        check_range("n_k", self.n_k as f64, 1.0, MAX_CANDIDATES as f64)?;
+        check_range("eta", self.eta, 0.0, 1.0)?;
+        check_range("inner_eta", self.inner_eta, 0.0, 1.0)?;
+        check_range("k_beta_start", self.k_beta_start, 0.0, 0.999)?;
+        check_range("k_beta_end", self.k_beta_end, 0.0, 0.999)?;
+        if let Some(c) = self.clip_x {
+            check_range("clip_x", c as f64, f64::MIN_POSITIVE, f64::MAX)?;
+        }
+        Ok(())
+    }
+
+    /// Bytes of the buffers one request of `particles` holds (candidates, weights, state).
+    pub fn buffer_bytes(&self, particles: usize, x_dim: usize, k_dim: usize) -> u64 {
+        let b = particles as u64;
+        let (n, nk) = (self.n_chains as u64, self.n_k as u64);
+        let x_hat = b * n * x_dim as u64 * 4;
+        let k_hat = b * nk * k_dim as u64 * 4;
+        let log_w = b * n * nk * 8;
+        let state = b * (x_dim + k_dim) as u64 * 4 * 2;
+        x_hat + k_hat + log_w + state
+    }
+}
