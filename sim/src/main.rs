@@ -1,1 +1,34 @@
-fn main() {}
+//! `jm2d-sim`: scenarios, baselines and the paper's experiments.
+//!
+//! One subcommand per experiment family; each lives in its own module under `cli/`.
+
+use clap::{Parser, Subcommand};
+
+mod cli;
+
+/// Scenarios of JM2D (Donut, PointMaze, Avoiding), their baselines and the paper's experiments.
+#[derive(Debug, Parser)]
+#[command(name = "jm2d-sim", version, about, long_about = None)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// The paper's Donut toy experiments: joint sampling (Fig. 3) and constrained generation (Fig. 9).
+    Donut(cli::donut::DonutArgs),
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match Cli::parse().command {
+        Command::Donut(args) => cli::donut::run(args),
+    }
+}

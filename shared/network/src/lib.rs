@@ -1,0 +1,1 @@
+//! The planner's ε-network: faer forward, safetensors weights, trainer

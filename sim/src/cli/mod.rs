@@ -1,0 +1,3 @@
+//! Subcommands of `jm2d-sim`, one module each.
+
+pub mod donut;
