@@ -1,1 +1,15 @@
-//! Avoiding (D3IL): planar end-effector, constraints, Diffuser-style planner, DPCC/SafeDiffuser/MPD baselines
+//! # jm2d-avoiding: the D3IL Avoiding scenario of JM2D (paper Sec. 6.2, Tables 2 and 3)
+//!
+//! - [`env`]: the planar end-effector simulator (state, lag dynamics, obstacles, success);
+//! - [`geometry`], [`scenario`]: test-time constraints (DPCC's half-planes and circles) from TOML;
+//! - [`expert`], [`modes`]: scripted demonstrations in all 24 modes, D3IL mode labels and entropy;
+//! - [`plan`]: the Diffuser-style plan layout (H = 8 (s, a) pairs, x ∈ R^48), normalisation and
+//!   the inpainting wrapper that conditions a denoiser on the current state;
+//! - [`methods`]: planner alone, JM2D (conditional generation), DPCC, SafeDiffuser, MPD;
+//! - [`eval`]: closed-loop episodes and the metrics of Table 2.
+
+pub mod env;
+pub mod expert;
+pub mod geometry;
+pub mod modes;
+pub mod scenario;

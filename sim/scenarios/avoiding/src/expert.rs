@@ -1,0 +1,241 @@
+//! The scripted expert that generates Avoiding demonstrations in all 24 modes.
+//!
+//! For a mode (g1, g2, g3) it picks a pass-through x in each level's gap (uniformly in a range) and
+//! follows the path x(y): x is held constant in a band of ±`BAND` around each obstacle level (so
+//! the lagging current position passes the obstacles straight), and moves between bands along a
+//! smoothstep (zero slope at both ends, so the actions change smoothly). The desired position
+//! advances in y by the demo's speed v, less when the path is steep: Δy is the largest value
+//! ≤ v with |x(y + Δy) − x(y)| ≤ `LATERAL` < 0.012, so every action is within the bounds by
+//! construction (and checked).
+
+use rand::Rng;
+
+use crate::env::{self, Action, Episode, OutOfBounds, State, Termination};
+use crate::modes::{LEVEL_Y, Mode};
+use crate::scenario::Scenario;
+
+/// Range of the pass-through x of each gap at each level (m). The ranges keep at least 0.01 m of
+/// clearance between the rod and the obstacles; they are wide so that the data covers the gaps
+/// (as D3IL's human demonstrations do) rather than one line per gap.
+pub const GAP_X: [&[(f64, f64)]; 3] = [
+    &[(0.38, 0.45), (0.55, 0.62)],
+    &[(0.33, 0.375), (0.475, 0.525), (0.625, 0.67)],
+    &[(0.26, 0.30), (0.405, 0.445), (0.555, 0.595), (0.70, 0.74)],
+];
+/// Half-height of the constant-x band around each level (m).
+pub const BAND: f64 = 0.05;
+/// Largest lateral step the expert takes (m), under MAX_DX = 0.012.
+pub const LATERAL: f64 = 0.0115;
+/// Range of the forward speed v (m per step).
+pub const SPEED: (f64, f64) = (0.007, 0.0115);
+/// Largest change of either action component between steps (m).
+pub const MAX_ACTION_CHANGE: f64 = 0.003;
+/// Steps the expert keeps going after success, so the last H-windows of a demo are complete.
+pub const TAIL_STEPS: usize = 8;
+
+fn smoothstep(t: f64) -> f64 {
+    let t = t.clamp(0.0, 1.0);
+    t * t * (3.0 - 2.0 * t)
+}
+
+/// The expert's reference path x(y) for one demonstration.
+#[derive(Debug, Clone)]
+pub struct ExpertPath {
+    /// Knots (y, x): x is constant between knots 2l+1 and 2l+2 (a band) and smoothstep-interpolated
+    /// otherwise.
+    knots: Vec<(f64, f64)>,
+    pub speed: f64,
+    pub mode: Mode,
+}
+
+impl ExpertPath {
+    /// A path for `mode` with jitter and speed drawn from `rng`.
+    pub fn sample(mode: Mode, rng: &mut impl Rng) -> Self {
+        let mut knots = vec![(env::START[1], env::START[0])];
+        for (level, &g) in mode.0.iter().enumerate() {
+            let (lo, hi) = GAP_X[level][g];
+            let x = rng.random_range(lo..=hi);
+            knots.push((LEVEL_Y[level] - BAND, x));
+            knots.push((LEVEL_Y[level] + BAND, x));
+        }
+        Self {
+            knots,
+            speed: rng.random_range(SPEED.0..=SPEED.1),
+            mode,
+        }
+    }
+
+    /// x of the reference path at height y.
+    pub fn x_at(&self, y: f64) -> f64 {
+        let k = &self.knots;
+        if y <= k[0].0 {
+            return k[0].1;
+        }
+        for w in k.windows(2) {
+            let ((y0, x0), (y1, x1)) = (w[0], w[1]);
+            if y <= y1 {
+                return x0 + (x1 - x0) * smoothstep((y - y0) / (y1 - y0));
+            }
+        }
+        k[k.len() - 1].1
+    }
+
+    /// The next action after `prev`: towards [`Self::path_action`], by at most MAX_ACTION_CHANGE
+    /// per component.
+    pub fn action(&self, s: &State, prev: &Action) -> Action {
+        let target = self.path_action(s);
+        let step = |t: f64, p: f64| p + (t - p).clamp(-MAX_ACTION_CHANGE, MAX_ACTION_CHANGE);
+        [
+            step(target[0], prev[0]).clamp(-LATERAL, LATERAL),
+            step(target[1], prev[1]).clamp(0.0, env::MAX_DY),
+        ]
+    }
+
+    /// The path-following action from desired position (x, y): the largest Δy ≤ v keeping
+    /// |Δx| ≤ LATERAL.
+    pub fn path_action(&self, s: &State) -> Action {
+        let (x, y) = (s[0], s[1]);
+        let dx = |dy: f64| self.x_at(y + dy) - x;
+        if dx(self.speed).abs() <= LATERAL {
+            return [dx(self.speed), self.speed];
+        }
+        // Bisection on Δy ∈ [0, v]: |dx| grows with Δy once the desired point is on the path.
+        let (mut lo, mut hi) = (0.0, self.speed);
+        for _ in 0..40 {
+            let mid = 0.5 * (lo + hi);
+            if dx(mid).abs() <= LATERAL {
+                lo = mid;
+            } else {
+                hi = mid;
+            }
+        }
+        let d = dx(lo);
+        [d.clamp(-LATERAL, LATERAL), lo]
+    }
+}
+
+/// One demonstration: states s_0..s_T and actions a_0..a_{T−1} (T = states.len() − 1 steps).
+#[derive(Debug, Clone)]
+pub struct Demo {
+    pub mode: Mode,
+    pub states: Vec<State>,
+    pub actions: Vec<Action>,
+    pub path: Vec<[f64; 2]>,
+    pub termination: Termination,
+}
+
+/// Rolls out the expert for `path` in the simulator (no test-time constraints), with
+/// [`TAIL_STEPS`] extra steps after success. Out-of-bounds actions are errors.
+pub fn rollout(path: &ExpertPath) -> Result<Demo, env::EnvError> {
+    let sc = Scenario::unconstrained();
+    let mut ep = Episode::new(&sc, OutOfBounds::Reject);
+    let mut states = vec![ep.state];
+    let mut actions = Vec::new();
+    // The robot starts at rest.
+    let mut prev = [0.0, 0.0];
+    while !ep.done() {
+        let a = path.action(&ep.state, &prev);
+        prev = a;
+        ep.step(a)?;
+        actions.push(a);
+        states.push(ep.state);
+    }
+    let termination = ep.termination;
+    let mut path_pts = ep.path.clone();
+    if termination == Termination::Success {
+        let mut s = ep.state;
+        for _ in 0..TAIL_STEPS {
+            let a = path.action(&s, &prev);
+            prev = a;
+            s = env::dynamics(&s, &a);
+            actions.push(a);
+            states.push(s);
+            path_pts.push([s[2], s[3]]);
+        }
+    }
+    Ok(Demo {
+        mode: path.mode,
+        states,
+        actions,
+        path: path_pts,
+        termination,
+    })
+}
+
+/// `per_mode` demonstrations of each of the 24 modes.
+pub fn demonstrations(per_mode: usize, rng: &mut impl Rng) -> Result<Vec<Demo>, env::EnvError> {
+    let mut demos = Vec::with_capacity(per_mode * 24);
+    for mode in Mode::all() {
+        for _ in 0..per_mode {
+            demos.push(rollout(&ExpertPath::sample(mode, rng))?);
+        }
+    }
+    Ok(demos)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::modes::{mode_entropy, mode_of};
+    use rand::SeedableRng;
+
+    #[test]
+    fn expert_covers_all_24_modes_within_bounds_without_collision() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let demos = demonstrations(4, &mut rng).expect("in bounds: Reject would have failed");
+        let mut labels = Vec::new();
+        for d in &demos {
+            assert_eq!(d.termination, Termination::Success, "mode {:?}", d.mode);
+            assert!(d.actions.iter().all(env::action_in_bounds));
+            assert!(d.path.iter().all(|p| !env::collides(*p)));
+            let m = mode_of(&d.path).expect("reaches the top");
+            assert_eq!(m, d.mode, "the rollout's D3IL label is the intended mode");
+            labels.push(m);
+        }
+        assert!((mode_entropy(&labels) - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn expert_actions_are_smooth() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+        for d in demonstrations(2, &mut rng).expect("ok") {
+            for w in d.actions.windows(2) {
+                let jerk = ((w[1][0] - w[0][0]).powi(2) + (w[1][1] - w[0][1]).powi(2)).sqrt();
+                assert!(jerk < 0.006, "action change {jerk} in mode {:?}", d.mode);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod scenario_tests {
+    use super::*;
+    use crate::scenario::{BUILTIN, Scenario};
+    use rand::SeedableRng;
+
+    /// Every shipped scenario can be passed safely by some demonstrated behaviour (so it is
+    /// solvable in-distribution) and blocks most of them (so it is a real constraint).
+    #[test]
+    fn each_scenario_is_passable_by_some_demos_and_blocks_most() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let demos = demonstrations(20, &mut rng).expect("ok");
+        for name in BUILTIN {
+            let sc = Scenario::builtin(name).expect("loads");
+            let safe: Vec<&Demo> = demos
+                .iter()
+                .filter(|d| {
+                    d.path
+                        .iter()
+                        .take_while(|p| p[1] <= env::GOAL_Y)
+                        .all(|p| !sc.violated(*p))
+                })
+                .collect();
+            let share = safe.len() as f64 / demos.len() as f64;
+            let mut modes: Vec<usize> = safe.iter().map(|d| d.mode.id()).collect();
+            modes.sort_unstable();
+            modes.dedup();
+            assert!(modes.len() >= 2, "{name}: safe modes {modes:?}");
+            assert!(share > 0.005 && share < 0.5, "{name}: safe share {share}");
+        }
+    }
+}
