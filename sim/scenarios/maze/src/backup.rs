@@ -1,0 +1,285 @@
+//! The fail-safe backup maneuver of the RTD/RAIL safety filter (DESIGN §5) and its conservative
+//! reachable-set check.
+//!
+//! From a start state (p0, v0) — v0 the velocity the plant actually integrates, i.e. after the
+//! D4RL velocity clip — a backup with parameter k ∈ R² (m/s²) is
+//! - accelerate for T_A = 0.5 s: p(t) = p0 + v0 t + ½ k t², v(t) = v0 + k t;
+//! - brake linearly to rest by T_S = 1.0 s: with s = t − T_A, v1 = v(T_A) and deceleration
+//!   v1/(T_S − T_A): p(t) = p1 + v1 s − v1 s²/(2 (T_S − T_A));
+//! - then rest at p(T_S) forever.
+//!
+//! Peak speed: per component the velocity is linear on each phase, so its maximum is at 0 or T_A;
+//! v0 is already within the plant's clip, so the constraint is |v1_i| ≤ 5 m/s.
+//!
+//! Reachable-set bound: [0, T_S] is cut into time slices aligned with env steps; on each slice the
+//! per-component range of p(t) is computed exactly (quadratic: endpoints and vertex), giving a box
+//! that contains the centre's path; inflated by the agent radius (+ a round-off margin) it contains
+//! the swept disc. The backup is safe when no slice box touches a padded wall. Because slices are
+//! unions of whole steps and the plant (see [`BackupTracker`]) lands exactly on p(t_n) at every step
+//! end and moves on the chord in between — inside the convex hull of the curve, hence inside the
+//! slice box — what the plant executes is covered by the same bound.
+
+use serde::{Deserialize, Serialize};
+
+use crate::dynamics::{DT, RADIUS, State, V_MAX, action_to_reach};
+use crate::geometry::{Aabb, Walls};
+
+/// Acceleration phase length (s).
+pub const T_ACCEL: f64 = 0.5;
+/// Time by which the backup is at rest (s).
+pub const T_STOP: f64 = 1.0;
+/// Bound on each component of k (m/s²) for the high-quality family.
+pub const K_MAX: f64 = 7.5;
+/// Env steps of the acceleration phase and of the whole maneuver.
+pub const STEPS_ACCEL: usize = 50;
+pub const STEPS_TOTAL: usize = 100;
+/// Added to the radius in the bound: covers floating-point round-off of the tracked plant.
+pub const TRACK_MARGIN: f64 = 1e-6;
+
+/// The backup family's quality (paper Table 1).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum BackupVariant {
+    /// k ∈ [−7.5, 7.5]².
+    #[default]
+    HighQuality,
+    /// k ∈ [0, 7.5]²: accelerate only towards +x and +y.
+    XPlusYPlus,
+    /// k ∈ [−7.5, 0]²: accelerate only towards −x and −y.
+    XMinusYMinus,
+}
+
+impl BackupVariant {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::HighQuality => "high-quality",
+            Self::XPlusYPlus => "x+y+",
+            Self::XMinusYMinus => "x-y-",
+        }
+    }
+
+    /// (centre, half-width) of the box of k, per component.
+    fn centre_half(self) -> (f64, f64) {
+        match self {
+            Self::HighQuality => (0.0, K_MAX),
+            Self::XPlusYPlus => (K_MAX / 2.0, K_MAX / 2.0),
+            Self::XMinusYMinus => (-K_MAX / 2.0, K_MAX / 2.0),
+        }
+    }
+
+    /// The engine's normalised variable k_n ∈ [−1, 1]² maps affinely onto the variant's box:
+    /// k = centre + half · k_n (high quality: k = 7.5 k_n; x+y+: k = 3.75 (k_n + 1);
+    /// x−y−: k = 3.75 (k_n − 1)).
+    pub fn k_from_norm(self, kn: [f64; 2]) -> [f64; 2] {
+        let (c, h) = self.centre_half();
+        [c + h * kn[0], c + h * kn[1]]
+    }
+
+    /// Inverse of [`Self::k_from_norm`].
+    pub fn norm_from_k(self, k: [f64; 2]) -> [f64; 2] {
+        let (c, h) = self.centre_half();
+        [(k[0] - c) / h, (k[1] - c) / h]
+    }
+
+    /// Whether a physical k is in the variant's box.
+    pub fn contains(self, k: [f64; 2]) -> bool {
+        let kn = self.norm_from_k(k);
+        kn.iter().all(|v| (-1.0..=1.0).contains(v))
+    }
+}
+
+/// One backup maneuver from a start state.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Backup {
+    pub p0: [f64; 2],
+    /// Start velocity after the plant's clip.
+    pub v0: [f64; 2],
+    /// Acceleration of the first phase (m/s²).
+    pub k: [f64; 2],
+}
+
+/// Range of the quadratic f(t) = a + b t + c t² over [t0, t1].
+fn quad_range(a: f64, b: f64, c: f64, t0: f64, t1: f64) -> (f64, f64) {
+    let f = |t: f64| a + b * t + c * t * t;
+    let (mut lo, mut hi) = (f(t0).min(f(t1)), f(t0).max(f(t1)));
+    if c != 0.0 {
+        let tv = -b / (2.0 * c);
+        if tv > t0 && tv < t1 {
+            let v = f(tv);
+            lo = lo.min(v);
+            hi = hi.max(v);
+        }
+    }
+    (lo, hi)
+}
+
+impl Backup {
+    pub fn new(start: &State, k: [f64; 2]) -> Self {
+        Self {
+            p0: start.pos,
+            v0: start.clipped_vel(),
+            k,
+        }
+    }
+
+    /// Velocity at the end of the acceleration phase.
+    pub fn v1(&self) -> [f64; 2] {
+        [
+            self.v0[0] + self.k[0] * T_ACCEL,
+            self.v0[1] + self.k[1] * T_ACCEL,
+        ]
+    }
+
+    /// Position at the end of the acceleration phase.
+    fn p1(&self) -> [f64; 2] {
+        let t = T_ACCEL;
+        [
+            self.p0[0] + self.v0[0] * t + 0.5 * self.k[0] * t * t,
+            self.p0[1] + self.v0[1] * t + 0.5 * self.k[1] * t * t,
+        ]
+    }
+
+    /// Peak speed within the plant's limit: |v1_i| ≤ 5 m/s.
+    pub fn speed_ok(&self) -> bool {
+        self.v1().iter().all(|v| v.abs() <= V_MAX)
+    }
+
+    /// Position at time t ≥ 0 since the start.
+    pub fn position(&self, t: f64) -> [f64; 2] {
+        let mut p = [0.0; 2];
+        if t <= T_ACCEL {
+            for (i, o) in p.iter_mut().enumerate() {
+                *o = self.p0[i] + self.v0[i] * t + 0.5 * self.k[i] * t * t;
+            }
+        } else {
+            let s = t.min(T_STOP) - T_ACCEL;
+            let (p1, v1) = (self.p1(), self.v1());
+            let d = T_STOP - T_ACCEL;
+            for (i, o) in p.iter_mut().enumerate() {
+                *o = p1[i] + v1[i] * s - v1[i] * s * s / (2.0 * d);
+            }
+        }
+        p
+    }
+
+    /// The exact box hull of the centre's path over [t0, t1] (both within one phase or split).
+    pub fn path_box(&self, t0: f64, t1: f64) -> Aabb {
+        let mut lo = [f64::INFINITY; 2];
+        let mut hi = [f64::NEG_INFINITY; 2];
+        let mut add = |i: usize, (a, b): (f64, f64)| {
+            lo[i] = lo[i].min(a);
+            hi[i] = hi[i].max(b);
+        };
+        if t0 < T_ACCEL {
+            let e = t1.min(T_ACCEL);
+            for i in 0..2 {
+                add(
+                    i,
+                    quad_range(self.p0[i], self.v0[i], 0.5 * self.k[i], t0, e),
+                );
+            }
+        }
+        if t1 > T_ACCEL {
+            let (p1, v1) = (self.p1(), self.v1());
+            let d = T_STOP - T_ACCEL;
+            let (s0, s1) = (t0.max(T_ACCEL) - T_ACCEL, t1.min(T_STOP) - T_ACCEL);
+            for i in 0..2 {
+                add(
+                    i,
+                    quad_range(p1[i], v1[i], -v1[i] / (2.0 * d), s0, s1.max(s0)),
+                );
+            }
+        }
+        Aabb { lo, hi }
+    }
+
+    /// Conservative safety of the whole maneuver (and the rest after it) against `walls`, with
+    /// `slices_per_phase` slices per phase (must divide [`STEPS_ACCEL`]). Never reports a
+    /// maneuver safe whose swept disc touches a padded wall; may reject a few safe ones.
+    pub fn is_safe(&self, walls: &Walls, slices_per_phase: usize) -> bool {
+        let r = RADIUS + TRACK_MARGIN;
+        let hits = |b: Aabb| walls.box_hits([b.lo[0] - r, b.lo[1] - r], [b.hi[0] + r, b.hi[1] + r]);
+        let n = slices_per_phase.max(1);
+        let dt = T_ACCEL / n as f64;
+        for phase in 0..2 {
+            let start = phase as f64 * T_ACCEL;
+            // Coarse first: the phase's hull clear ⇒ every slice of it is clear.
+            if !hits(self.path_box(start, start + T_ACCEL)) {
+                continue;
+            }
+            for s in 0..n {
+                let t0 = start + s as f64 * dt;
+                let t1 = if s + 1 == n { start + T_ACCEL } else { t0 + dt };
+                if hits(self.path_box(t0, t1)) {
+                    return false;
+                }
+            }
+        }
+        true
+    }
+}
+
+/// Executes a stored backup on the plant: at step n (0-based since the backup's start) the action
+/// makes the step end exactly at p((n + 1) h); after T_S it holds p(T_S).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BackupTracker {
+    pub backup: Backup,
+    /// Steps of the backup executed so far.
+    pub steps_done: usize,
+}
+
+impl BackupTracker {
+    pub fn new(backup: Backup) -> Self {
+        Self {
+            backup,
+            steps_done: 0,
+        }
+    }
+
+    /// The action for the next step from `state` (unclipped; |u| ≤ 1 for feasible backups).
+    pub fn next_action(&mut self, state: &State) -> [f64; 2] {
+        let t = ((self.steps_done + 1).min(STEPS_TOTAL)) as f64 * DT;
+        self.steps_done += 1;
+        action_to_reach(state, self.backup.position(t))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn closed_form_is_continuous_and_stops() {
+        let b = Backup {
+            p0: [1.0, 2.0],
+            v0: [1.0, -2.0],
+            k: [3.0, 4.0],
+        };
+        let a = b.position(T_ACCEL - 1e-9);
+        let c = b.position(T_ACCEL + 1e-9);
+        assert!((a[0] - c[0]).abs() < 1e-8 && (a[1] - c[1]).abs() < 1e-8);
+        // Distance in the braking phase = ½ v1 (T_S − T_A).
+        let (p1, p2) = (b.position(T_ACCEL), b.position(T_STOP));
+        assert!((p2[0] - p1[0] - 0.25 * b.v1()[0]).abs() < 1e-12);
+        assert_eq!(b.position(T_STOP), b.position(5.0));
+    }
+
+    #[test]
+    fn variants_map_norm_box_onto_k_box() {
+        for v in [
+            BackupVariant::HighQuality,
+            BackupVariant::XPlusYPlus,
+            BackupVariant::XMinusYMinus,
+        ] {
+            let lo = v.k_from_norm([-1.0, -1.0]);
+            let hi = v.k_from_norm([1.0, 1.0]);
+            let back = v.norm_from_k(v.k_from_norm([0.3, -0.7]));
+            assert!((back[0] - 0.3).abs() < 1e-12 && (back[1] + 0.7).abs() < 1e-12);
+            match v {
+                BackupVariant::HighQuality => assert_eq!((lo, hi), ([-7.5; 2], [7.5; 2])),
+                BackupVariant::XPlusYPlus => assert_eq!((lo, hi), ([0.0; 2], [7.5; 2])),
+                BackupVariant::XMinusYMinus => assert_eq!((lo, hi), ([-7.5; 2], [0.0; 2])),
+            }
+        }
+    }
+}

@@ -1,0 +1,282 @@
+//! The RTD/RAIL safety filter as JM2D's model-based module (DESIGN §5): plan check, backup
+//! search space, the objective J(k | x) and the potential V(x, k) = exp(−J/λ)·1(safe).
+//!
+//! A plan x is 32 normalised actions (x ∈ R^64, action a at columns 2a, 2a+1). Its first
+//! `exec_steps` = 5 actions are executed by the dynamics from the current state; the pair (x, k) is
+//! *safe* when those 5 steps are collision-free (exact swept test) and the backup k from the
+//! state they reach is within the variant's box, within the peak speed and collision-free over
+//! continuous time (conservative reachable-set bound, [`Backup::is_safe`]).
+//!
+//! J(k | x) is the RMS distance (m) between the backup's positions and the plan's own continuation
+//! (actions 6..32 rolled out by the dynamics) at the same env steps. Over those 27 steps (0.27 s,
+//! inside the 0.5 s acceleration phase) the backup position is p0 + v0 t + ½ k t², so J² is a
+//! quadratic in k whose coefficients are computed once per plan row: each of the N·N_K pairs then
+//! costs O(1) for J plus the reachable-set check.
+
+use jm2d_shared::Potential;
+use jm2d_shared::error::PotentialError;
+use jm2d_shared::potential::check_pair_shapes;
+use serde::{Deserialize, Serialize};
+
+use crate::backup::{Backup, BackupVariant, STEPS_ACCEL, T_ACCEL};
+use crate::dynamics::{DT, RADIUS, State, step};
+use crate::error::{MazeError, check_range};
+use crate::geometry::Walls;
+
+/// Planned actions per plan (Diffusion Policy horizon).
+pub const HORIZON: usize = 32;
+/// Action dimension.
+pub const ACT_DIM: usize = 2;
+/// Width of a plan row.
+pub const X_DIM: usize = HORIZON * ACT_DIM;
+/// Width of a backup row.
+pub const K_DIM: usize = 2;
+
+/// Settings of the safety filter.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FilterConfig {
+    pub variant: BackupVariant,
+    /// Temperature λ of V = exp(−J/λ), in metres.
+    pub lambda: f64,
+    /// Actions of a plan executed before the next plan (DESIGN §5: 5).
+    pub exec_steps: usize,
+    /// Time slices per backup phase for the reachable-set bound (must divide 50 steps).
+    pub slices_per_phase: usize,
+}
+
+impl Default for FilterConfig {
+    fn default() -> Self {
+        Self {
+            variant: BackupVariant::HighQuality,
+            lambda: 0.05,
+            exec_steps: 5,
+            slices_per_phase: 25,
+        }
+    }
+}
+
+impl FilterConfig {
+    pub fn validate(&self) -> Result<(), MazeError> {
+        check_range("lambda", self.lambda, 1e-6, 1e6)?;
+        check_range("exec_steps", self.exec_steps as f64, 1.0, HORIZON as f64)?;
+        check_range("slices_per_phase", self.slices_per_phase as f64, 1.0, 50.0)?;
+        if STEPS_ACCEL % self.slices_per_phase != 0 {
+            return Err(MazeError::Other(format!(
+                "`slices_per_phase` = {} must divide the {STEPS_ACCEL} steps of a phase so slices align with env steps",
+                self.slices_per_phase
+            )));
+        }
+        // J's closed form needs the continuation inside the acceleration phase.
+        if (HORIZON - self.exec_steps) as f64 * DT > T_ACCEL + 1e-12 {
+            return Err(MazeError::Other(
+                "plan continuation longer than the backup's acceleration phase".into(),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Per-dimension min-max normalisation of plans: x_n = 2 (a − lo)/(hi − lo) − 1.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ActionScale {
+    pub lo: Vec<f32>,
+    pub hi: Vec<f32>,
+}
+
+impl ActionScale {
+    /// The identity for actions in [−1, 1].
+    pub fn identity() -> Self {
+        Self {
+            lo: vec![-1.0; X_DIM],
+            hi: vec![1.0; X_DIM],
+        }
+    }
+
+    pub fn new(lo: Vec<f32>, hi: Vec<f32>) -> Result<Self, MazeError> {
+        for (field, v) in [("lo", &lo), ("hi", &hi)] {
+            if v.len() != X_DIM {
+                return Err(MazeError::Length {
+                    field,
+                    expected: X_DIM,
+                    got: v.len(),
+                });
+            }
+        }
+        Ok(Self { lo, hi })
+    }
+
+    /// Physical actions of a normalised plan row (X_DIM values) → HORIZON actions.
+    pub fn actions(&self, x: &[f32]) -> Vec<[f64; 2]> {
+        let d = |i: usize| {
+            let (lo, hi) = (self.lo[i] as f64, self.hi[i] as f64);
+            lo + (x[i] as f64 + 1.0) * 0.5 * (hi - lo)
+        };
+        (0..HORIZON).map(|a| [d(2 * a), d(2 * a + 1)]).collect()
+    }
+
+    /// Normalised row of physical actions.
+    pub fn normalise(&self, actions: &[[f64; 2]]) -> Vec<f32> {
+        let mut out = Vec::with_capacity(X_DIM);
+        for (a, act) in actions.iter().enumerate().take(HORIZON) {
+            for (i, v) in act.iter().enumerate() {
+                let c = 2 * a + i;
+                let (lo, hi) = (self.lo[c] as f64, self.hi[c] as f64);
+                let span = if hi > lo { hi - lo } else { 1.0 };
+                out.push((2.0 * (v - lo) / span - 1.0) as f32);
+            }
+        }
+        out
+    }
+}
+
+/// A plan's open-loop rollout: whether its executed prefix is collision-free, the state it
+/// reaches, and J²'s coefficients J²(k) = a|k|² + b·k + c.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PlanRollout {
+    pub prefix_safe: bool,
+    pub end: State,
+    pub j_a: f64,
+    pub j_b: [f64; 2],
+    pub j_c: f64,
+}
+
+impl PlanRollout {
+    /// J(k | x) in metres.
+    pub fn j(&self, k: [f64; 2]) -> f64 {
+        let q = self.j_a * (k[0] * k[0] + k[1] * k[1])
+            + self.j_b[0] * k[0]
+            + self.j_b[1] * k[1]
+            + self.j_c;
+        q.max(0.0).sqrt()
+    }
+}
+
+/// The safety filter bound to one maze with its padding.
+#[derive(Debug, Clone)]
+pub struct SafetyFilter {
+    pub walls: Walls,
+    pub config: FilterConfig,
+    pub scale: ActionScale,
+}
+
+impl SafetyFilter {
+    pub fn new(walls: Walls, config: FilterConfig, scale: ActionScale) -> Result<Self, MazeError> {
+        config.validate()?;
+        Ok(Self {
+            walls,
+            config,
+            scale,
+        })
+    }
+
+    /// Rolls out `actions` (physical, HORIZON of them) from `state`.
+    pub fn rollout(&self, state: &State, actions: &[[f64; 2]]) -> PlanRollout {
+        let e = self.config.exec_steps;
+        let mut s = *state;
+        let mut prefix_safe = true;
+        for a in &actions[..e] {
+            let n = step(&s, *a);
+            if self.walls.segment_hits(s.pos, n.pos, RADIUS) {
+                prefix_safe = false;
+            }
+            s = n;
+        }
+        let end = s;
+        let v0 = end.clipped_vel();
+        let (mut ja, mut jb, mut jc) = (0.0, [0.0; 2], 0.0);
+        let rest = &actions[e..];
+        for (i, a) in rest.iter().enumerate() {
+            s = step(&s, *a);
+            let t = (i + 1) as f64 * DT;
+            // d = p0 + v0 t − q; |d + ½ k t²|² = |d|² + t² k·d + ¼ t⁴ |k|².
+            let d = [
+                end.pos[0] + v0[0] * t - s.pos[0],
+                end.pos[1] + v0[1] * t - s.pos[1],
+            ];
+            ja += 0.25 * t.powi(4);
+            jb[0] += t * t * d[0];
+            jb[1] += t * t * d[1];
+            jc += d[0] * d[0] + d[1] * d[1];
+        }
+        let m = rest.len().max(1) as f64;
+        PlanRollout {
+            prefix_safe,
+            end,
+            j_a: ja / m,
+            j_b: [jb[0] / m, jb[1] / m],
+            j_c: jc / m,
+        }
+    }
+
+    /// Whether backup `k` (physical) from `start` is admissible and safe.
+    pub fn backup_safe(&self, start: &State, k: [f64; 2]) -> bool {
+        if !self.config.variant.contains(k) {
+            return false;
+        }
+        let b = Backup::new(start, k);
+        b.speed_ok() && b.is_safe(&self.walls, self.config.slices_per_phase)
+    }
+
+    /// ℓ(x, k) = −J/λ + log p0(k_n) for a rolled-out plan and a normalised k (−∞ if unsafe).
+    pub fn log_weight(&self, r: &PlanRollout, kn: [f64; 2]) -> f64 {
+        if !r.prefix_safe || !kn.iter().all(|v| (-1.0..=1.0).contains(v)) {
+            return f64::NEG_INFINITY;
+        }
+        let k = self.config.variant.k_from_norm(kn);
+        let b = Backup::new(&r.end, k);
+        if !b.speed_ok() || !b.is_safe(&self.walls, self.config.slices_per_phase) {
+            return f64::NEG_INFINITY;
+        }
+        // p0 uniform on [−1, 1]² in normalised units: density 1/4.
+        -r.j(k) / self.config.lambda - 4f64.ln()
+    }
+
+    /// The potential of this filter for plans taken from `state`.
+    pub fn potential(&self, state: State) -> MazePotential<'_> {
+        MazePotential {
+            filter: self,
+            state,
+        }
+    }
+}
+
+/// [`Potential`] over (x normalised plan, k normalised backup) for one current state.
+#[derive(Debug, Clone)]
+pub struct MazePotential<'a> {
+    pub filter: &'a SafetyFilter,
+    pub state: State,
+}
+
+impl Potential for MazePotential<'_> {
+    fn x_dim(&self) -> usize {
+        X_DIM
+    }
+    fn k_dim(&self) -> usize {
+        K_DIM
+    }
+    fn log_weights(
+        &self,
+        xs: &[f32],
+        nx: usize,
+        ks: &[f32],
+        nk: usize,
+        out: &mut [f64],
+    ) -> Result<(), PotentialError> {
+        check_pair_shapes(self, xs, ks, out, nx, nk)?;
+        for (j, row) in out.chunks_mut(nk.max(1)).enumerate().take(nx) {
+            // One rollout per plan row, shared by its N_K pairs.
+            let actions = self.filter.scale.actions(&xs[j * X_DIM..(j + 1) * X_DIM]);
+            let r = self.filter.rollout(&self.state, &actions);
+            for (l, o) in row.iter_mut().enumerate() {
+                let kn = [ks[l * K_DIM] as f64, ks[l * K_DIM + 1] as f64];
+                *o = if kn.iter().all(|v| v.is_finite()) {
+                    self.filter.log_weight(&r, kn)
+                } else {
+                    f64::NEG_INFINITY
+                };
+            }
+        }
+        Ok(())
+    }
+}
