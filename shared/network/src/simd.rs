@@ -1,0 +1,216 @@
+//! Fused, vectorised bias + activation passes over row-major blocks (rows × cols), and the
+//! `vzeroupper` issued after faer's matmuls.
+//!
+//! Why it looks like this (DESIGN §7, re-measured by `jm2d-sim bench planner`): a libm `expf`
+//! SiLU is scalar and, right after faer's AVX-512 kernels left the upper register state dirty,
+//! each SSE-encoded `expf` paid an AVX→SSE transition (~200–345 ns instead of ~4 ns). Here the
+//! activation uses a polynomial exp made of plain f32 arithmetic and bit casts only, so LLVM
+//! vectorises the loop; the loop bodies are compiled three times (AVX-512F, AVX2+FMA, baseline
+//! SSE2) and picked at run time, and [`zeroupper`] cleans the upper state after every matmul
+//! so that any SSE code that follows (ours or the caller's) pays no transition.
+
+/// e^y for y ∈ [−87.3, 88.3] (inputs are clamped to that range; the callers only use e^{−x} inside
+/// σ(x), where the clamp changes σ by < 1e−38), relative error ≈ 2e−7 (Cephes `expf` polynomial).
+/// Written without `as` casts or branches so that it vectorises: n = round(y·log2 e) by the
+/// 1.5·2²³ magic constant, 2ⁿ by shifting the magic sum's low bits into the exponent field.
+#[inline(always)]
+fn exp_poly(y: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    // 1.5·2²³ + 127: adding it rounds to an integer and leaves n + 127 in the low mantissa bits.
+    const MAGIC: f32 = 12_582_912.0 + 127.0;
+    let y = y.clamp(-87.3, 88.3);
+    let t = y * LOG2E + MAGIC;
+    let n = t - MAGIC;
+    let r = y - n * LN2_HI - n * LN2_LO;
+    let mut p = 1.987_569_2e-4f32;
+    p = p * r + 1.398_2e-3;
+    p = p * r + 8.333_452e-3;
+    p = p * r + 4.166_579_6e-2;
+    p = p * r + 0.166_666_65;
+    p = p * r + 0.5;
+    let er = p * r * r + r + 1.0;
+    // (n + 127) sits in bits 0..22 of t; shifting by 23 drops the magic's own exponent bits.
+    er * f32::from_bits(t.to_bits() << 23)
+}
+
+/// σ(v) = 1/(1 + e^{−v}).
+#[inline(always)]
+fn sigmoid(v: f32) -> f32 {
+    1.0 / (1.0 + exp_poly(-v))
+}
+
+/// SiLU(v) = v·σ(v).
+#[inline(always)]
+pub fn silu(v: f32) -> f32 {
+    v * sigmoid(v)
+}
+
+/// d SiLU / dv = σ(v)·(1 + v·(1 − σ(v))).
+#[inline(always)]
+pub fn silu_grad(v: f32) -> f32 {
+    let s = sigmoid(v);
+    s * (1.0 + v * (1.0 - s))
+}
+
+#[inline(always)]
+fn k_bias_silu(buf: &mut [f32], bias: &[f32]) {
+    for row in buf.chunks_exact_mut(bias.len()) {
+        for (v, b) in row.iter_mut().zip(bias) {
+            *v = silu(*v + *b);
+        }
+    }
+}
+
+#[inline(always)]
+fn k_bias_silu_split(pre: &mut [f32], bias: &[f32], act: &mut [f32]) {
+    let c = bias.len();
+    for (p, a) in pre.chunks_exact_mut(c).zip(act.chunks_exact_mut(c)) {
+        for ((p, a), b) in p.iter_mut().zip(a.iter_mut()).zip(bias) {
+            let v = *p + *b;
+            *p = v;
+            *a = silu(v);
+        }
+    }
+}
+
+#[inline(always)]
+fn k_add_bias(buf: &mut [f32], bias: &[f32]) {
+    for row in buf.chunks_exact_mut(bias.len()) {
+        for (v, b) in row.iter_mut().zip(bias) {
+            *v += *b;
+        }
+    }
+}
+
+#[inline(always)]
+fn k_mul_silu_grad(pre: &[f32], grad: &mut [f32]) {
+    for (g, p) in grad.iter_mut().zip(pre) {
+        *g *= silu_grad(*p);
+    }
+}
+
+#[inline(always)]
+fn k_silu(pre: &[f32], act: &mut [f32]) {
+    for (a, p) in act.iter_mut().zip(pre) {
+        *a = silu(*p);
+    }
+}
+
+/// Defines a public dispatcher `$name` over the generic body `$body`, compiled for AVX-512F,
+/// AVX2+FMA and the baseline.
+macro_rules! dispatch {
+    ($(#[$doc:meta])* $name:ident => $body:ident ($($arg:ident : $ty:ty),*)) => {
+        $(#[$doc])*
+        pub fn $name($($arg: $ty),*) {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f")]
+                unsafe fn avx512($($arg: $ty),*) { $body($($arg),*) }
+                #[target_feature(enable = "avx2,fma")]
+                unsafe fn avx2($($arg: $ty),*) { $body($($arg),*) }
+                if std::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the CPU supports AVX-512F (checked just above).
+                    return unsafe { avx512($($arg),*) };
+                }
+                if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+                    // SAFETY: the CPU supports AVX2 and FMA (checked just above).
+                    return unsafe { avx2($($arg),*) };
+                }
+            }
+            $body($($arg),*)
+        }
+    };
+}
+
+dispatch!(
+    /// `buf[r, c] = SiLU(buf[r, c] + bias[c])` for a row-major block with `bias.len()` columns.
+    bias_silu => k_bias_silu(buf: &mut [f32], bias: &[f32])
+);
+dispatch!(
+    /// `pre[r, c] += bias[c]; act[r, c] = SiLU(pre[r, c])` (keeps the pre-activation).
+    bias_silu_split => k_bias_silu_split(pre: &mut [f32], bias: &[f32], act: &mut [f32])
+);
+dispatch!(
+    /// `buf[r, c] += bias[c]`.
+    add_bias => k_add_bias(buf: &mut [f32], bias: &[f32])
+);
+dispatch!(
+    /// `grad[i] *= SiLU'(pre[i])` (backprop through the activation).
+    mul_silu_grad => k_mul_silu_grad(pre: &[f32], grad: &mut [f32])
+);
+dispatch!(
+    /// `act[i] = SiLU(pre[i])`.
+    silu_into => k_silu(pre: &[f32], act: &mut [f32])
+);
+
+/// Clears the upper halves of the vector registers (`vzeroupper`) if the CPU has AVX: call after
+/// faer kernels so that SSE-encoded code that follows pays no AVX→SSE transition.
+#[inline]
+pub fn zeroupper() {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::is_x86_feature_detected!("avx") {
+            // SAFETY: the CPU supports AVX (checked just above); vzeroupper has no other effect
+            // than zeroing the upper lanes, which no live Rust value occupies across this call.
+            unsafe { std::arch::x86_64::_mm256_zeroupper() };
+        }
+    }
+}
+
+/// The libm reference SiLU, used by tests and by the benchmark's "scalar" comparison.
+pub fn silu_libm(v: f32) -> f32 {
+    v / (1.0 + (-v).exp())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn poly_exp_matches_libm() {
+        let mut worst = 0.0f64;
+        let mut y = -87.0f32;
+        while y < 88.0 {
+            let rel = ((exp_poly(y) as f64) - (y as f64).exp()).abs() / (y as f64).exp();
+            worst = worst.max(rel);
+            y += 0.0137;
+        }
+        assert!(worst < 5e-7, "worst relative error {worst}");
+    }
+
+    #[test]
+    fn fused_kernels_match_scalar_reference() {
+        let cols = 37;
+        let bias: Vec<f32> = (0..cols).map(|c| c as f32 * 0.1 - 2.0).collect();
+        let pre: Vec<f32> = (0..cols * 5)
+            .map(|i| ((i * 7919) % 200) as f32 * 0.15 - 15.0)
+            .collect();
+        let mut a = pre.clone();
+        bias_silu(&mut a, &bias);
+        let mut p = pre.clone();
+        let mut b = vec![0.0; pre.len()];
+        bias_silu_split(&mut p, &bias, &mut b);
+        for i in 0..pre.len() {
+            let v = pre[i] + bias[i % cols];
+            let want = silu_libm(v);
+            assert!((a[i] - want).abs() <= 1e-6 * (1.0 + want.abs()), "{i}");
+            assert_eq!(a[i], b[i]);
+            assert_eq!(p[i], v);
+        }
+        let mut g = vec![1.0; pre.len()];
+        mul_silu_grad(&pre, &mut g);
+        for i in 0..pre.len() {
+            let h = 1e-3f64;
+            let f = |v: f64| v / (1.0 + (-v).exp());
+            let x = pre[i] as f64;
+            let fd = (f(x + h) - f(x - h)) / (2.0 * h);
+            assert!((g[i] as f64 - fd).abs() < 1e-5, "{i}: {} vs {fd}", g[i]);
+        }
+        // NaN propagates (the clamp must not turn NaN into a number).
+        let mut n = vec![f32::NAN; cols];
+        bias_silu(&mut n, &bias);
+        assert!(n.iter().all(|v| v.is_nan()));
+    }
+}

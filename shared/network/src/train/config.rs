@@ -1,0 +1,176 @@
+//! Trainer configuration (TOML/JSON via serde, unknown keys rejected, explicit defaults) and errors.
+
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use crate::arch::Activation;
+use crate::error::{ArchError, LoadError, NormError};
+use crate::io::ScheduleMeta;
+
+/// Everything the trainer needs besides the data. Defaults are Diffusion-Policy-like and sized for
+/// the maze planner (hidden 256, 3 residual blocks, cosine T = 100).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    /// Hidden width of the MLP.
+    pub hidden: usize,
+    /// Number of residual blocks.
+    pub blocks: usize,
+    /// Width of the sinusoidal timestep embedding (even, ≥ 4).
+    pub time_embed_dim: usize,
+    /// The nonlinearity.
+    pub activation: Activation,
+    /// The training noise schedule (stored in the model; the sampler strides it).
+    pub schedule: ScheduleMeta,
+    /// Optimiser steps (upper bound; early stopping may end sooner).
+    pub steps: usize,
+    /// Rows per optimiser step.
+    pub batch_size: usize,
+    /// Peak learning rate (after warm-up).
+    pub lr: f64,
+    /// Learning rate at the end of the cosine decay.
+    pub min_lr: f64,
+    /// Linear warm-up steps from 0 to `lr`.
+    pub warmup_steps: usize,
+    /// AdamW decoupled weight decay, applied to weight matrices (not biases).
+    pub weight_decay: f64,
+    /// AdamW β₁.
+    pub beta1: f64,
+    /// AdamW β₂.
+    pub beta2: f64,
+    /// AdamW ε.
+    pub adam_eps: f64,
+    /// EMA decay cap; the effective decay is min(ema_decay, (1 + s)/(10 + s)) at step s.
+    pub ema_decay: f64,
+    /// Fraction of the rows held out for validation (0 disables validation).
+    pub val_fraction: f64,
+    /// Evaluate the validation loss (with the EMA weights) every this many steps.
+    pub eval_every: usize,
+    /// Stop after this many evaluations without a new best validation loss (0: never stop early).
+    /// The returned model is the EMA at the best validation loss.
+    pub patience: usize,
+    /// Seed of every random draw (initialisation, split, batches, noise): same seed, same model.
+    pub seed: u64,
+    /// x coordinates conditioned by inpainting (Diffuser style): in the noisy input they are
+    /// replaced by their clean values, and they are excluded from the loss.
+    pub inpaint: Vec<usize>,
+    /// Show an indicatif progress bar (stderr).
+    pub progress: bool,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            hidden: 256,
+            blocks: 3,
+            time_embed_dim: 32,
+            activation: Activation::Silu,
+            schedule: ScheduleMeta::Cosine { train_steps: 100 },
+            steps: 20_000,
+            batch_size: 256,
+            lr: 1e-3,
+            min_lr: 1e-5,
+            warmup_steps: 500,
+            weight_decay: 1e-6,
+            beta1: 0.9,
+            beta2: 0.999,
+            adam_eps: 1e-8,
+            ema_decay: 0.999,
+            val_fraction: 0.05,
+            eval_every: 500,
+            patience: 0,
+            seed: 0,
+            inpaint: Vec::new(),
+            progress: true,
+        }
+    }
+}
+
+/// Failure of a training run.
+#[derive(Debug, Error)]
+pub enum TrainError {
+    #[error("train config `{field}` = {value} is invalid: {reason}")]
+    Config {
+        field: &'static str,
+        value: String,
+        reason: String,
+    },
+    #[error("training data: {0}")]
+    Data(#[from] NormError),
+    #[error("training data: `{field}` {reason}")]
+    Dataset { field: &'static str, reason: String },
+    #[error("architecture: {0}")]
+    Arch(#[from] ArchError),
+    #[error("the training loss became non-finite at step {step}")]
+    Diverged { step: usize },
+    #[error("assembling the trained model: {0}")]
+    Build(#[from] LoadError),
+}
+
+impl TrainConfig {
+    /// Checks every field against its limit; `x_dim` is needed for `inpaint`.
+    pub fn validate(&self, x_dim: usize) -> Result<(), TrainError> {
+        let bad = |field: &'static str, value: String, reason: &str| {
+            Err(TrainError::Config {
+                field,
+                value,
+                reason: reason.to_string(),
+            })
+        };
+        if self.steps == 0 {
+            return bad("steps", "0".into(), "must be at least 1");
+        }
+        if self.batch_size == 0 {
+            return bad("batch_size", "0".into(), "must be at least 1");
+        }
+        if self.eval_every == 0 {
+            return bad("eval_every", "0".into(), "must be at least 1");
+        }
+        let unit = |field, v: f64, lo: f64, hi: f64, lo_open: bool, hi_open: bool| {
+            let ok = v.is_finite()
+                && if lo_open { v > lo } else { v >= lo }
+                && if hi_open { v < hi } else { v <= hi };
+            if ok {
+                Ok(())
+            } else {
+                let l = if lo_open { '(' } else { '[' };
+                let h = if hi_open { ')' } else { ']' };
+                bad(
+                    field,
+                    v.to_string(),
+                    &format!("must be in {l}{lo}, {hi}{h}"),
+                )
+            }
+        };
+        unit("lr", self.lr, 0.0, 10.0, true, false)?;
+        unit("min_lr", self.min_lr, 0.0, self.lr, false, false)?;
+        unit("weight_decay", self.weight_decay, 0.0, 1.0, false, false)?;
+        unit("beta1", self.beta1, 0.0, 1.0, false, true)?;
+        unit("beta2", self.beta2, 0.0, 1.0, false, true)?;
+        unit("adam_eps", self.adam_eps, 0.0, 1.0, true, false)?;
+        unit("ema_decay", self.ema_decay, 0.0, 1.0, false, true)?;
+        unit("val_fraction", self.val_fraction, 0.0, 0.5, false, false)?;
+        let mut seen = vec![false; x_dim];
+        for &d in &self.inpaint {
+            if d >= x_dim {
+                return bad(
+                    "inpaint",
+                    d.to_string(),
+                    &format!("coordinate must be < x_dim = {x_dim}"),
+                );
+            }
+            if seen[d] {
+                return bad("inpaint", d.to_string(), "listed twice");
+            }
+            seen[d] = true;
+        }
+        if self.inpaint.len() == x_dim {
+            return bad(
+                "inpaint",
+                format!("{} coordinates", x_dim),
+                "inpainting every coordinate leaves nothing to learn",
+            );
+        }
+        Ok(())
+    }
+}

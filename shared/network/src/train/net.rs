@@ -1,0 +1,217 @@
+//! The training-side network: forward with a tape of activations, and hand-written backprop, on
+//! faer matmuls. Unlike the serving path ([`crate::MlpDenoiser`]) every row carries its own
+//! timestep, so the input is the full concatenation z = [x | cond | temb(τ_r)].
+
+use crate::arch::Architecture;
+use crate::gemm::{gemm, linear, rm, rm_mut};
+use crate::simd::{add_bias, bias_silu_split, mul_silu_grad};
+use crate::weights::Weights;
+
+/// Activations of one batch of `capacity` rows (all row-major, rows × width).
+#[derive(Debug)]
+pub struct Tape {
+    capacity: usize,
+    /// Input z, rows × in_dim (filled by the caller through [`Tape::input_mut`]).
+    z: Vec<f32>,
+    /// Residual stream before block b (b = 0..blocks) and after the last one (b = blocks).
+    pre: Vec<Vec<f32>>,
+    /// SiLU(pre[b]).
+    act: Vec<Vec<f32>>,
+    /// Inner pre-activation of block b.
+    upre: Vec<Vec<f32>>,
+    /// SiLU(upre[b]).
+    uact: Vec<Vec<f32>>,
+    /// Output ε̂, rows × x_dim.
+    y: Vec<f32>,
+    /// Backward scratch, rows × hidden.
+    g: Vec<f32>,
+    gu: Vec<f32>,
+    ga: Vec<f32>,
+}
+
+impl Tape {
+    pub fn new(arch: &Architecture, capacity: usize) -> Self {
+        let n = capacity * arch.hidden;
+        let hv = || vec![0.0f32; n];
+        Self {
+            capacity,
+            z: vec![0.0; capacity * arch.in_dim()],
+            pre: (0..=arch.blocks).map(|_| hv()).collect(),
+            act: (0..=arch.blocks).map(|_| hv()).collect(),
+            upre: (0..arch.blocks).map(|_| hv()).collect(),
+            uact: (0..arch.blocks).map(|_| hv()).collect(),
+            y: vec![0.0; capacity * arch.x_dim],
+            g: hv(),
+            gu: hv(),
+            ga: hv(),
+        }
+    }
+
+    pub fn capacity(&self) -> usize {
+        self.capacity
+    }
+
+    /// The input block z (capacity × in_dim) to fill before [`forward`].
+    pub fn input_mut(&mut self) -> &mut [f32] {
+        &mut self.z
+    }
+
+    /// The output ε̂ of the last [`forward`] (rows × x_dim for its `rows`).
+    pub fn output(&self) -> &[f32] {
+        &self.y
+    }
+}
+
+/// Forward pass of the first `rows` rows of `tape.z`, recording activations; ε̂ in `tape.y`.
+pub fn forward(arch: &Architecture, w: &Weights, tape: &mut Tape, rows: usize) {
+    let (hd, ind, xd) = (arch.hidden, arch.in_dim(), arch.x_dim);
+    let n = rows * hd;
+    let input = w.input();
+    linear(
+        &mut tape.pre[0],
+        false,
+        &tape.z,
+        rows,
+        &input.weight,
+        ind,
+        hd,
+    );
+    bias_silu_split(&mut tape.pre[0][..n], &input.bias, &mut tape.act[0][..n]);
+    for b in 0..arch.blocks {
+        let (fc1, fc2) = w.block(b);
+        linear(
+            &mut tape.upre[b],
+            false,
+            &tape.act[b],
+            rows,
+            &fc1.weight,
+            hd,
+            hd,
+        );
+        bias_silu_split(&mut tape.upre[b][..n], &fc1.bias, &mut tape.uact[b][..n]);
+        let (lo, hi) = tape.pre.split_at_mut(b + 1);
+        hi[0][..n].copy_from_slice(&lo[b][..n]);
+        linear(&mut hi[0], true, &tape.uact[b], rows, &fc2.weight, hd, hd);
+        bias_silu_split(
+            &mut tape.pre[b + 1][..n],
+            &fc2.bias,
+            &mut tape.act[b + 1][..n],
+        );
+    }
+    let out = w.output();
+    let last = &tape.act[arch.blocks];
+    linear(&mut tape.y, false, last, rows, &out.weight, hd, xd);
+    add_bias(&mut tape.y[..rows * xd], &out.bias);
+}
+
+/// col_sum(g) (rows × cols) into `out` (cols).
+fn col_sum(g: &[f32], cols: usize, out: &mut [f32]) {
+    out.iter_mut().for_each(|o| *o = 0.0);
+    for row in g.chunks_exact(cols) {
+        for (o, v) in out.iter_mut().zip(row) {
+            *o += *v;
+        }
+    }
+}
+
+/// dW (out × in) = dYᵀ (out × rows) · X (rows × in).
+fn weight_grad(dw: &mut [f32], dy: &[f32], x: &[f32], rows: usize, inp: usize, out: usize) {
+    gemm(
+        rm_mut(dw, out, inp),
+        false,
+        rm(dy, rows, out).transpose(),
+        rm(x, rows, inp),
+    );
+}
+
+/// Backprop of the last [`forward`] with output gradient `dy` (rows × x_dim) into `grads`
+/// (overwritten; same layout as the weights).
+pub fn backward(
+    arch: &Architecture,
+    w: &Weights,
+    tape: &mut Tape,
+    rows: usize,
+    dy: &[f32],
+    grads: &mut Weights,
+) {
+    let (hd, ind, xd, nb) = (arch.hidden, arch.in_dim(), arch.x_dim, arch.blocks);
+    let n = rows * hd;
+    let dy = &dy[..rows * xd];
+    let last = grads.layers.len() - 1;
+    {
+        let go = &mut grads.layers[last];
+        weight_grad(&mut go.weight, dy, &tape.act[nb], rows, hd, xd);
+        col_sum(dy, xd, &mut go.bias);
+    }
+    // g = dL/dpre[nb] = (dy·W_out) ⊙ SiLU'(pre[nb]).
+    gemm(
+        rm_mut(&mut tape.g, rows, hd),
+        false,
+        rm(dy, rows, xd),
+        rm(&w.output().weight, xd, hd),
+    );
+    mul_silu_grad(&tape.pre[nb][..n], &mut tape.g[..n]);
+    for b in (0..nb).rev() {
+        let (fc1, fc2) = w.block(b);
+        // pre[b+1] = pre[b] + SiLU(upre[b])·W_2ᵀ + b_2,  upre[b] = SiLU(pre[b])·W_1ᵀ + b_1.
+        {
+            let g2 = &mut grads.layers[2 + 2 * b];
+            weight_grad(&mut g2.weight, &tape.g[..n], &tape.uact[b], rows, hd, hd);
+            col_sum(&tape.g[..n], hd, &mut g2.bias);
+        }
+        gemm(
+            rm_mut(&mut tape.gu, rows, hd),
+            false,
+            rm(&tape.g, rows, hd),
+            rm(&fc2.weight, hd, hd),
+        );
+        mul_silu_grad(&tape.upre[b][..n], &mut tape.gu[..n]);
+        {
+            let g1 = &mut grads.layers[1 + 2 * b];
+            weight_grad(&mut g1.weight, &tape.gu[..n], &tape.act[b], rows, hd, hd);
+            col_sum(&tape.gu[..n], hd, &mut g1.bias);
+        }
+        gemm(
+            rm_mut(&mut tape.ga, rows, hd),
+            false,
+            rm(&tape.gu, rows, hd),
+            rm(&fc1.weight, hd, hd),
+        );
+        mul_silu_grad(&tape.pre[b][..n], &mut tape.ga[..n]);
+        for (g, a) in tape.g[..n].iter_mut().zip(&tape.ga[..n]) {
+            *g += *a;
+        }
+    }
+    let gi = &mut grads.layers[0];
+    weight_grad(&mut gi.weight, &tape.g[..n], &tape.z, rows, ind, hd);
+    col_sum(&tape.g[..n], hd, &mut gi.bias);
+}
+
+/// Masked MSE between `tape.y` and `target` (rows × x_dim) over the coordinates with
+/// `free[d] = true`, mean over rows × free coordinates; writes dL/dy into `dy` when given.
+pub fn mse(
+    arch: &Architecture,
+    tape: &Tape,
+    rows: usize,
+    target: &[f32],
+    free: &[bool],
+    dy: Option<&mut [f32]>,
+) -> f64 {
+    let xd = arch.x_dim;
+    let count = (rows * free.iter().filter(|f| **f).count()).max(1) as f64;
+    let mut sum = 0.0f64;
+    let y = &tape.y[..rows * xd];
+    for (i, (p, t)) in y.iter().zip(&target[..rows * xd]).enumerate() {
+        if free[i % xd] {
+            let d = (*p - *t) as f64;
+            sum += d * d;
+        }
+    }
+    if let Some(dy) = dy {
+        let s = (2.0 / count) as f32;
+        for (i, ((g, p), t)) in dy.iter_mut().zip(y).zip(target).enumerate() {
+            *g = if free[i % xd] { s * (*p - *t) } else { 0.0 };
+        }
+    }
+    sum / count
+}
