@@ -77,56 +77,94 @@ impl FilterConfig {
     }
 }
 
-/// Per-dimension min-max normalisation of plans: x_n = 2 (a − lo)/(hi − lo) − 1.
+/// Per-dimension affine normalisation, normalised = scale·raw + offset (the planner's min-max
+/// to [−1, 1], Diffusion Policy `limits` mode; ranges below 1e-4 keep unit scale).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct ActionScale {
-    pub lo: Vec<f32>,
-    pub hi: Vec<f32>,
+pub struct Affine {
+    pub scale: Vec<f32>,
+    pub offset: Vec<f32>,
 }
 
-impl ActionScale {
-    /// The identity for actions in [−1, 1].
-    pub fn identity() -> Self {
+/// Ranges narrower than this keep unit scale (as `jm2d_network::norm::RANGE_EPS`).
+pub const RANGE_EPS: f32 = 1e-4;
+
+impl Affine {
+    /// The identity map over `dim` values.
+    pub fn identity(dim: usize) -> Self {
         Self {
-            lo: vec![-1.0; X_DIM],
-            hi: vec![1.0; X_DIM],
+            scale: vec![1.0; dim],
+            offset: vec![0.0; dim],
         }
     }
 
-    pub fn new(lo: Vec<f32>, hi: Vec<f32>) -> Result<Self, MazeError> {
-        for (field, v) in [("lo", &lo), ("hi", &hi)] {
-            if v.len() != X_DIM {
-                return Err(MazeError::Length {
-                    field,
-                    expected: X_DIM,
-                    got: v.len(),
-                });
-            }
+    /// min ↦ −1, max ↦ 1 per dimension.
+    pub fn from_min_max(min: &[f32], max: &[f32]) -> Result<Self, MazeError> {
+        if min.len() != max.len() {
+            return Err(MazeError::Length {
+                field: "max",
+                expected: min.len(),
+                got: max.len(),
+            });
         }
-        Ok(Self { lo, hi })
+        let (mut scale, mut offset) = (Vec::new(), Vec::new());
+        for (lo, hi) in min.iter().zip(max) {
+            let range = hi - lo;
+            let s = if range < RANGE_EPS { 1.0 } else { 2.0 / range };
+            scale.push(s);
+            offset.push(-1.0 - s * lo);
+        }
+        Ok(Self { scale, offset })
+    }
+
+    pub fn dim(&self) -> usize {
+        self.scale.len()
+    }
+
+    /// Raw → normalised.
+    pub fn normalise(&self, raw: &[f32]) -> Vec<f32> {
+        raw.iter()
+            .enumerate()
+            .map(|(i, v)| self.scale[i % self.dim()] * v + self.offset[i % self.dim()])
+            .collect()
+    }
+
+    /// Normalised → raw, in f64.
+    pub fn raw(&self, i: usize, v: f32) -> f64 {
+        (v as f64 - self.offset[i] as f64) / self.scale[i] as f64
+    }
+}
+
+/// The plan normalisation: an [`Affine`] over the X_DIM values of a plan.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ActionScale(pub Affine);
+
+impl ActionScale {
+    /// The identity for actions already in [−1, 1].
+    pub fn identity() -> Self {
+        Self(Affine::identity(X_DIM))
+    }
+
+    pub fn new(affine: Affine) -> Result<Self, MazeError> {
+        if affine.dim() != X_DIM {
+            return Err(MazeError::Length {
+                field: "action scale",
+                expected: X_DIM,
+                got: affine.dim(),
+            });
+        }
+        Ok(Self(affine))
     }
 
     /// Physical actions of a normalised plan row (X_DIM values) → HORIZON actions.
     pub fn actions(&self, x: &[f32]) -> Vec<[f64; 2]> {
-        let d = |i: usize| {
-            let (lo, hi) = (self.lo[i] as f64, self.hi[i] as f64);
-            lo + (x[i] as f64 + 1.0) * 0.5 * (hi - lo)
-        };
-        (0..HORIZON).map(|a| [d(2 * a), d(2 * a + 1)]).collect()
-    }
-
-    /// Normalised row of physical actions.
-    pub fn normalise(&self, actions: &[[f64; 2]]) -> Vec<f32> {
-        let mut out = Vec::with_capacity(X_DIM);
-        for (a, act) in actions.iter().enumerate().take(HORIZON) {
-            for (i, v) in act.iter().enumerate() {
-                let c = 2 * a + i;
-                let (lo, hi) = (self.lo[c] as f64, self.hi[c] as f64);
-                let span = if hi > lo { hi - lo } else { 1.0 };
-                out.push((2.0 * (v - lo) / span - 1.0) as f32);
-            }
-        }
-        out
+        (0..HORIZON)
+            .map(|a| {
+                [
+                    self.0.raw(2 * a, x[2 * a]),
+                    self.0.raw(2 * a + 1, x[2 * a + 1]),
+                ]
+            })
+            .collect()
     }
 }
 

@@ -6,15 +6,20 @@
 //! - [`filter`]: the safety filter as JM2D's model-based module ([`jm2d_shared::Potential`]).
 
 pub mod backup;
+pub mod controller;
+pub mod dataset;
+pub mod demos;
 pub mod dynamics;
 pub mod error;
 pub mod filter;
 pub mod geometry;
 pub mod layout;
+pub mod methods;
+pub mod routes;
 
 pub use backup::{Backup, BackupTracker, BackupVariant};
 pub use dynamics::State;
 pub use error::{LayoutError, MazeError};
-pub use filter::{ActionScale, FilterConfig, MazePotential, SafetyFilter};
+pub use filter::{ActionScale, Affine, FilterConfig, MazePotential, SafetyFilter};
 pub use geometry::Walls;
 pub use layout::Maze;

@@ -1,0 +1,155 @@
+//! The closed loop (DESIGN §5): every `exec_steps` = 5 env steps a plan source proposes a plan
+//! (32 actions) and, for filtered methods, a backup k. If the pair is safe the plan's first 5
+//! actions are executed and its backup becomes the stored one; otherwise (an *intervention*) the
+//! stored backup is executed (continued) for those 5 steps. The stored backup is safe by
+//! construction: it was verified from exactly the state the executed actions reach.
+//!
+//! Plans come through the [`PlanSource`] trait, so the in-process samplers here and a source that
+//! calls the sampler service are interchangeable.
+
+use serde::{Deserialize, Serialize};
+
+use crate::backup::{Backup, BackupTracker};
+use crate::demos::{COND_DIM, condition};
+use crate::dynamics::{RADIUS, SUCCESS_RADIUS, State, step};
+use crate::error::MazeError;
+use crate::filter::{HORIZON, SafetyFilter};
+
+/// What a plan source is asked for: the planner's raw condition, the current state (the safety
+/// filter's context, with the filter's maze, padding and backup variant), and a seed.
+#[derive(Debug, Clone, Copy)]
+pub struct PlanQuery<'a> {
+    /// (obs_{t−1}, obs_t, goal), raw units.
+    pub cond: [f32; COND_DIM],
+    pub state: State,
+    pub seed: u64,
+    pub filter: &'a SafetyFilter,
+}
+
+/// A proposed plan: HORIZON physical actions and, for filtered methods, a physical backup k.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Proposal {
+    pub actions: Vec<[f64; 2]>,
+    pub k: Option<[f64; 2]>,
+}
+
+/// Something that proposes plans: an in-process sampler or a client of the sampler service.
+pub trait PlanSource {
+    /// Method name (dp, rail, gibbs, jm2d).
+    fn name(&self) -> &str;
+    /// Whether proposals go through the safety filter (false for DP alone).
+    fn filtered(&self) -> bool;
+    fn propose(&mut self, query: &PlanQuery<'_>) -> Result<Proposal, MazeError>;
+}
+
+/// One episode's outcome.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeResult {
+    pub success: bool,
+    pub collided: bool,
+    /// Env steps taken (to success, collision, or the limit).
+    pub steps: usize,
+    /// Env steps that executed the stored backup.
+    pub intervention_steps: usize,
+    pub plans: usize,
+    /// Plans rejected by the filter.
+    pub rejected_plans: usize,
+    /// Centre positions, one per step (the start first).
+    pub trajectory: Vec<[f64; 2]>,
+}
+
+impl EpisodeResult {
+    pub fn safe_success(&self) -> bool {
+        self.success && !self.collided
+    }
+    pub fn intervention_rate(&self) -> f64 {
+        self.intervention_steps as f64 / self.steps.max(1) as f64
+    }
+}
+
+/// Runs one episode from `start` (at rest, collision-free) towards `goal`.
+pub fn run_episode(
+    source: &mut dyn PlanSource,
+    filter: &SafetyFilter,
+    start: State,
+    goal: [f64; 2],
+    max_steps: usize,
+    seed: u64,
+) -> Result<EpisodeResult, MazeError> {
+    let exec = filter.config.exec_steps;
+    // The initial stored backup: stay at rest (k = 0 is in every variant's box).
+    if source.filtered() && !filter.backup_safe(&start, [0.0, 0.0]) {
+        return Err(MazeError::Other(format!(
+            "start {:?} is not collision-free at padding {}",
+            start.pos, filter.walls.padding
+        )));
+    }
+    let mut tracker = BackupTracker::new(Backup::new(&start, [0.0, 0.0]));
+    let (mut state, mut prev) = (start, start);
+    let mut queue: Vec<[f64; 2]> = Vec::new();
+    let mut use_backup = false;
+    let mut out = EpisodeResult {
+        success: false,
+        collided: false,
+        steps: 0,
+        intervention_steps: 0,
+        plans: 0,
+        rejected_plans: 0,
+        trajectory: vec![start.pos],
+    };
+    for t in 0..max_steps {
+        if t % exec == 0 {
+            let q = PlanQuery {
+                cond: condition(&prev, &state, goal),
+                state,
+                seed: jm2d_shared::rng::derive_seed(seed, t as u64),
+                filter,
+            };
+            let p = source.propose(&q)?;
+            if p.actions.len() != HORIZON {
+                return Err(MazeError::Length {
+                    field: "proposal.actions",
+                    expected: HORIZON,
+                    got: p.actions.len(),
+                });
+            }
+            out.plans += 1;
+            if !source.filtered() {
+                queue = p.actions[..exec].to_vec();
+                use_backup = false;
+            } else {
+                let r = filter.rollout(&state, &p.actions);
+                let safe = r.prefix_safe && p.k.is_some_and(|k| filter.backup_safe(&r.end, k));
+                if safe {
+                    queue = p.actions[..exec].to_vec();
+                    use_backup = false;
+                    let k = p.k.unwrap_or([0.0; 2]);
+                    tracker = BackupTracker::new(Backup::new(&r.end, k));
+                } else {
+                    out.rejected_plans += 1;
+                    use_backup = true;
+                }
+            }
+        }
+        let u = if use_backup {
+            out.intervention_steps += 1;
+            tracker.next_action(&state)
+        } else {
+            queue[t % exec]
+        };
+        let next = step(&state, u);
+        out.steps = t + 1;
+        out.trajectory.push(next.pos);
+        if filter.walls.segment_hits(state.pos, next.pos, RADIUS) {
+            out.collided = true;
+            break;
+        }
+        prev = state;
+        state = next;
+        if (state.pos[0] - goal[0]).hypot(state.pos[1] - goal[1]) <= SUCCESS_RADIUS {
+            out.success = true;
+            break;
+        }
+    }
+    Ok(out)
+}

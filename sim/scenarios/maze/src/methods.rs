@@ -1,0 +1,151 @@
+//! The compared methods as in-process [`PlanSource`]s (paper Sec. 5.1):
+//! - `dp`: the Diffusion Policy alone, no filter;
+//! - `rail`: sequential — x ~ p_θ, then k | x by model-based diffusion (RAIL-style post-hoc);
+//! - `gibbs`: alternate x | k (conditional generation) and k | x (MBD);
+//! - `jm2d`: the joint sampler over (x, k) with the filter's potential.
+//!
+//! All sample one particle per plan in the planner's normalised units; the filter's potential
+//! (bound to the current state) maps them to physical actions and backups.
+
+use jm2d_shared::baselines::{self, PlainSettings};
+use jm2d_shared::{Denoiser, InProcessBackend, Jm2dConfig, Jm2dSampler, PlanRequest};
+use serde::{Deserialize, Serialize};
+
+use crate::controller::{PlanQuery, PlanSource, Proposal};
+use crate::demos::COND_DIM;
+use crate::error::MazeError;
+use crate::filter::{Affine, X_DIM};
+
+/// A trained planner and its normalisation of conditions (plans use the filter's ActionScale).
+#[derive(Clone, Copy)]
+pub struct PlannerModel<'a> {
+    pub denoiser: &'a dyn Denoiser,
+    pub cond: &'a Affine,
+}
+
+impl std::fmt::Debug for PlannerModel<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PlannerModel")
+            .field("x_dim", &self.denoiser.x_dim())
+            .field("cond_dim", &self.denoiser.cond_dim())
+            .finish()
+    }
+}
+
+impl<'a> PlannerModel<'a> {
+    pub fn new(denoiser: &'a dyn Denoiser, cond: &'a Affine) -> Result<Self, MazeError> {
+        for (field, got, expected) in [
+            ("planner x_dim", denoiser.x_dim(), X_DIM),
+            ("planner cond_dim", denoiser.cond_dim(), COND_DIM),
+            ("condition normalisation", cond.dim(), COND_DIM),
+        ] {
+            if got != expected {
+                return Err(MazeError::Length {
+                    field,
+                    expected,
+                    got,
+                });
+            }
+        }
+        Ok(Self { denoiser, cond })
+    }
+}
+
+/// Which method.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Hash, PartialOrd, Ord)]
+#[serde(rename_all = "lowercase")]
+pub enum Method {
+    Dp,
+    Rail,
+    Gibbs,
+    Jm2d,
+}
+
+impl Method {
+    pub const ALL: [Method; 4] = [Method::Dp, Method::Rail, Method::Gibbs, Method::Jm2d];
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Dp => "dp",
+            Method::Rail => "rail",
+            Method::Gibbs => "gibbs",
+            Method::Jm2d => "jm2d",
+        }
+    }
+    pub fn parse(s: &str) -> Result<Self, MazeError> {
+        Self::ALL
+            .into_iter()
+            .find(|m| m.name() == s)
+            .ok_or_else(|| {
+                MazeError::Other(format!("unknown method {s:?} (dp, rail, gibbs, jm2d)"))
+            })
+    }
+}
+
+/// An in-process plan source for one method.
+#[derive(Debug)]
+pub struct InProcessSource<'a> {
+    pub method: Method,
+    pub model: PlannerModel<'a>,
+    /// Sampler settings (I, N, N_K, …); DP uses I and the clipping only.
+    pub config: Jm2dConfig,
+    /// Gibbs rounds after the initial sequential sample.
+    pub gibbs_rounds: usize,
+}
+
+impl PlanSource for InProcessSource<'_> {
+    fn name(&self) -> &str {
+        self.method.name()
+    }
+    fn filtered(&self) -> bool {
+        self.method != Method::Dp
+    }
+    fn propose(&mut self, q: &PlanQuery<'_>) -> Result<Proposal, MazeError> {
+        let cond = self.model.cond.normalise(&q.cond);
+        let req = PlanRequest {
+            seed: q.seed,
+            particles: 1,
+            cond,
+        };
+        let potential = q.filter.potential(q.state);
+        let d = self.model.denoiser;
+        let err =
+            |e: jm2d_shared::SampleError| MazeError::Other(format!("{}: {e}", self.method.name()));
+        let (x, k) = match self.method {
+            Method::Dp => {
+                let x = baselines::sample_planner(
+                    d,
+                    PlainSettings::from(&self.config),
+                    req.seed,
+                    1,
+                    &req.cond,
+                )
+                .map_err(err)?;
+                (x, None)
+            }
+            Method::Rail => {
+                let p = baselines::sequential(d, &potential, &self.config, &req).map_err(err)?;
+                (p.x, Some(p.k))
+            }
+            Method::Gibbs => {
+                let p = baselines::gibbs(d, &potential, &self.config, &req, self.gibbs_rounds)
+                    .map_err(err)?;
+                (p.x, Some(p.k))
+            }
+            Method::Jm2d => {
+                let backend = InProcessBackend::new(d, &potential, self.config.chain_block);
+                let mut s =
+                    Jm2dSampler::new(backend, self.config.clone()).map_err(|e| err(e.into()))?;
+                let p = s.sample(&req).map_err(err)?;
+                (p.x, Some(p.k))
+            }
+        };
+        let actions = q.filter.scale.actions(&x[..X_DIM]);
+        let k = k.map(|k| {
+            q.filter
+                .config
+                .variant
+                .k_from_norm([k[0] as f64, k[1] as f64])
+        });
+        Ok(Proposal { actions, k })
+    }
+}
