@@ -26,12 +26,36 @@ pub const START: [f64; 2] = [0.525, -0.28];
 pub const ROD_RADIUS: f64 = 0.01;
 /// The six training-time obstacles (x, y, radius) of D3IL Avoiding, bottom to top.
 pub const OBSTACLES: [Circle; 6] = [
-    Circle { x: 0.5, y: -0.1, r: 0.03 },
-    Circle { x: 0.425, y: 0.08, r: 0.025 },
-    Circle { x: 0.575, y: 0.08, r: 0.025 },
-    Circle { x: 0.35, y: 0.26, r: 0.025 },
-    Circle { x: 0.5, y: 0.26, r: 0.025 },
-    Circle { x: 0.65, y: 0.26, r: 0.025 },
+    Circle {
+        x: 0.5,
+        y: -0.1,
+        r: 0.03,
+    },
+    Circle {
+        x: 0.425,
+        y: 0.08,
+        r: 0.025,
+    },
+    Circle {
+        x: 0.575,
+        y: 0.08,
+        r: 0.025,
+    },
+    Circle {
+        x: 0.35,
+        y: 0.26,
+        r: 0.025,
+    },
+    Circle {
+        x: 0.5,
+        y: 0.26,
+        r: 0.025,
+    },
+    Circle {
+        x: 0.65,
+        y: 0.26,
+        r: 0.025,
+    },
 ];
 /// Success: current y above this line.
 pub const GOAL_Y: f64 = 0.35;
@@ -251,7 +275,10 @@ mod tests {
         assert_eq!(e.termination, Termination::Collision);
         let p = e.path.last().copied().expect("path");
         assert!(OBSTACLES[0].dist(p) < OBSTACLES[0].r + ROD_RADIUS);
-        assert!(e.step([0.0, 0.0]).is_err(), "stepping a finished episode is an error");
+        assert!(
+            e.step([0.0, 0.0]).is_err(),
+            "stepping a finished episode is an error"
+        );
     }
 
     #[test]

@@ -76,7 +76,11 @@ impl Circle {
     pub fn normal(&self, p: [f64; 2]) -> [f64; 2] {
         let (dx, dy) = (p[0] - self.x, p[1] - self.y);
         let n = (dx * dx + dy * dy).sqrt();
-        if n < 1e-12 { [0.0, 1.0] } else { [dx / n, dy / n] }
+        if n < 1e-12 {
+            [0.0, 1.0]
+        } else {
+            [dx / n, dy / n]
+        }
     }
 }
 
@@ -181,12 +185,20 @@ mod tests {
             }),
         ];
         for con in c {
-            for p in [[0.3, 0.1], [0.45, 0.08], [0.7, 0.3], [0.42, 0.05], [0.5, -0.2]] {
+            for p in [
+                [0.3, 0.1],
+                [0.45, 0.08],
+                [0.7, 0.3],
+                [0.42, 0.05],
+                [0.5, -0.2],
+            ] {
                 assert_eq!(con.violated(p), con.barrier(p) < 0.0, "{con:?} at {p:?}");
                 let g = con.barrier_grad(p);
                 let e = 1e-7;
-                let gx = (con.barrier([p[0] + e, p[1]]) - con.barrier([p[0] - e, p[1]])) / (2.0 * e);
-                let gy = (con.barrier([p[0], p[1] + e]) - con.barrier([p[0], p[1] - e])) / (2.0 * e);
+                let gx =
+                    (con.barrier([p[0] + e, p[1]]) - con.barrier([p[0] - e, p[1]])) / (2.0 * e);
+                let gy =
+                    (con.barrier([p[0], p[1] + e]) - con.barrier([p[0], p[1] - e])) / (2.0 * e);
                 assert!((g[0] - gx).abs() < 1e-5 && (g[1] - gy).abs() < 1e-5);
             }
         }

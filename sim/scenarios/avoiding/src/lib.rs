@@ -9,7 +9,11 @@
 //! - [`eval`]: closed-loop episodes and the metrics of Table 2.
 
 pub mod env;
+pub mod eval;
 pub mod expert;
 pub mod geometry;
+pub mod kde;
+pub mod methods;
 pub mod modes;
+pub mod plan;
 pub mod scenario;

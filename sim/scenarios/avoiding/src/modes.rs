@@ -99,7 +99,13 @@ mod tests {
         assert_eq!(gap_at(2, 0.45), 1);
         assert_eq!(gap_at(2, 0.6), 2);
         assert_eq!(gap_at(2, 0.7), 3);
-        let path = [[0.525, -0.28], [0.45, -0.1], [0.64, 0.08], [0.3, 0.26], [0.3, 0.4]];
+        let path = [
+            [0.525, -0.28],
+            [0.45, -0.1],
+            [0.64, 0.08],
+            [0.3, 0.26],
+            [0.3, 0.4],
+        ];
         assert_eq!(mode_of(&path), Some(Mode([0, 2, 0])));
         assert_eq!(mode_of(&path[..3]), None);
     }

@@ -39,7 +39,9 @@ pub enum ScenarioError {
         key: String,
         reason: String,
     },
-    #[error("unknown built-in scenario `{0}` (expected one of top_left, top_right, both, cluttered)")]
+    #[error(
+        "unknown built-in scenario `{0}` (expected one of top_left, top_right, both, cluttered)"
+    )]
     UnknownBuiltin(String),
 }
 
@@ -89,7 +91,10 @@ impl Scenario {
         let mut constraints = Vec::new();
         for (i, h) in file.half_plane.iter().enumerate() {
             if h.p1.iter().chain(&h.p2).any(|v| !v.is_finite()) {
-                return Err(invalid(format!("half_plane[{i}]"), "holds a non-finite value"));
+                return Err(invalid(
+                    format!("half_plane[{i}]"),
+                    "holds a non-finite value",
+                ));
             }
             if (h.p2[0] - h.p1[0]).abs() < 1e-9 {
                 return Err(invalid(
@@ -168,11 +173,15 @@ mod tests {
 
     #[test]
     fn malformed_files_name_the_key() {
-        assert!(err("name = \"a\"\n[[circle]]\nx = 0.1\ny = 0.2\nr = -1.0\n").contains("circle[0].r"));
+        assert!(
+            err("name = \"a\"\n[[circle]]\nx = 0.1\ny = 0.2\nr = -1.0\n").contains("circle[0].r")
+        );
         assert!(err("name = \"a\"\n[[circle]]\nx = 0.1\ny = 0.2\n").contains("`r`"));
         assert!(err("name = \"a\"\nradius = 3\n").contains("radius"));
-        assert!(err("name = \"a\"\n[[half_plane]]\np1 = [0.1, 0.0]\np2 = [0.1, 1.0]\n")
-            .contains("half_plane[0].p2"));
+        assert!(
+            err("name = \"a\"\n[[half_plane]]\np1 = [0.1, 0.0]\np2 = [0.1, 1.0]\n")
+                .contains("half_plane[0].p2")
+        );
         assert!(err("name = \"a\"\n[[circle]]\nx = \"left\"\ny = 0.2\nr = 0.1\n").contains("x"));
         assert!(err("[[circle]]\nx = 0.1\ny = 0.2\nr = 0.1\n").contains("name"));
     }
