@@ -35,13 +35,21 @@ impl CleanEstimator {
 
 /// Everything a chain runner needs besides the rows: the planner's sampling levels, the estimator
 /// and the inner chains' η, stride and clipping. Sent once per request to denoiser workers.
+///
+/// The inner chains may walk a finer grid than the outer loop: `schedule` has I·`substeps` levels
+/// and outer level i is inner level i·`substeps` (with trailing spacing both land on the same
+/// training timestep). Coarse DDPM chains under-disperse multi-modal posteriors at low noise
+/// (measured on the Donut ring); substeps trade compute for better candidates.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ChainSpec {
+    /// Inner levels (I·substeps of them).
     pub schedule: SamplingSchedule,
+    /// Inner levels per outer level (1 = the paper: chains walk the outer levels).
+    pub substeps: usize,
     pub estimator: CleanEstimator,
     /// η of the inner chains (1 = DDPM, stochastic as Alg. 2 requires).
     pub eta: f64,
-    /// Levels skipped per inner step (1 = every level).
+    /// Inner levels skipped per inner step (1 = every level).
     pub stride: usize,
     /// Clip clean estimates to [−c, c] (the planner's data is min-max normalised to [−1, 1]).
     pub clip: Option<f32>,
@@ -106,11 +114,21 @@ pub fn run_chain_job<D: Denoiser + ?Sized>(
     for _ in 0..rows {
         scratch.cond.extend_from_slice(cond);
     }
-    let i = job.step;
+    let sub = spec.substeps.max(1);
+    let i = job.step * sub;
+    if i > spec.schedule.steps() {
+        return Err(DenoiseError::Other(format!(
+            "chain job starts at outer level {} but the spec has only {} inner levels ({} per outer level)",
+            job.step,
+            spec.schedule.steps(),
+            sub
+        )));
+    }
+    // u counts outer levels, like the paper's u-step ablation.
     let (stop_level, stride, tweedie_at_end) = match spec.estimator {
         CleanEstimator::Noisy => return Ok(()),
         CleanEstimator::Tweedie => (i, 1, true),
-        CleanEstimator::UStepTweedie { u } => (i.saturating_sub(u), 1, true),
+        CleanEstimator::UStepTweedie { u } => (i.saturating_sub(u * sub), 1, true),
         CleanEstimator::FullChain => (0, spec.stride.max(1), false),
     };
     let mut rngs: Vec<ChaCha8Rng> = (0..rows)

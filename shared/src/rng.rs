@@ -18,8 +18,10 @@ pub enum Lane {
     KCandidates,
     /// The σ_i z noise of the outer update.
     OuterNoise,
-    /// The initial noisy sample y_I.
+    /// The initial noisy plan x_I.
     Init,
+    /// The initial model-based variable k_I (its own lane, so MBD alone and JM2D start alike).
+    InitK,
     /// Free use by baselines (e.g. Gibbs rounds), distinguished by the payload.
     Baseline(u32),
 }
@@ -31,6 +33,7 @@ impl Lane {
             Lane::KCandidates => 1 << 40,
             Lane::OuterNoise => (1 << 40) + 1,
             Lane::Init => (1 << 40) + 2,
+            Lane::InitK => (1 << 40) + 3,
             Lane::Baseline(r) => (2 << 40) + r as u64,
         }
     }

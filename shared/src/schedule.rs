@@ -191,9 +191,10 @@ mod tests {
     #[test]
     fn cosine_schedule_matches_diffusers_endpoints() {
         let s = NoiseSchedule::cosine(100).expect("valid");
-        // diffusers' squaredcos_cap_v2 at T = 100: ᾱ_0 ≈ 0.99970, ᾱ_99 ≈ 4.0e-5 (β capped at 0.999).
+        // squaredcos_cap_v2 at T = 100: 1 − β_0 = f(1/T)/f(0) = 0.9993687 (computed independently
+        // in Python from the formula); ᾱ_99 < 1e-4 (the last β is capped at 0.999).
         assert!(
-            (s.alpha_bar(0) - 0.999_706).abs() < 1e-5,
+            (s.alpha_bar(0) - 0.999_368_7).abs() < 1e-6,
             "{}",
             s.alpha_bar(0)
         );

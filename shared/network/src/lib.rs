@@ -33,6 +33,7 @@ pub mod error;
 pub mod gemm;
 pub mod io;
 pub mod model;
+pub mod models;
 pub mod norm;
 pub mod simd;
 pub mod train;

@@ -44,6 +44,7 @@ pub(crate) fn plain_spec<D: Denoiser + ?Sized>(
 ) -> Result<ChainSpec, ConfigError> {
     Ok(ChainSpec {
         schedule: d.train_schedule().strided(s.steps)?,
+        substeps: 1,
         estimator: CleanEstimator::FullChain,
         eta: s.eta,
         stride: 1,

@@ -22,8 +22,10 @@ pub struct Jm2dConfig {
     pub estimator: CleanEstimator,
     /// η of the nested chains (Alg. 2 needs stochastic chains: 1).
     pub inner_eta: f64,
-    /// Levels skipped per inner chain step (1 = the paper; > 1 cuts the I(I+1)/2 cost).
+    /// Inner levels skipped per inner chain step (1 = the paper; > 1 cuts the I(I+1)/2 cost).
     pub inner_stride: usize,
+    /// Inner chain levels per outer level (1 = the paper; I·inner_substeps ≤ the planner's T).
+    pub inner_substeps: usize,
     /// Clip clean plan estimates to [−clip_x, clip_x] (None: no clipping).
     pub clip_x: Option<f32>,
     /// Model-based schedule: β linear from `k_beta_start` to `k_beta_end` over the I levels.
@@ -47,6 +49,7 @@ impl Default for Jm2dConfig {
             estimator: CleanEstimator::FullChain,
             inner_eta: 1.0,
             inner_stride: 1,
+            inner_substeps: 1,
             clip_x: Some(1.0),
             k_beta_start: 1e-4,
             k_beta_end: 0.2,
@@ -69,6 +72,7 @@ impl Jm2dConfig {
         check_nonzero("n_chains", self.n_chains)?;
         check_nonzero("n_k", self.n_k)?;
         check_nonzero("inner_stride", self.inner_stride)?;
+        check_nonzero("inner_substeps", self.inner_substeps)?;
         check_nonzero("chain_block", self.chain_block)?;
         check_range("steps", self.steps as f64, 1.0, MAX_STEPS as f64)?;
         check_range("n_chains", self.n_chains as f64, 1.0, MAX_CANDIDATES as f64)?;

@@ -91,6 +91,27 @@ impl Plan {
     }
 }
 
+/// Per-step candidate buffers of one request.
+#[derive(Debug)]
+struct StepBuffers {
+    /// B × N × x_dim
+    x_hat: Vec<f32>,
+    /// B × N_K × k_dim
+    k_hat: Vec<f32>,
+    /// B × N × N_K
+    log_w: Vec<f64>,
+}
+
+impl StepBuffers {
+    fn new(c: &Jm2dConfig, bsz: usize, xd: usize, kd: usize) -> Self {
+        Self {
+            x_hat: vec![0.0; bsz * c.n_chains * xd],
+            k_hat: vec![0.0; bsz * c.n_k * kd],
+            log_w: vec![0.0; bsz * c.n_chains * c.n_k],
+        }
+    }
+}
+
 /// The JM2D sampler over any [`StepBackend`] (in-process rayon, or the IPC service).
 #[derive(Debug)]
 pub struct Jm2dSampler<B> {
@@ -98,6 +119,7 @@ pub struct Jm2dSampler<B> {
     config: Jm2dConfig,
     x_schedule: SamplingSchedule,
     k_schedule: SamplingSchedule,
+    inner_schedule: SamplingSchedule,
 }
 
 impl<B: StepBackend> Jm2dSampler<B> {
@@ -123,6 +145,16 @@ impl<B: StepBackend> Jm2dSampler<B> {
             });
         }
         let x_schedule = backend.train_schedule().strided(config.steps)?;
+        let inner_levels = config.steps * config.inner_substeps;
+        if inner_levels > backend.train_schedule().train_steps() {
+            return Err(ConfigError::OutOfRange {
+                field: "inner_substeps",
+                value: config.inner_substeps as f64,
+                min: 1.0,
+                max: (backend.train_schedule().train_steps() / config.steps) as f64,
+            });
+        }
+        let inner_schedule = backend.train_schedule().strided(inner_levels)?;
         let k_schedule =
             SamplingSchedule::mbd(config.steps, config.k_beta_start, config.k_beta_end)?;
         Ok(Self {
@@ -130,6 +162,7 @@ impl<B: StepBackend> Jm2dSampler<B> {
             config,
             x_schedule,
             k_schedule,
+            inner_schedule,
         })
     }
 
@@ -144,7 +177,8 @@ impl<B: StepBackend> Jm2dSampler<B> {
     /// The spec every chain job of this sampler carries.
     pub fn chain_spec(&self) -> ChainSpec {
         ChainSpec {
-            schedule: self.x_schedule.clone(),
+            schedule: self.inner_schedule.clone(),
+            substeps: self.config.inner_substeps,
             estimator: self.config.estimator,
             eta: self.config.inner_eta,
             stride: self.config.inner_stride,
@@ -175,6 +209,110 @@ impl<B: StepBackend> Jm2dSampler<B> {
         Ok(())
     }
 
+    /// Draws the N_K model-based candidates of every particle for level `i` (Alg. 2):
+    /// k̂0 ~ N(k_i/√ᾱk_i, (1/ᾱk_i − 1) I), from stream (seed, i, b, KCandidates). k: B × k_dim,
+    /// k_hat: B × N_K × k_dim.
+    fn draw_k_candidates(&self, seed: u64, i: usize, k: &[f32], k_hat: &mut [f32]) {
+        let (kd, nk) = (self.backend.k_dim(), self.config.n_k);
+        if kd == 0 {
+            return;
+        }
+        let ak = self.k_schedule.alpha(i);
+        let (k_scale, k_std) = (1.0 / ak.sqrt(), (1.0 / ak - 1.0).max(0.0).sqrt());
+        for (b, block) in k_hat.chunks_mut(nk * kd).enumerate() {
+            let mut rng = stream(seed, i, b, Lane::KCandidates);
+            fill_normal(&mut rng, block);
+            let kb = &k[b * kd..(b + 1) * kd];
+            for (c, v) in block.iter_mut().enumerate() {
+                *v = (kb[c % kd] as f64 * k_scale + k_std * *v as f64) as f32;
+            }
+        }
+    }
+
+    /// Steps 1–3 of DESIGN §2 at level `i` for noisy state (x: B × x_dim, k: B × k_dim): draws the
+    /// candidates, gets their log-weights from the backend and reduces them to the weighted clean
+    /// estimates x̄0 (B × x_dim) and k̄0 (B × k_dim).
+    #[allow(clippy::too_many_arguments)]
+    fn estimate(
+        &mut self,
+        spec: &ChainSpec,
+        bufs: &mut StepBuffers,
+        seed: u64,
+        i: usize,
+        x: &[f32],
+        k: &[f32],
+        cond: &[f32],
+        x_bar: &mut [f64],
+        k_bar: &mut [f64],
+    ) -> Result<Vec<Reduced>, SampleError> {
+        let (xd, kd) = (self.backend.x_dim(), self.backend.k_dim());
+        let (n, nk) = (self.config.n_chains, self.config.n_k);
+        let bsz = if xd > 0 { x.len() / xd } else { k.len() / kd.max(1) };
+        self.draw_k_candidates(seed, i, k, &mut bufs.k_hat);
+        let input = StepInput {
+            seed,
+            step: i,
+            particles: bsz,
+            n_chains: n,
+            n_k: nk,
+            x_noisy: x,
+            cond,
+            k_hat: &bufs.k_hat,
+        };
+        self.backend.candidates(spec, &input, &mut bufs.x_hat, &mut bufs.log_w)?;
+        Ok((0..bsz)
+            .map(|b| {
+                weighted_estimates(
+                    &bufs.log_w[b * n * nk..(b + 1) * n * nk],
+                    n,
+                    nk,
+                    &bufs.x_hat[b * n * xd..(b + 1) * n * xd],
+                    xd,
+                    &bufs.k_hat[b * nk * kd..(b + 1) * nk * kd],
+                    kd,
+                    &mut x_bar[b * xd..(b + 1) * xd],
+                    &mut k_bar[b * kd..(b + 1) * kd],
+                )
+            })
+            .collect())
+    }
+
+    /// The Monte-Carlo joint score estimate (Thm. 1) at level `i` for a given noisy state
+    /// x (B × x_dim), k (B × k_dim): returns (s_x, s_k) with s = −(y − √ᾱ ȳ0)/(1 − ᾱ), shapes as the
+    /// inputs. Uses exactly the code path of [`Self::sample`]; exposed for tests and diagnostics.
+    pub fn score_estimate(
+        &mut self,
+        seed: u64,
+        i: usize,
+        x: &[f32],
+        k: &[f32],
+        cond: &[f32],
+    ) -> Result<(Vec<f64>, Vec<f64>), SampleError> {
+        let (xd, kd) = (self.backend.x_dim(), self.backend.k_dim());
+        if i == 0 || i > self.config.steps {
+            return Err(ConfigError::OutOfRange { field: "step", value: i as f64, min: 1.0, max: self.config.steps as f64 }.into());
+        }
+        let bsz = if xd > 0 { x.len() / xd } else { k.len() / kd.max(1) };
+        if x.len() != bsz * xd || k.len() != bsz * kd {
+            return Err(ConfigError::DimensionMismatch { field: "k", expected: bsz * kd, got: k.len() }.into());
+        }
+        self.validate_request(&PlanRequest { seed, particles: bsz, cond: cond.to_vec() })?;
+        let spec = self.chain_spec();
+        let mut bufs = StepBuffers::new(&self.config, bsz, xd, kd);
+        let mut x_bar = vec![0.0; bsz * xd];
+        let mut k_bar = vec![0.0; bsz * kd];
+        self.estimate(&spec, &mut bufs, seed, i, x, k, cond, &mut x_bar, &mut k_bar)?;
+        let (ax, ak) = (self.x_schedule.alpha(i), self.k_schedule.alpha(i));
+        let sx = x.iter().zip(&x_bar).map(|(v, m)| -(*v as f64 - ax.sqrt() * m) / (1.0 - ax)).collect();
+        let sk = k.iter().zip(&k_bar).map(|(v, m)| -(*v as f64 - ak.sqrt() * m) / (1.0 - ak)).collect();
+        Ok((sx, sk))
+    }
+
+    /// The planner's and the model-based sampling levels (ᾱx_i, ᾱk_i for i = 0..I).
+    pub fn schedules(&self) -> (&SamplingSchedule, &SamplingSchedule) {
+        (&self.x_schedule, &self.k_schedule)
+    }
+
     /// Runs the joint reverse diffusion for `req`.
     pub fn sample(&mut self, req: &PlanRequest) -> Result<Plan, SampleError> {
         self.validate_request(req)?;
@@ -185,21 +323,18 @@ impl<B: StepBackend> Jm2dSampler<B> {
         let steps = self.config.steps;
         let spec = self.chain_spec();
 
-        // y_I ~ N(0, I), from each particle's Init stream: x first, then k.
+        // y_I ~ N(0, I), each particle from its own Init / InitK streams.
         let mut x = vec![0.0f32; bsz * xd];
         let mut k = vec![0.0f32; bsz * kd];
         for b in 0..bsz {
-            let mut rng = stream(req.seed, steps + 1, b, Lane::Init);
-            fill_normal(&mut rng, &mut x[b * xd..(b + 1) * xd]);
-            fill_normal(&mut rng, &mut k[b * kd..(b + 1) * kd]);
+            fill_normal(&mut stream(req.seed, steps + 1, b, Lane::Init), &mut x[b * xd..(b + 1) * xd]);
+            fill_normal(&mut stream(req.seed, steps + 1, b, Lane::InitK), &mut k[b * kd..(b + 1) * kd]);
         }
-        let mut x_hat = vec![0.0f32; bsz * n * xd];
-        let mut k_hat = vec![0.0f32; bsz * nk * kd];
-        let mut log_w = vec![0.0f64; bsz * n * nk];
+        let mut bufs = StepBuffers::new(&self.config, bsz, xd, kd);
         let mut diagnostics = Vec::with_capacity(steps);
         let mut best_pairs = vec![None; bsz];
-        let mut x_bar = vec![0.0f64; xd];
-        let mut k_bar = vec![0.0f64; kd];
+        let mut x_bar = vec![0.0f64; bsz * xd];
+        let mut k_bar = vec![0.0f64; bsz * kd];
         let mut x_bar_f = vec![0.0f32; xd];
         let mut eps = vec![0.0f32; xd];
         let mut z = vec![0.0f32; xd];
@@ -207,65 +342,25 @@ impl<B: StepBackend> Jm2dSampler<B> {
         for i in (1..=steps).rev() {
             let _step = info_span!("outer_step", i).entered();
             let (ax, ax_prev) = (self.x_schedule.alpha(i), self.x_schedule.alpha(i - 1));
-            let (ak, ak_prev) = (self.k_schedule.alpha(i), self.k_schedule.alpha(i - 1));
+            let ak_prev = self.k_schedule.alpha(i - 1);
+            let reduced = self.estimate(&spec, &mut bufs, req.seed, i, &x, &k, &req.cond, &mut x_bar, &mut k_bar)?;
 
-            // Alg. 2, model-based half: k̂0 ~ N(k_i/√ᾱk_i, (1/ᾱk_i − 1) I).
-            let (k_scale, k_std) = (1.0 / ak.sqrt(), (1.0 / ak - 1.0).max(0.0).sqrt());
-            for b in 0..bsz {
-                let mut rng = stream(req.seed, i, b, Lane::KCandidates);
-                let block = &mut k_hat[b * nk * kd..(b + 1) * nk * kd];
-                fill_normal(&mut rng, block);
-                let kb = &k[b * kd..(b + 1) * kd];
-                for (c, v) in block.iter_mut().enumerate() {
-                    *v = (kb[c % kd.max(1)] as f64 * k_scale + k_std * *v as f64) as f32;
-                }
-            }
-
-            let input = StepInput {
-                seed: req.seed,
-                step: i,
-                particles: bsz,
-                n_chains: n,
-                n_k: nk,
-                x_noisy: &x,
-                cond: &req.cond,
-                k_hat: &k_hat,
-            };
-            self.backend
-                .candidates(&spec, &input, &mut x_hat, &mut log_w)?;
-
-            let mut diag = StepDiagnostics {
-                step: i,
-                ess_mean: 0.0,
-                ess_min: f64::INFINITY,
-                feasible_share: 0.0,
-                fallback_particles: 0,
-            };
+            let mut diag = StepDiagnostics { step: i, ess_mean: 0.0, ess_min: f64::INFINITY, feasible_share: 0.0, fallback_particles: 0 };
             let sigma = ddim_sigma(ax, ax_prev, self.config.eta);
-            for b in 0..bsz {
-                let red = weighted_estimates(
-                    &log_w[b * n * nk..(b + 1) * n * nk],
-                    n,
-                    nk,
-                    &x_hat[b * n * xd..(b + 1) * n * xd],
-                    xd,
-                    &k_hat[b * nk * kd..(b + 1) * nk * kd],
-                    kd,
-                    &mut x_bar,
-                    &mut k_bar,
-                );
+            for (b, red) in reduced.iter().enumerate() {
                 diag.ess_mean += red.ess / bsz as f64;
                 diag.ess_min = diag.ess_min.min(red.ess);
                 diag.feasible_share += red.feasible_share / bsz as f64;
                 diag.fallback_particles += red.fell_back as usize;
                 best_pairs[b] = red.best_pair;
 
-                // DDIM form of Eq. (2) in x: ε̂ = (x_i − √ᾱ x̄0)/√(1−ᾱ).
+                // Step 4, DDIM form of Eq. (2) in x: ε̂ = (x_i − √ᾱ x̄0)/√(1−ᾱ).
                 let xb = &mut x[b * xd..(b + 1) * xd];
-                for ((e, xv), m) in eps.iter_mut().zip(xb.iter()).zip(&x_bar) {
+                let mb = &x_bar[b * xd..(b + 1) * xd];
+                for ((e, xv), m) in eps.iter_mut().zip(xb.iter()).zip(mb) {
                     *e = ((*xv as f64 - ax.sqrt() * m) / (1.0 - ax).sqrt()) as f32;
                 }
-                for (o, m) in x_bar_f.iter_mut().zip(&x_bar) {
+                for (o, m) in x_bar_f.iter_mut().zip(mb) {
                     *o = *m as f32;
                 }
                 if sigma > 0.0 {
@@ -275,20 +370,16 @@ impl<B: StepBackend> Jm2dSampler<B> {
                 }
                 ddim_update(xb, &x_bar_f, &eps, ax_prev, sigma, &z);
                 // MBD-style deterministic update in k.
-                for (kv, m) in k[b * kd..(b + 1) * kd].iter_mut().zip(&k_bar) {
+                for (kv, m) in k[b * kd..(b + 1) * kd].iter_mut().zip(&k_bar[b * kd..(b + 1) * kd]) {
                     *kv = (ak_prev.sqrt() * m) as f32;
                 }
             }
             if diag.fallback_particles > 0 {
-                debug!(
-                    step = i,
-                    particles = diag.fallback_particles,
-                    "all pairs infeasible: uniform weights"
-                );
+                debug!(step = i, particles = diag.fallback_particles, "all pairs infeasible: uniform weights");
             }
             diagnostics.push(diag);
         }
-
+        let (x_hat, k_hat, log_w) = (&bufs.x_hat, &bufs.k_hat, &bufs.log_w);
         // Step 5: the final potential of each returned sample, and repair where it is 0.
         let mut log_weight = vec![0.0f64; bsz];
         let mut repair = vec![RepairKind::None; bsz];

@@ -54,6 +54,9 @@ pub struct TrainConfig {
     /// x coordinates conditioned by inpainting (Diffuser style): in the noisy input they are
     /// replaced by their clean values, and they are excluded from the loss.
     pub inpaint: Vec<usize>,
+    /// Fit min-max statistics on the training rows (Diffusion Policy style). `false` stores the
+    /// identity map (min −1, max 1), for data already in the sampler's units (e.g. the Donut).
+    pub normalize: bool,
     /// Show an indicatif progress bar (stderr).
     pub progress: bool,
 }
@@ -81,6 +84,7 @@ impl Default for TrainConfig {
             patience: 0,
             seed: 0,
             inpaint: Vec::new(),
+            normalize: true,
             progress: true,
         }
     }

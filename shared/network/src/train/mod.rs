@@ -149,9 +149,13 @@ pub fn train_with_report(
         gather(val_idx, data.x(), xd),
         gather(val_idx, data.cond(), cd),
     );
-    let norm = Normalization {
-        x: MinMax::fit("x", &xt, xd)?,
-        cond: MinMax::fit("cond", &ct, cd)?,
+    let norm = if config.normalize {
+        Normalization {
+            x: MinMax::fit("x", &xt, xd)?,
+            cond: MinMax::fit("cond", &ct, cd)?,
+        }
+    } else {
+        Normalization::identity(xd, cd)
     };
     for (mm, v) in [
         (&norm.x, &mut xt),

@@ -1,0 +1,159 @@
+//! `jm2d-sim donut`: the paper's two toy experiments, with a table, JSON and a PNG per experiment.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Context;
+use clap::Args;
+use jm2d_shared::gmm::GmmDenoiser;
+use jm2d_shared::{Jm2dConfig, NoiseSchedule};
+use serde_json::json;
+
+use jm2d_sim::donut::joint::{self, JointMethod};
+use jm2d_sim::donut::scenario::DonutScenario;
+use jm2d_sim::donut::{RING_RADIUS, constrained, constrained_prior, joint_prior};
+use jm2d_sim::plot::{BLUE, GRAY, GREEN, Panel, RED, planar_panels};
+
+/// Options of the Donut experiments.
+#[derive(Debug, Args)]
+pub struct DonutArgs {
+    /// Print one JSON object instead of the tables.
+    #[arg(long)]
+    json: bool,
+    /// Scenario file (TOML) with the inference-time constraints; default: the shipped donut.toml.
+    #[arg(long)]
+    scenario: Option<PathBuf>,
+    /// Samples per method (the paper uses 64).
+    #[arg(long, default_value_t = 64)]
+    samples: usize,
+    /// Seed of every random stream.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Outer diffusion steps I.
+    #[arg(long, default_value_t = 25)]
+    steps: usize,
+    /// Clean plan candidates per particle and step, N.
+    #[arg(long, default_value_t = 32)]
+    n: usize,
+    /// Model-based candidates per particle and step, N_K (joint experiment).
+    #[arg(long, default_value_t = 32)]
+    nk: usize,
+    /// Gibbs rounds after the sequential initialisation.
+    #[arg(long, default_value_t = 3)]
+    gibbs_rounds: usize,
+    /// Training steps T of the planner's cosine schedule (the exact denoiser uses it too).
+    #[arg(long, default_value_t = 100)]
+    train_steps: usize,
+    /// Directory for the PNG figures.
+    #[arg(long, default_value = "out/donut")]
+    out_dir: PathBuf,
+}
+
+pub fn run(args: DonutArgs) -> anyhow::Result<()> {
+    let started = Instant::now();
+    let scenario = match &args.scenario {
+        Some(p) => DonutScenario::load(p)?,
+        None => DonutScenario::default_scenario(),
+    };
+    let schedule = NoiseSchedule::cosine(args.train_steps)?;
+    let config = Jm2dConfig { steps: args.steps, n_chains: args.n, n_k: args.nk, ..Jm2dConfig::default() };
+    config.validate()?;
+    std::fs::create_dir_all(&args.out_dir).with_context(|| format!("creating {}", args.out_dir.display()))?;
+
+    // (a) Joint sampling, Fig. 3.
+    let joint_denoiser = GmmDenoiser::new(joint_prior(), schedule.clone());
+    let mut joint_results = serde_json::Map::new();
+    let mut joint_panels = Vec::new();
+    let mut joint_rows = Vec::new();
+    for method in JointMethod::ALL {
+        let m = joint::run(method, &joint_denoiser, &scenario.joint, &config, args.gibbs_rounds, args.samples, args.seed)?;
+        joint_rows.push((method.name(), m.compatible, m.compatible_unrepaired));
+        joint_results.insert(method.name().into(), json!({"compatible": m.compatible, "compatible_unrepaired": m.compatible_unrepaired}));
+        joint_panels.push(joint_panel(method.name(), &m.plan, &scenario));
+    }
+    let joint_png = args.out_dir.join("joint.png");
+    planar_panels(&joint_png, &joint_panels, -1.05, 1.05)?;
+
+    // (b) Constrained generation, Fig. 9.
+    let ring = GmmDenoiser::new(constrained_prior(), schedule);
+    let feasible = scenario.constrained.feasible;
+    let reference = constrained::reference_samples(&feasible, 1000, args.seed ^ 0xDF);
+    let cfg_c = Jm2dConfig { n_k: 1, ..config.clone() };
+    let jm2d = constrained::run_jm2d(&ring, &feasible, &reference, &cfg_c, args.samples, args.seed)?;
+    let proj = constrained::run_projection(&ring, &feasible, &reference, &cfg_c, args.samples, args.seed)?;
+    let background = constrained::run_planner(&ring, &cfg_c, 256, args.seed ^ 0xB6)?;
+    let constrained_png = args.out_dir.join("constrained.png");
+    planar_panels(
+        &constrained_png,
+        &[
+            constrained_panel("JM2D", &jm2d.samples, &background, &feasible),
+            constrained_panel("projection", &proj.samples, &background, &feasible),
+        ],
+        -1.05,
+        1.05,
+    )?;
+    let wall = started.elapsed().as_secs_f64();
+
+    let out = json!({
+        "joint": joint_results,
+        "constrained": {
+            "jm2d": {"ca": jm2d.ca, "df": jm2d.df, "ood": jm2d.ood, "repaired": jm2d.repaired},
+            "projection": {"ca": proj.ca, "df": proj.df, "ood": proj.ood},
+        },
+        "config": {"samples": args.samples, "seed": args.seed, "steps": args.steps, "n": args.n, "nk": args.nk,
+                   "gibbs_rounds": args.gibbs_rounds, "model": "exact", "threads": rayon::current_num_threads()},
+        "figures": [joint_png.display().to_string(), constrained_png.display().to_string()],
+        "wall_s": wall,
+    });
+    if args.json {
+        println!("{}", serde_json::to_string(&out)?);
+    } else {
+        println!("Donut, joint sampling (Fig. 3): share of mutually compatible samples out of {}", args.samples);
+        println!("{:<12} {:>11} {:>13}", "method", "compatible", "w/o repair");
+        for (name, c, u) in joint_rows {
+            println!("{name:<12} {c:>11.3} {u:>13.3}");
+        }
+        println!();
+        println!("Donut, constrained generation (Fig. 9): {} samples", args.samples);
+        println!("{:<12} {:>6} {:>8} {:>6}", "method", "CA", "DF", "OOD");
+        println!("{:<12} {:>6.3} {:>8.4} {:>6.3}", "jm2d", jm2d.ca, jm2d.df, jm2d.ood);
+        println!("{:<12} {:>6.3} {:>8.4} {:>6.3}", "projection", proj.ca, proj.df, proj.ood);
+        println!("\nfigures: {} {}\nwall time: {wall:.1} s", joint_png.display(), constrained_png.display());
+    }
+    Ok(())
+}
+
+fn ring_outline() -> Vec<(f64, f64)> {
+    (0..=96)
+        .map(|i| {
+            let t = 2.0 * std::f64::consts::PI * i as f64 / 96.0;
+            (RING_RADIUS * t.cos(), RING_RADIUS * t.sin())
+        })
+        .collect()
+}
+
+fn joint_panel(name: &str, plan: &jm2d_shared::Plan, scenario: &DonutScenario) -> Panel {
+    let mut p = Panel { title: format!("{name} (blue: compatible)"), ..Panel::default() };
+    p.lines.push((ring_outline(), GRAY));
+    for o in &scenario.joint.obstacles {
+        p.discs.push(((o.center[0], o.center[1]), o.radius, RED));
+    }
+    for b in 0..plan.particles() {
+        let x = plan.x_row(b);
+        let k = plan.k_row(b);
+        let c = if plan.feasible(b) { BLUE } else { RED };
+        p.lines.push((vec![(x[0] as f64, x[1] as f64), (k[0] as f64, k[1] as f64), (x[2] as f64, x[3] as f64)], c));
+        p.points.push((x[0] as f64, x[1] as f64, c, 3));
+        p.points.push((x[2] as f64, x[3] as f64, c, 3));
+    }
+    p
+}
+
+fn constrained_panel(name: &str, samples: &[[f64; 2]], background: &[[f64; 2]], feasible: &jm2d_sim::donut::geometry::Aabb) -> Panel {
+    let mut p = Panel { title: format!("{name} (green: feasible)"), ..Panel::default() };
+    p.points.extend(background.iter().map(|q| (q[0], q[1], GRAY, 2)));
+    p.rects.push(((feasible.lo[0], feasible.lo[1]), (feasible.hi[0], feasible.hi[1]), GREEN));
+    p.points.extend(samples.iter().map(|q| (q[0], q[1], if feasible.contains(*q) { GREEN } else { RED }, 3)));
+    p
+}
+

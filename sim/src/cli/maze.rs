@@ -1,0 +1,38 @@
+//! `jm2d-sim maze …`: PointMaze (D4RL maze2d) demonstrations and the paper's safety-filter
+//! experiments (Sec. 5.1: Fig. 5, Fig. 6, Table 1). Training is `jm2d-sim train maze`.
+
+use clap::{Args, Subcommand};
+
+pub mod demos;
+pub mod eval;
+pub mod model;
+pub mod plot;
+pub mod train;
+
+/// PointMaze subcommands.
+#[derive(Debug, Args)]
+pub struct MazeArgs {
+    #[command(subcommand)]
+    command: MazeCommand,
+}
+
+#[derive(Debug, Subcommand)]
+enum MazeCommand {
+    /// Writes a demonstration dataset (waypoint controller with action noise, random goals).
+    Demos(demos::DemosArgs),
+    /// Fig. 5: dp, rail, gibbs, jm2d over wall paddings w ∈ {0, 0.1, 0.2, 0.3}.
+    Eval(eval::EvalArgs),
+    /// Table 1: rail and jm2d at w = 0.2 with three backup variants.
+    AblationBackup(eval::AblationBackupArgs),
+    /// Fig. 6: jm2d's intervention rate against N = N_K ∈ {8, 16, 32, 64, 128}.
+    AblationSamples(eval::AblationSamplesArgs),
+}
+
+pub fn run(args: MazeArgs) -> anyhow::Result<()> {
+    match args.command {
+        MazeCommand::Demos(a) => demos::run(a),
+        MazeCommand::Eval(a) => eval::run_eval(a),
+        MazeCommand::AblationBackup(a) => eval::run_ablation_backup(a),
+        MazeCommand::AblationSamples(a) => eval::run_ablation_samples(a),
+    }
+}
