@@ -11,6 +11,7 @@ pub mod dataset;
 pub mod demos;
 pub mod dynamics;
 pub mod error;
+pub mod experiment;
 pub mod filter;
 pub mod geometry;
 pub mod layout;

@@ -42,7 +42,16 @@ impl LoadedPlanner {
     }
 
     /// The safety filter for `maze` padded by `padding`, using this planner's plan normalisation.
-    pub fn filter(&self, maze: &Maze, padding: f64, config: FilterConfig) -> anyhow::Result<SafetyFilter> {
-        Ok(SafetyFilter::new(Walls::new(maze, padding)?, config, self.actions.clone())?)
+    pub fn filter(
+        &self,
+        maze: &Maze,
+        padding: f64,
+        config: FilterConfig,
+    ) -> anyhow::Result<SafetyFilter> {
+        Ok(SafetyFilter::new(
+            Walls::new(maze, padding)?,
+            config,
+            self.actions.clone(),
+        )?)
     }
 }

@@ -1,0 +1,589 @@
+//! The paper's PointMaze experiments: `maze eval` (Fig. 5), `maze ablation-backup` (Table 1) and
+//! `maze ablation-samples` (Fig. 6). Each prints a table (or `--json`), writes PNG figures and
+//! reports its wall time.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context;
+use clap::{Args, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
+use jm2d_maze::controller::EpisodeResult;
+use jm2d_maze::experiment::{Summary, run_seeds};
+use jm2d_maze::methods::{InProcessSource, Method, PlannerModel};
+use jm2d_maze::{BackupVariant, FilterConfig, Maze};
+use jm2d_shared::Jm2dConfig;
+use serde_json::{Value, json};
+
+use super::model::LoadedPlanner;
+use super::plot::{self, Curve, TrajPanel};
+
+/// Evaluation protocol presets; explicit flags override them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Protocol {
+    /// Small and fast (fits 30 min on 2 cores): 2 seeds × 5 episodes, N = N_K = 8, I = 10.
+    Default,
+    /// The paper's protocol: 5 seeds × 100 episodes, N = N_K = 32, I = 25.
+    Paper,
+}
+
+/// Options shared by the maze experiments.
+#[derive(Debug, Args)]
+pub struct CommonArgs {
+    /// Maze: a built-in name (umaze, medium, large) or a scenario file (TOML).
+    #[arg(long, default_value = "medium")]
+    pub maze: String,
+    /// Planner model file.
+    #[arg(long, default_value = super::model::DEFAULT_MODEL)]
+    pub model: PathBuf,
+    /// Protocol preset for seeds, episodes and sampler sizes (flags below override it).
+    #[arg(long, value_enum, default_value_t = Protocol::Default)]
+    pub protocol: Protocol,
+    /// Number of seeds S (seeds 0..S).
+    #[arg(long)]
+    pub seeds: Option<usize>,
+    /// Episodes per seed E.
+    #[arg(long)]
+    pub episodes: Option<usize>,
+    /// Clean plan candidates per step N (JM2D) — also the per-request particles of nothing else.
+    #[arg(long)]
+    pub n: Option<usize>,
+    /// Backup candidates per step N_K (JM2D, and MBD's samples in rail/gibbs).
+    #[arg(long)]
+    pub nk: Option<usize>,
+    /// Diffusion steps I of every sampler.
+    #[arg(long)]
+    pub steps: Option<usize>,
+    /// Temperature λ (m) of V = exp(−J/λ).
+    #[arg(long, default_value_t = 0.05)]
+    pub lambda: f64,
+    /// Gibbs rounds after the sequential initialisation.
+    #[arg(long, default_value_t = 1)]
+    pub gibbs_rounds: usize,
+    /// Print one JSON object instead of the table.
+    #[arg(long)]
+    pub json: bool,
+    /// Directory for the PNG figures.
+    #[arg(long, default_value = "out/maze")]
+    pub out_dir: PathBuf,
+    /// Hide the progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+/// Resolved settings.
+#[derive(Debug, Clone)]
+struct Resolved {
+    seeds: Vec<u64>,
+    episodes: usize,
+    config: Jm2dConfig,
+}
+
+impl CommonArgs {
+    fn resolve(&self) -> anyhow::Result<Resolved> {
+        let (s, e, n, nk, i) = match self.protocol {
+            Protocol::Default => (2, 5, 8, 8, 10),
+            Protocol::Paper => (5, 100, 32, 32, 25),
+        };
+        let config = Jm2dConfig {
+            steps: self.steps.unwrap_or(i),
+            n_chains: self.n.unwrap_or(n),
+            n_k: self.nk.unwrap_or(nk),
+            ..Jm2dConfig::default()
+        };
+        config.validate()?;
+        let seeds = self.seeds.unwrap_or(s);
+        let episodes = self.episodes.unwrap_or(e);
+        anyhow::ensure!(seeds >= 1, "--seeds must be at least 1");
+        anyhow::ensure!(episodes >= 1, "--episodes must be at least 1");
+        Ok(Resolved {
+            seeds: (0..seeds as u64).collect(),
+            episodes,
+            config,
+        })
+    }
+
+    fn config_json(&self, r: &Resolved, maze: &Maze) -> Value {
+        json!({
+            "maze": maze.name, "model": self.model.display().to_string(),
+            "protocol": format!("{:?}", self.protocol).to_lowercase(),
+            "seeds": r.seeds.len(), "episodes_per_seed": r.episodes, "max_steps": maze.max_steps,
+            "n": r.config.n_chains, "nk": r.config.n_k, "steps": r.config.steps,
+            "lambda": self.lambda, "gibbs_rounds": self.gibbs_rounds,
+            "threads": rayon::current_num_threads(),
+        })
+    }
+}
+
+fn progress(total: usize, quiet: bool) -> ProgressBar {
+    if quiet {
+        return ProgressBar::hidden();
+    }
+    let pb = ProgressBar::new(total as u64);
+    pb.set_style(
+        ProgressStyle::with_template(
+            "{elapsed_precise} [{bar:30}] {pos}/{len} episodes (eta {eta}) {msg}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    pb
+}
+
+/// One evaluated setting.
+struct Cell {
+    method: Method,
+    padding: f64,
+    variant: BackupVariant,
+    n: usize,
+    summary: Summary,
+    episodes: Vec<EpisodeResult>,
+    wall_s: f64,
+}
+
+#[allow(clippy::too_many_arguments)]
+fn evaluate(
+    planner: &LoadedPlanner,
+    maze: &Maze,
+    method: Method,
+    padding: f64,
+    variant: BackupVariant,
+    r: &Resolved,
+    a: &CommonArgs,
+    pb: &ProgressBar,
+) -> anyhow::Result<Cell> {
+    let t0 = Instant::now();
+    let filter = planner.filter(
+        maze,
+        padding,
+        FilterConfig {
+            variant,
+            lambda: a.lambda,
+            ..FilterConfig::default()
+        },
+    )?;
+    let model = PlannerModel::new(&planner.model, &planner.cond)?;
+    pb.set_message(format!("{} w={padding} {}", method.name(), variant.name()));
+    let (summary, episodes) = run_seeds(
+        maze,
+        &filter,
+        &r.seeds,
+        r.episodes,
+        || InProcessSource {
+            method,
+            model,
+            config: r.config.clone(),
+            gibbs_rounds: a.gibbs_rounds,
+        },
+        &|| pb.inc(1),
+    )?;
+    Ok(Cell {
+        method,
+        padding,
+        variant,
+        n: r.config.n_chains,
+        summary,
+        episodes,
+        wall_s: t0.elapsed().as_secs_f64(),
+    })
+}
+
+fn setup(a: &CommonArgs) -> anyhow::Result<(LoadedPlanner, Maze, Resolved)> {
+    let planner = LoadedPlanner::load(&a.model)?;
+    let maze = Maze::load(&a.maze)?;
+    let r = a.resolve()?;
+    std::fs::create_dir_all(&a.out_dir)
+        .with_context(|| format!("creating {}", a.out_dir.display()))?;
+    Ok((planner, maze, r))
+}
+
+/// The first seed's episodes of a cell, for trajectory plots.
+fn first_seed(c: &Cell, episodes: usize) -> &[EpisodeResult] {
+    &c.episodes[..episodes.min(c.episodes.len())]
+}
+
+fn pm(v: (f64, f64)) -> String {
+    format!("{:.2} ± {:.2}", v.0, v.1)
+}
+
+fn pm0(v: (f64, f64)) -> String {
+    format!("{:.0} ± {:.0}", v.0, v.1)
+}
+
+fn write_json(path: &Path, v: &Value) -> anyhow::Result<()> {
+    std::fs::write(path, serde_json::to_string_pretty(v)?)
+        .with_context(|| format!("writing {}", path.display()))
+}
+
+// ---------------------------------------------------------------------------------------------
+
+/// Options of `maze eval` (Fig. 5).
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    #[command(flatten)]
+    pub common: CommonArgs,
+    /// Wall paddings w (m).
+    #[arg(long, value_delimiter = ',', default_values_t = vec![0.0, 0.1, 0.2, 0.3])]
+    pub paddings: Vec<f64>,
+    /// Methods among dp, rail, gibbs, jm2d.
+    #[arg(long, value_delimiter = ',', default_values_t = vec!["dp".to_string(), "rail".into(), "gibbs".into(), "jm2d".into()])]
+    pub methods: Vec<String>,
+}
+
+pub fn run_eval(a: EvalArgs) -> anyhow::Result<()> {
+    let started = Instant::now();
+    let (planner, maze, r) = setup(&a.common)?;
+    let methods: Vec<Method> = a
+        .methods
+        .iter()
+        .map(|m| Method::parse(m))
+        .collect::<Result<_, _>>()?;
+    let total = methods.len() * a.paddings.len() * r.seeds.len() * r.episodes;
+    let pb = progress(total, a.common.quiet || a.common.json);
+    let mut cells = Vec::new();
+    for &w in &a.paddings {
+        for &m in &methods {
+            cells.push(evaluate(
+                &planner,
+                &maze,
+                m,
+                w,
+                BackupVariant::HighQuality,
+                &r,
+                &a.common,
+                &pb,
+            )?);
+        }
+    }
+    pb.finish_and_clear();
+    let wall = started.elapsed().as_secs_f64();
+    let results: Vec<Value> = cells
+        .iter()
+        .map(|c| {
+            json!({"method": c.method.name(), "w": c.padding, "safe_success": c.summary.safe_success.0,
+                   "intervention_rate": c.summary.intervention_rate.0, "horizon": c.summary.horizon.0,
+                   "collisions": c.summary.collisions, "episodes": c.summary.episodes})
+        })
+        .collect();
+    let spread: Vec<Value> = cells
+        .iter()
+        .map(|c| {
+            json!({"method": c.method.name(), "w": c.padding, "safe_success_std": c.summary.safe_success.1,
+                   "intervention_rate_std": c.summary.intervention_rate.1, "horizon_std": c.summary.horizon.1,
+                   "wall_s": c.wall_s})
+        })
+        .collect();
+
+    // Figures: metric curves against w, and the trajectories at the largest padding.
+    let curve = |f: fn(&Summary) -> (f64, f64)| -> Vec<Curve> {
+        methods
+            .iter()
+            .map(|m| {
+                let pts = cells
+                    .iter()
+                    .filter(|c| c.method == *m)
+                    .map(|c| (c.padding, f(&c.summary).0, f(&c.summary).1))
+                    .collect();
+                (m.name().to_string(), pts)
+            })
+            .collect()
+    };
+    let metrics_png = a.common.out_dir.join("eval-metrics.png");
+    plot::curves(
+        &metrics_png,
+        "wall padding w (m)",
+        &[
+            ("safe success rate".into(), curve(|s| s.safe_success)),
+            ("intervention rate".into(), curve(|s| s.intervention_rate)),
+            ("task horizon (steps)".into(), curve(|s| s.horizon)),
+        ],
+        false,
+    )?;
+    let w_max = a.paddings.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+    let panels: Vec<TrajPanel> = cells
+        .iter()
+        .filter(|c| c.padding == w_max)
+        .map(|c| TrajPanel {
+            title: format!(
+                "{} w={} SS {:.2} Int {:.2}",
+                c.method.name(),
+                c.padding,
+                c.summary.safe_success.0,
+                c.summary.intervention_rate.0
+            ),
+            maze: &maze,
+            padding: c.padding,
+            episodes: first_seed(c, r.episodes),
+        })
+        .collect();
+    let traj_png = a.common.out_dir.join("eval-trajectories.png");
+    plot::trajectories(&traj_png, &panels, 4)?;
+    let wall = wall.max(started.elapsed().as_secs_f64() - 0.0);
+    let out = json!({"results": results, "config": a.common.config_json(&r, &maze), "wall_s": wall,
+                     "spread": spread, "figures": [metrics_png.display().to_string(), traj_png.display().to_string()]});
+    write_json(&a.common.out_dir.join("eval.json"), &out)?;
+    if a.common.json {
+        println!("{}", serde_json::to_string(&out)?);
+        return Ok(());
+    }
+    println!(
+        "PointMaze {} (Fig. 5): {} seeds × {} episodes, I = {}, N = {}, N_K = {}; mean ± std over seeds",
+        maze.name,
+        r.seeds.len(),
+        r.episodes,
+        r.config.steps,
+        r.config.n_chains,
+        r.config.n_k
+    );
+    println!(
+        "{:<6} {:>5} {:>13} {:>13} {:>11} {:>10} {:>8} {:>8}",
+        "method",
+        "w",
+        "safe success",
+        "interv. rate",
+        "horizon",
+        "collisions",
+        "episodes",
+        "wall s"
+    );
+    for c in &cells {
+        println!(
+            "{:<6} {:>5.2} {:>13} {:>13} {:>11} {:>10} {:>8} {:>8.1}",
+            c.method.name(),
+            c.padding,
+            pm(c.summary.safe_success),
+            pm(c.summary.intervention_rate),
+            pm0(c.summary.horizon),
+            c.summary.collisions,
+            c.summary.episodes,
+            c.wall_s
+        );
+    }
+    println!(
+        "\nfigures: {} {}\nJSON: {}\nwall time: {wall:.1} s ({} rayon threads)",
+        metrics_png.display(),
+        traj_png.display(),
+        a.common.out_dir.join("eval.json").display(),
+        rayon::current_num_threads()
+    );
+    Ok(())
+}
+
+// ---------------------------------------------------------------------------------------------
+
+/// Options of `maze ablation-backup` (Table 1).
+#[derive(Debug, Args)]
+pub struct AblationBackupArgs {
+    #[command(flatten)]
+    pub common: CommonArgs,
+    /// Wall padding w (m); the paper uses 0.2.
+    #[arg(long, default_value_t = 0.2)]
+    pub padding: f64,
+}
+
+pub fn run_ablation_backup(a: AblationBackupArgs) -> anyhow::Result<()> {
+    let started = Instant::now();
+    let (planner, maze, r) = setup(&a.common)?;
+    let variants = [
+        BackupVariant::HighQuality,
+        BackupVariant::XPlusYPlus,
+        BackupVariant::XMinusYMinus,
+    ];
+    let methods = [Method::Rail, Method::Jm2d];
+    let pb = progress(
+        variants.len() * methods.len() * r.seeds.len() * r.episodes,
+        a.common.quiet || a.common.json,
+    );
+    let mut cells = Vec::new();
+    for m in methods {
+        for v in variants {
+            cells.push(evaluate(
+                &planner, &maze, m, a.padding, v, &r, &a.common, &pb,
+            )?);
+        }
+    }
+    pb.finish_and_clear();
+    let panels: Vec<TrajPanel> = cells
+        .iter()
+        .map(|c| TrajPanel {
+            title: format!(
+                "{} {} SS {:.2} Int {:.2}",
+                c.method.name(),
+                c.variant.name(),
+                c.summary.safe_success.0,
+                c.summary.intervention_rate.0
+            ),
+            maze: &maze,
+            padding: c.padding,
+            episodes: first_seed(c, r.episodes),
+        })
+        .collect();
+    let png = a.common.out_dir.join("ablation-backup.png");
+    plot::trajectories(&png, &panels, 3)?;
+    let wall = started.elapsed().as_secs_f64();
+    let results: Vec<Value> = cells
+        .iter()
+        .map(|c| {
+            json!({"method": c.method.name(), "variant": c.variant.name(), "w": c.padding,
+                   "safe_success": c.summary.safe_success.0, "horizon": c.summary.horizon.0,
+                   "intervention_rate": c.summary.intervention_rate.0,
+                   "safe_success_std": c.summary.safe_success.1, "horizon_std": c.summary.horizon.1,
+                   "intervention_rate_std": c.summary.intervention_rate.1,
+                   "collisions": c.summary.collisions, "episodes": c.summary.episodes})
+        })
+        .collect();
+    let out = json!({"results": results, "config": a.common.config_json(&r, &maze), "wall_s": wall,
+                     "figures": [png.display().to_string()]});
+    write_json(&a.common.out_dir.join("ablation-backup.json"), &out)?;
+    if a.common.json {
+        println!("{}", serde_json::to_string(&out)?);
+        return Ok(());
+    }
+    println!(
+        "PointMaze {} backup-quality ablation (Table 1) at w = {}: {} seeds × {} episodes, I = {}, N = {}, N_K = {}",
+        maze.name,
+        a.padding,
+        r.seeds.len(),
+        r.episodes,
+        r.config.steps,
+        r.config.n_chains,
+        r.config.n_k
+    );
+    println!(
+        "{:<6} {:<13} {:>13} {:>11} {:>13} {:>10}",
+        "method", "backup", "SSucc.", "SHor.", "Int%", "collisions"
+    );
+    for c in &cells {
+        println!(
+            "{:<6} {:<13} {:>13} {:>11} {:>13} {:>10}",
+            c.method.name(),
+            c.variant.name(),
+            pm(c.summary.safe_success),
+            pm0(c.summary.horizon),
+            pm(c.summary.intervention_rate),
+            c.summary.collisions
+        );
+    }
+    println!(
+        "\nfigure: {}\nwall time: {wall:.1} s ({} rayon threads)",
+        png.display(),
+        rayon::current_num_threads()
+    );
+    Ok(())
+}
+
+// ---------------------------------------------------------------------------------------------
+
+/// Options of `maze ablation-samples` (Fig. 6).
+#[derive(Debug, Args)]
+pub struct AblationSamplesArgs {
+    #[command(flatten)]
+    pub common: CommonArgs,
+    /// Wall padding w (m).
+    #[arg(long, default_value_t = 0.2)]
+    pub padding: f64,
+    /// Values of N = N_K.
+    #[arg(long, value_delimiter = ',', default_values_t = vec![8, 16, 32, 64, 128])]
+    pub sizes: Vec<usize>,
+}
+
+pub fn run_ablation_samples(a: AblationSamplesArgs) -> anyhow::Result<()> {
+    let started = Instant::now();
+    let (planner, maze, base) = setup(&a.common)?;
+    let pb = progress(
+        a.sizes.len() * base.seeds.len() * base.episodes,
+        a.common.quiet || a.common.json,
+    );
+    let mut cells = Vec::new();
+    for &n in &a.sizes {
+        let r = Resolved {
+            config: Jm2dConfig {
+                n_chains: n,
+                n_k: n,
+                ..base.config.clone()
+            },
+            ..base.clone()
+        };
+        r.config.validate()?;
+        cells.push(evaluate(
+            &planner,
+            &maze,
+            Method::Jm2d,
+            a.padding,
+            BackupVariant::HighQuality,
+            &r,
+            &a.common,
+            &pb,
+        )?);
+    }
+    pb.finish_and_clear();
+    let per_step =
+        |c: &Cell| c.wall_s / c.episodes.iter().map(|e| e.steps).sum::<usize>().max(1) as f64 * 1e3;
+    let png = a.common.out_dir.join("ablation-samples.png");
+    let pts = |f: &dyn Fn(&Cell) -> (f64, f64)| -> Vec<Curve> {
+        vec![(
+            "jm2d".into(),
+            cells.iter().map(|c| (c.n as f64, f(c).0, f(c).1)).collect(),
+        )]
+    };
+    plot::curves(
+        &png,
+        "N = N_K",
+        &[
+            (
+                "intervention rate".into(),
+                pts(&|c| c.summary.intervention_rate),
+            ),
+            ("safe success rate".into(), pts(&|c| c.summary.safe_success)),
+            ("wall ms per env step".into(), pts(&|c| (per_step(c), 0.0))),
+        ],
+        true,
+    )?;
+    let wall = started.elapsed().as_secs_f64();
+    let results: Vec<Value> = cells
+        .iter()
+        .map(|c| {
+            json!({"method": "jm2d", "n": c.n, "nk": c.n, "w": c.padding,
+                   "intervention_rate": c.summary.intervention_rate.0, "intervention_rate_std": c.summary.intervention_rate.1,
+                   "safe_success": c.summary.safe_success.0, "horizon": c.summary.horizon.0,
+                   "collisions": c.summary.collisions, "episodes": c.summary.episodes,
+                   "wall_s": c.wall_s, "ms_per_env_step": per_step(c)})
+        })
+        .collect();
+    let out = json!({"results": results, "config": a.common.config_json(&base, &maze), "wall_s": wall,
+                     "figures": [png.display().to_string()]});
+    write_json(&a.common.out_dir.join("ablation-samples.json"), &out)?;
+    if a.common.json {
+        println!("{}", serde_json::to_string(&out)?);
+        return Ok(());
+    }
+    println!(
+        "PointMaze {} sample-size ablation (Fig. 6), jm2d at w = {}: {} seeds × {} episodes, I = {}",
+        maze.name,
+        a.padding,
+        base.seeds.len(),
+        base.episodes,
+        base.config.steps
+    );
+    println!(
+        "{:>5} {:>13} {:>13} {:>11} {:>10} {:>10} {:>14}",
+        "N=N_K", "interv. rate", "safe success", "horizon", "collisions", "wall s", "ms / env step"
+    );
+    for c in &cells {
+        println!(
+            "{:>5} {:>13} {:>13} {:>11} {:>10} {:>10.1} {:>14.2}",
+            c.n,
+            pm(c.summary.intervention_rate),
+            pm(c.summary.safe_success),
+            pm0(c.summary.horizon),
+            c.summary.collisions,
+            c.wall_s,
+            per_step(c)
+        );
+    }
+    println!(
+        "\nfigure: {}\nwall time: {wall:.1} s ({} rayon threads)",
+        png.display(),
+        rayon::current_num_threads()
+    );
+    Ok(())
+}
