@@ -41,6 +41,9 @@ pub struct DonutArgs {
     /// Gibbs rounds after the sequential initialisation.
     #[arg(long, default_value_t = 3)]
     gibbs_rounds: usize,
+    /// Inner chain levels per outer level (1 = the paper; see `Jm2dConfig::inner_substeps`).
+    #[arg(long, default_value_t = 1)]
+    inner_substeps: usize,
     /// Training steps T of the planner's cosine schedule (the exact denoiser uses it too).
     #[arg(long, default_value_t = 100)]
     train_steps: usize,
@@ -56,7 +59,13 @@ pub fn run(args: DonutArgs) -> anyhow::Result<()> {
         None => DonutScenario::default_scenario(),
     };
     let schedule = NoiseSchedule::cosine(args.train_steps)?;
-    let config = Jm2dConfig { steps: args.steps, n_chains: args.n, n_k: args.nk, ..Jm2dConfig::default() };
+    let config = Jm2dConfig {
+        steps: args.steps,
+        n_chains: args.n,
+        n_k: args.nk,
+        inner_substeps: args.inner_substeps,
+        ..Jm2dConfig::default()
+    };
     config.validate()?;
     std::fs::create_dir_all(&args.out_dir).with_context(|| format!("creating {}", args.out_dir.display()))?;
 
@@ -76,7 +85,7 @@ pub fn run(args: DonutArgs) -> anyhow::Result<()> {
 
     // (b) Constrained generation, Fig. 9.
     let ring = GmmDenoiser::new(constrained_prior(), schedule);
-    let feasible = scenario.constrained.feasible;
+    let feasible = scenario.constrained.feasible.clone();
     let reference = constrained::reference_samples(&feasible, 1000, args.seed ^ 0xDF);
     let cfg_c = Jm2dConfig { n_k: 1, ..config.clone() };
     let jm2d = constrained::run_jm2d(&ring, &feasible, &reference, &cfg_c, args.samples, args.seed)?;
@@ -101,7 +110,7 @@ pub fn run(args: DonutArgs) -> anyhow::Result<()> {
             "projection": {"ca": proj.ca, "df": proj.df, "ood": proj.ood},
         },
         "config": {"samples": args.samples, "seed": args.seed, "steps": args.steps, "n": args.n, "nk": args.nk,
-                   "gibbs_rounds": args.gibbs_rounds, "model": "exact", "threads": rayon::current_num_threads()},
+                   "gibbs_rounds": args.gibbs_rounds, "inner_substeps": args.inner_substeps, "model": "exact", "threads": rayon::current_num_threads()},
         "figures": [joint_png.display().to_string(), constrained_png.display().to_string()],
         "wall_s": wall,
     });
@@ -149,10 +158,12 @@ fn joint_panel(name: &str, plan: &jm2d_shared::Plan, scenario: &DonutScenario) -
     p
 }
 
-fn constrained_panel(name: &str, samples: &[[f64; 2]], background: &[[f64; 2]], feasible: &jm2d_sim::donut::geometry::Aabb) -> Panel {
+fn constrained_panel(name: &str, samples: &[[f64; 2]], background: &[[f64; 2]], feasible: &jm2d_sim::donut::geometry::BoxUnion) -> Panel {
     let mut p = Panel { title: format!("{name} (green: feasible)"), ..Panel::default() };
     p.points.extend(background.iter().map(|q| (q[0], q[1], GRAY, 2)));
-    p.rects.push(((feasible.lo[0], feasible.lo[1]), (feasible.hi[0], feasible.hi[1]), GREEN));
+    for b in &feasible.0 {
+        p.rects.push(((b.lo[0], b.lo[1]), (b.hi[0], b.hi[1]), GREEN));
+    }
     p.points.extend(samples.iter().map(|q| (q[0], q[1], if feasible.contains(*q) { GREEN } else { RED }, 3)));
     p
 }

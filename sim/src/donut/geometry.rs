@@ -40,6 +40,26 @@ impl Aabb {
     }
 }
 
+/// A union of boxes: feasible if inside any of them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(transparent)]
+pub struct BoxUnion(pub Vec<Aabb>);
+
+impl BoxUnion {
+    pub fn contains(&self, p: [f64; 2]) -> bool {
+        self.0.iter().any(|b| b.contains(p))
+    }
+
+    /// Euclidean projection onto the union: the nearest of the per-box projections.
+    pub fn project(&self, p: [f64; 2]) -> [f64; 2] {
+        self.0
+            .iter()
+            .map(|b| b.project(p))
+            .min_by(|a, b| dist(*a, p).total_cmp(&dist(*b, p)))
+            .unwrap_or(p)
+    }
+}
+
 pub fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
 }
@@ -68,6 +88,17 @@ mod tests {
         let d = Disc { center: [1.0, 0.5], radius: 0.4 };
         assert!(!d.hits_segment([0.0, 0.0], [2.0, 0.0]));
         assert!(d.hits_segment([0.0, 0.2], [2.0, 0.2]));
+    }
+
+    #[test]
+    fn union_projection_picks_the_nearest_box() {
+        let u = BoxUnion(vec![
+            Aabb { lo: [0.3, 0.3], hi: [1.0, 1.0] },
+            Aabb { lo: [-0.15, -0.15], hi: [0.15, 0.15] },
+        ]);
+        assert_eq!(u.project([-0.6, 0.0]), [-0.15, 0.0]);
+        assert_eq!(u.project([0.6, 0.2]), [0.6, 0.3]);
+        assert!(u.contains([0.0, 0.0]) && !u.contains([0.2, 0.2]));
     }
 
     #[test]

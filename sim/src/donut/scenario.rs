@@ -2,7 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::geometry::Aabb;
+use super::geometry::BoxUnion;
 use super::joint::PathPotential;
 
 /// The shipped default scenario, `sim/scenarios/donut.toml`.
@@ -12,8 +12,8 @@ pub const DEFAULT_SCENARIO: &str = include_str!("../../scenarios/donut.toml");
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ConstrainedScenario {
-    /// The feasible box (unseen by the planner).
-    pub feasible: Aabb,
+    /// The feasible set, a union of boxes (unseen by the planner).
+    pub feasible: BoxUnion,
 }
 
 /// Both Donut experiments' constraints.
@@ -40,9 +40,13 @@ impl DonutScenario {
     pub fn parse(text: &str, path: &str) -> Result<Self, ScenarioError> {
         let s: DonutScenario = toml::from_str(text).map_err(|source| ScenarioError::Parse { path: path.into(), source })?;
         let invalid = |field, reason: String| Err(ScenarioError::Invalid { path: path.into(), field, reason });
-        let f = &s.constrained.feasible;
-        if !(0..2).all(|d| f.lo[d].is_finite() && f.hi[d].is_finite() && f.lo[d] < f.hi[d]) {
-            return invalid("constrained.feasible", format!("needs finite lo < hi, got lo {:?} hi {:?}", f.lo, f.hi));
+        if s.constrained.feasible.0.is_empty() {
+            return invalid("constrained.feasible", "needs at least one box".into());
+        }
+        for f in &s.constrained.feasible.0 {
+            if !(0..2).all(|d| f.lo[d].is_finite() && f.hi[d].is_finite() && f.lo[d] < f.hi[d]) {
+                return invalid("constrained.feasible", format!("needs finite lo < hi, got lo {:?} hi {:?}", f.lo, f.hi));
+            }
         }
         if !(s.joint.lambda.is_finite() && s.joint.lambda > 0.0) {
             return invalid("joint.lambda", format!("must be a positive number, got {}", s.joint.lambda));
