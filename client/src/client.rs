@@ -1,0 +1,288 @@
+//! The controller's handle on a running sampler service.
+
+use std::collections::HashMap;
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use iceoryx2::node::Node;
+use iceoryx2::pending_response::PendingResponse;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::prelude::*;
+use jm2d_shared::Plan;
+use thiserror::Error;
+use tracing::debug;
+
+use crate::ipc::{EVENT_WAKE, IpcError, Names, PlanClient, event_open, ipc_err, plan_service};
+use crate::proto::{
+    ClientMessage, PlanOrder, ServiceReply, StatusReport, WireError, decode, encode,
+};
+
+/// Why a plan (or any call to the service) did not produce an answer.
+#[derive(Debug, Error)]
+pub enum ClientError {
+    /// No service of that name is running (its plan service does not exist).
+    #[error("no JM2D service named `{name}` is running")]
+    NoService { name: String },
+    /// The deadline passed before the answer arrived (locally or as judged by the service).
+    #[error("deadline passed before the plan was ready")]
+    DeadlinePassed,
+    /// The service refused the request; `reason` names the field and the limit.
+    #[error("request rejected: {reason}")]
+    Rejected { reason: String },
+    /// The service accepted the request but could not produce the plan.
+    #[error("plan failed: {reason}")]
+    Failed { reason: String },
+    /// The service went away while the request was outstanding.
+    #[error("the service disconnected while the request was outstanding")]
+    ServiceGone,
+    /// The ticket is not (or no longer) outstanding on this client.
+    #[error("unknown ticket {0}")]
+    UnknownTicket(u64),
+    /// The service answered something that does not fit the question.
+    #[error("unexpected reply: {0}")]
+    Protocol(String),
+    #[error(transparent)]
+    Ipc(#[from] IpcError),
+    #[error(transparent)]
+    Wire(#[from] WireError),
+}
+
+/// A submitted, not yet collected request.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct Ticket(pub u64);
+
+type PlanPending = PendingResponse<ipc::Service, [u8], (), [u8], ()>;
+
+struct Outstanding {
+    response: PlanPending,
+    deadline: Option<Instant>,
+}
+
+/// A connection to the sampler service `jm2d/{name}/`. Not `Send` (iceoryx2 `ipc` ports are
+/// bound to their thread): create one per controller thread.
+pub struct Client {
+    name: String,
+    _node: Node<ipc::Service>,
+    port: PlanClient,
+    wake: Notifier<ipc::Service>,
+    done: Listener<ipc::Service>,
+    outstanding: HashMap<u64, Outstanding>,
+    next_ticket: u64,
+}
+
+impl std::fmt::Debug for Client {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Client")
+            .field("name", &self.name)
+            .field("outstanding", &self.outstanding.len())
+            .finish()
+    }
+}
+
+fn unix_ms(at: Instant) -> u64 {
+    let now_i = Instant::now();
+    let now_s = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .unwrap_or_default();
+    let t = if at >= now_i {
+        now_s + (at - now_i)
+    } else {
+        now_s.saturating_sub(now_i - at)
+    };
+    t.as_millis() as u64
+}
+
+impl Client {
+    /// Connects to the service instance `name` (the `service_name` of its `service.toml`).
+    /// Fails with [`ClientError::NoService`] when none is running.
+    pub fn connect(name: &str) -> Result<Self, ClientError> {
+        let names = Names::new(name);
+        // A controller must keep its own Ctrl-C: iceoryx2 must not install signal handlers here.
+        let node = NodeBuilder::new()
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .map_err(ipc_err("create client node"))?;
+        // Remove what crashed processes left behind, so a dead service is not mistaken for a live one.
+        let _ = node.try_cleanup_dead_nodes();
+        let no_service = || ClientError::NoService {
+            name: name.to_string(),
+        };
+        let service = plan_service(&node, &names.plan()?, None)?.ok_or_else(no_service)?;
+        let port = service
+            .client_builder()
+            .initial_max_slice_len(4096)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .create()
+            .map_err(ipc_err("create plan client"))?;
+        let wake = event_open(&node, &names.sampler_events()?)?
+            .ok_or_else(no_service)?
+            .notifier_builder()
+            .create()
+            .map_err(ipc_err("create sampler notifier"))?;
+        let done = event_open(&node, &names.plan_done()?)?
+            .ok_or_else(no_service)?
+            .listener_builder()
+            .create()
+            .map_err(ipc_err("create plan-done listener"))?;
+        Ok(Self {
+            name: name.to_string(),
+            _node: node,
+            port,
+            wake,
+            done,
+            outstanding: HashMap::new(),
+            next_ticket: 1,
+        })
+    }
+
+    /// The instance name this client is connected to.
+    pub fn service_name(&self) -> &str {
+        &self.name
+    }
+
+    fn send(
+        &mut self,
+        msg: &ClientMessage,
+        deadline: Option<Instant>,
+    ) -> Result<Ticket, ClientError> {
+        let bytes = encode(msg)?;
+        let request = self
+            .port
+            .loan_slice_uninit(bytes.len())
+            .map_err(ipc_err("loan plan request"))?;
+        let request = request.write_from_slice(&bytes);
+        let response = request.send().map_err(ipc_err("send plan request"))?;
+        if response.number_of_server_connections() == 0 {
+            return Err(ClientError::NoService {
+                name: self.name.clone(),
+            });
+        }
+        self.wake
+            .notify_with_custom_event_id(EventId::new(EVENT_WAKE))
+            .map_err(ipc_err("wake the sampler"))?;
+        let t = self.next_ticket;
+        self.next_ticket += 1;
+        self.outstanding
+            .insert(t, Outstanding { response, deadline });
+        Ok(Ticket(t))
+    }
+
+    /// Submits a plan order without waiting. The deadline (if any) travels with the order and
+    /// the service stops working on it once it has passed.
+    pub fn submit(
+        &mut self,
+        mut order: PlanOrder,
+        deadline: Option<Instant>,
+    ) -> Result<Ticket, ClientError> {
+        if let Some(d) = deadline {
+            order.deadline_unix_ms = Some(unix_ms(d));
+        }
+        debug!(seed = order.request.seed, "submit plan");
+        self.send(&ClientMessage::Plan(Box::new(order)), deadline)
+    }
+
+    fn poll_reply(&mut self, ticket: Ticket) -> Result<Option<ServiceReply>, ClientError> {
+        let Some(out) = self.outstanding.get(&ticket.0) else {
+            return Err(ClientError::UnknownTicket(ticket.0));
+        };
+        if let Some(resp) = out.response.receive().map_err(ipc_err("receive reply"))? {
+            let reply: ServiceReply = decode(resp.payload())?;
+            drop(resp);
+            self.outstanding.remove(&ticket.0);
+            return Ok(Some(reply));
+        }
+        if out.deadline.is_some_and(|d| Instant::now() >= d) {
+            self.outstanding.remove(&ticket.0);
+            return Err(ClientError::DeadlinePassed);
+        }
+        if !out.response.is_connected() {
+            self.outstanding.remove(&ticket.0);
+            return Err(ClientError::ServiceGone);
+        }
+        Ok(None)
+    }
+
+    /// Non-blocking: the plan if it is ready, `None` if not yet.
+    pub fn poll(&mut self, ticket: Ticket) -> Result<Option<Plan>, ClientError> {
+        match self.poll_reply(ticket)? {
+            None => Ok(None),
+            Some(r) => plan_of(r).map(Some),
+        }
+    }
+
+    /// Blocks (sleeping on the service's plan-done event, no polling loop) until `ticket`'s
+    /// reply arrives, its deadline passes, or `timeout` elapses.
+    fn wait_reply(
+        &mut self,
+        ticket: Ticket,
+        timeout: Option<Instant>,
+    ) -> Result<ServiceReply, ClientError> {
+        loop {
+            if let Some(r) = self.poll_reply(ticket)? {
+                return Ok(r);
+            }
+            let dl = self
+                .outstanding
+                .get(&ticket.0)
+                .and_then(|o| o.deadline)
+                .into_iter()
+                .chain(timeout)
+                .min();
+            let wait = match dl {
+                Some(d) => d.saturating_duration_since(Instant::now()),
+                None => Duration::from_secs(1),
+            };
+            if timeout.is_some_and(|t| Instant::now() >= t) {
+                self.outstanding.remove(&ticket.0);
+                return Err(ClientError::DeadlinePassed);
+            }
+            // Wakes on any client's answer; the 1 s cap re-checks the connection.
+            self.done
+                .timed_wait(|_| {}, wait.min(Duration::from_secs(1)))
+                .map_err(ipc_err("wait for plan-done"))?;
+        }
+    }
+
+    /// Blocks until the plan of `ticket` is ready.
+    pub fn wait(&mut self, ticket: Ticket) -> Result<Plan, ClientError> {
+        plan_of(self.wait_reply(ticket, None)?)
+    }
+
+    /// Blocking plan: submits `order` and waits until the plan arrives or `deadline` passes.
+    pub fn plan(&mut self, order: PlanOrder, deadline: Instant) -> Result<Plan, ClientError> {
+        let t = self.submit(order, Some(deadline))?;
+        self.wait(t)
+    }
+
+    /// The service's workers, their state, and the requests in flight.
+    pub fn status(&mut self, timeout: Duration) -> Result<StatusReport, ClientError> {
+        let t = self.send(&ClientMessage::Status, None)?;
+        match self.wait_reply(t, Some(Instant::now() + timeout))? {
+            ServiceReply::Status(s) => Ok(*s),
+            other => Err(ClientError::Protocol(format!("{other:?}"))),
+        }
+    }
+
+    /// Asks the service to shut down (workers stopped, shared memory removed).
+    pub fn request_shutdown(&mut self, timeout: Duration) -> Result<(), ClientError> {
+        let t = self.send(&ClientMessage::Shutdown, None)?;
+        match self.wait_reply(t, Some(Instant::now() + timeout)) {
+            Ok(ServiceReply::ShuttingDown) | Err(ClientError::ServiceGone) => Ok(()),
+            Ok(other) => Err(ClientError::Protocol(format!("{other:?}"))),
+            Err(e) => Err(e),
+        }
+    }
+}
+
+fn plan_of(reply: ServiceReply) -> Result<Plan, ClientError> {
+    match reply {
+        ServiceReply::Plan(p) => Ok(*p),
+        ServiceReply::Rejected { reason } => Err(ClientError::Rejected { reason }),
+        ServiceReply::DeadlinePassed => Err(ClientError::DeadlinePassed),
+        ServiceReply::Failed { reason } => Err(ClientError::Failed { reason }),
+        ServiceReply::ShuttingDown => Err(ClientError::Failed {
+            reason: "the service is shutting down".into(),
+        }),
+        other => Err(ClientError::Protocol(format!("{other:?}"))),
+    }
+}

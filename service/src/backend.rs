@@ -1,0 +1,229 @@
+//! [`ServiceBackend`]: the [`StepBackend`] the sampler threads run `Jm2dSampler` over. Every step's
+//! chain blocks and pair blocks go to the dispatcher, which runs them on the worker processes.
+//! Same sampler code as in-process, same [`ChainJob`](jm2d_shared::ChainJob)s, so the same plan.
+
+use std::sync::Arc;
+use std::sync::mpsc::{self, RecvTimeoutError, Sender};
+use std::time::Instant;
+
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::prelude::*;
+use jm2d_client::ipc::{EVENT_WAKE, fnv1a};
+use jm2d_shared::backend::{StepBackend, StepInput};
+use jm2d_shared::chain::ChainSpec;
+use jm2d_shared::{NoiseSchedule, SampleError};
+use thiserror::Error;
+
+use crate::dispatch::messages::{
+    EvalWork, JobFailure, ModelInfo, StepOutcome, StepWork, ToDispatcher,
+};
+
+/// Why the service backend could not produce a step (carried in [`SampleError::Backend`]).
+#[derive(Debug, Clone, PartialEq, Eq, Error)]
+pub enum BackendError {
+    #[error("deadline passed")]
+    Deadline,
+    #[error("{0}")]
+    Rejected(String),
+    #[error("{0}")]
+    Failed(String),
+    #[error("the dispatcher is gone (service shutting down)")]
+    Disconnected,
+}
+
+/// The channel to the dispatcher plus the event that wakes it.
+pub struct DispatchLink {
+    pub tx: Sender<ToDispatcher>,
+    pub wake: Notifier<ipc::Service>,
+}
+
+impl std::fmt::Debug for DispatchLink {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("DispatchLink")
+    }
+}
+
+impl DispatchLink {
+    pub fn send(&self, msg: ToDispatcher) -> Result<(), BackendError> {
+        self.tx.send(msg).map_err(|_| BackendError::Disconnected)?;
+        self.wake
+            .notify_with_custom_event_id(EventId::new(EVENT_WAKE))
+            .map_err(|_| BackendError::Disconnected)?;
+        Ok(())
+    }
+}
+
+/// The IPC step backend of one request.
+#[derive(Debug)]
+pub struct ServiceBackend<'a> {
+    link: &'a DispatchLink,
+    request_id: u64,
+    x_dim: usize,
+    k_dim: usize,
+    cond_dim: usize,
+    schedule: NoiseSchedule,
+    chain_block: usize,
+    context: Arc<Vec<u8>>,
+    context_hash: u64,
+    deadline: Option<Instant>,
+    cond: Option<Arc<Vec<f32>>>,
+    buffers: (Vec<f32>, Vec<f64>),
+}
+
+fn backend_err(e: BackendError) -> SampleError {
+    SampleError::Backend(Box::new(e))
+}
+
+impl<'a> ServiceBackend<'a> {
+    pub fn new(
+        link: &'a DispatchLink,
+        request_id: u64,
+        info: &ModelInfo,
+        k_dim: usize,
+        chain_block: usize,
+        context: Vec<u8>,
+        deadline: Option<Instant>,
+    ) -> Self {
+        let context_hash = fnv1a(&context);
+        Self {
+            link,
+            request_id,
+            x_dim: info.x_dim,
+            k_dim,
+            cond_dim: info.cond_dim,
+            schedule: info.schedule.clone(),
+            chain_block: chain_block.max(1),
+            context: Arc::new(context),
+            context_hash,
+            deadline,
+            cond: None,
+            buffers: (Vec::new(), Vec::new()),
+        }
+    }
+
+    fn check_deadline(&self) -> Result<(), SampleError> {
+        match self.deadline {
+            Some(d) if Instant::now() >= d => Err(backend_err(BackendError::Deadline)),
+            _ => Ok(()),
+        }
+    }
+
+    /// Sends a work and sleeps until its outcome (or the deadline).
+    fn round_trip(
+        &mut self,
+        make: impl FnOnce(Sender<StepOutcome>) -> ToDispatcher,
+    ) -> Result<StepOutcome, SampleError> {
+        self.check_deadline()?;
+        let (tx, rx) = mpsc::channel();
+        self.link.send(make(tx)).map_err(backend_err)?;
+        let outcome = match self.deadline {
+            Some(d) => rx
+                .recv_timeout(d.saturating_duration_since(Instant::now()))
+                .map_err(|e| match e {
+                    RecvTimeoutError::Timeout => backend_err(BackendError::Deadline),
+                    RecvTimeoutError::Disconnected => backend_err(BackendError::Disconnected),
+                })?,
+            None => rx
+                .recv()
+                .map_err(|_| backend_err(BackendError::Disconnected))?,
+        };
+        match &outcome.result {
+            Ok(()) => Ok(outcome),
+            Err(JobFailure::Deadline) => Err(backend_err(BackendError::Deadline)),
+            Err(JobFailure::Rejected(m)) => Err(backend_err(BackendError::Rejected(m.clone()))),
+            Err(JobFailure::Failed(m)) => Err(backend_err(BackendError::Failed(m.clone()))),
+        }
+    }
+}
+
+impl StepBackend for ServiceBackend<'_> {
+    fn x_dim(&self) -> usize {
+        self.x_dim
+    }
+    fn k_dim(&self) -> usize {
+        self.k_dim
+    }
+    fn cond_dim(&self) -> usize {
+        self.cond_dim
+    }
+    fn train_schedule(&self) -> &NoiseSchedule {
+        &self.schedule
+    }
+
+    fn candidates(
+        &mut self,
+        spec: &ChainSpec,
+        input: &StepInput<'_>,
+        x_hat: &mut [f32],
+        log_w: &mut [f64],
+    ) -> Result<(), SampleError> {
+        let cond = match &self.cond {
+            Some(c) if c.as_slice() == input.cond => c.clone(),
+            _ => {
+                let c = Arc::new(input.cond.to_vec());
+                self.cond = Some(c.clone());
+                c
+            }
+        };
+        let (mut xb, mut lb) = std::mem::take(&mut self.buffers);
+        xb.clear();
+        xb.resize(x_hat.len(), 0.0);
+        lb.clear();
+        lb.resize(log_w.len(), 0.0);
+        let work = StepWork {
+            request_id: self.request_id,
+            spec: Arc::new(spec.clone()),
+            seed: input.seed,
+            step: input.step,
+            particles: input.particles,
+            n_chains: input.n_chains,
+            n_k: input.n_k,
+            x_dim: self.x_dim,
+            k_dim: self.k_dim,
+            chain_block: self.chain_block,
+            x_noisy: input.x_noisy.to_vec(),
+            cond,
+            k_hat: input.k_hat.to_vec(),
+            context: self.context.clone(),
+            context_hash: self.context_hash,
+            deadline: self.deadline,
+            x_hat: xb,
+            log_w: lb,
+            reply: mpsc::channel().0,
+        };
+        let out =
+            self.round_trip(|tx| ToDispatcher::Step(Box::new(StepWork { reply: tx, ..work })))?;
+        x_hat.copy_from_slice(&out.x_hat);
+        log_w.copy_from_slice(&out.log_w);
+        self.buffers = (out.x_hat, out.log_w);
+        Ok(())
+    }
+
+    fn evaluate(
+        &mut self,
+        xs: &[f32],
+        nx: usize,
+        ks: &[f32],
+        nk: usize,
+        out: &mut [f64],
+    ) -> Result<(), SampleError> {
+        let work = EvalWork {
+            request_id: self.request_id,
+            xs: xs.to_vec(),
+            nx,
+            ks: ks.to_vec(),
+            nk,
+            x_dim: self.x_dim,
+            k_dim: self.k_dim,
+            context: self.context.clone(),
+            context_hash: self.context_hash,
+            deadline: self.deadline,
+            out: vec![0.0; nx * nk],
+            reply: mpsc::channel().0,
+        };
+        let o =
+            self.round_trip(|tx| ToDispatcher::Eval(Box::new(EvalWork { reply: tx, ..work })))?;
+        out.copy_from_slice(&o.log_w);
+        Ok(())
+    }
+}

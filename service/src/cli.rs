@@ -1,0 +1,130 @@
+//! The `jm2d-service` command line.
+
+use std::ffi::OsString;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use jm2d_client::{Client, DenoiserWorker, EvaluatorWorker, ServiceConfig, WorkerArgs};
+use tracing_subscriber::EnvFilter;
+
+use crate::bench::{BenchArgs, run_bench};
+use crate::demo::demo_factory;
+use crate::dispatch::serve;
+use crate::model::load_denoiser;
+
+/// JM2D sampler service: the sampler process, its workers, status and benchmark.
+#[derive(Debug, Parser)]
+#[command(name = "jm2d-service", version, about)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Run the sampler service with its denoiser and evaluator worker pools until SIGINT/SIGTERM.
+    Serve {
+        /// The service configuration (TOML; unknown keys are rejected). Without it, the defaults.
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
+    /// Serve a denoiser model as a worker (started by `serve`; the pool's command line).
+    DenoiserWorker {
+        /// Model file: `.toml`/`.json` exact GMM model, or `.safetensors` network.
+        #[arg(long)]
+        model: PathBuf,
+        #[command(flatten)]
+        worker: WorkerArgs,
+    },
+    /// Serve the built-in demonstration potential as an evaluator worker (started by `serve`).
+    DemoEvaluator {
+        #[command(flatten)]
+        worker: WorkerArgs,
+    },
+    /// Print the workers, their state and the requests in flight of a running service.
+    Status {
+        /// The instance name (`service_name` in its config).
+        #[arg(long, default_value = "default")]
+        name: String,
+        /// Print JSON instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Plan latency in-process vs through the service, same total threads (not a timed test).
+    Bench(BenchArgs),
+}
+
+fn init_tracing() {
+    // iceoryx2 warns in every process that it runs with its built-in defaults: not news.
+    let filter = EnvFilter::try_from_env("JM2D_LOG")
+        .unwrap_or_else(|_| EnvFilter::new("info,iceoryx2_bb_loggers=error"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
+}
+
+/// The `main` of `jm2d-service` (and of any binary that wants the same commands).
+pub fn run<I, T>(args: I) -> anyhow::Result<()>
+where
+    I: IntoIterator<Item = T>,
+    T: Into<OsString> + Clone,
+{
+    let cli = Cli::parse_from(args);
+    init_tracing();
+    match cli.command {
+        Command::Serve { config } => {
+            let cfg = match config {
+                Some(p) => ServiceConfig::load(&p)?,
+                None => ServiceConfig::default(),
+            };
+            serve(cfg)?;
+        }
+        Command::DenoiserWorker { model, worker } => {
+            let d = load_denoiser(&model)?;
+            DenoiserWorker::new(d).run(&worker)?;
+        }
+        Command::DemoEvaluator { worker } => {
+            EvaluatorWorker::new(demo_factory).run(&worker)?;
+        }
+        Command::Status { name, json } => {
+            let mut c = Client::connect(&name)?;
+            let s = c.status(Duration::from_secs(5)).context("status request")?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&s)?);
+            } else {
+                println!(
+                    "service `{}` (pid {}), model x_dim {} cond_dim {}, {} plans answered",
+                    s.service_name, s.pid, s.x_dim, s.cond_dim, s.plans_answered
+                );
+                println!(
+                    "{:<10} {:>5} {:>8} {:<11} {:>8} {:>10}",
+                    "pool", "index", "pid", "state", "restarts", "jobs"
+                );
+                for w in &s.workers {
+                    let pid = w.pid.map_or("-".to_string(), |p| p.to_string());
+                    println!(
+                        "{:<10} {:>5} {:>8} {:<11} {:>8} {:>10}",
+                        w.pool, w.index, pid, w.state, w.restarts, w.jobs_done
+                    );
+                }
+                println!(
+                    "queued: {} chain jobs, {} pair jobs; {} requests in flight",
+                    s.queued_chain_jobs,
+                    s.queued_pair_jobs,
+                    s.in_flight.len()
+                );
+                for r in &s.in_flight {
+                    println!(
+                        "  request {} seed {} particles {} for {} ms",
+                        r.request_id, r.seed, r.particles, r.age_ms
+                    );
+                }
+            }
+        }
+        Command::Bench(args) => run_bench(&args)?,
+    }
+    Ok(())
+}

@@ -1,0 +1,106 @@
+//! What sampler threads and the dispatcher thread say to each other (in-process channels; only
+//! the dispatcher touches iceoryx2 worker ports, which are bound to their thread).
+
+use std::sync::Arc;
+use std::sync::mpsc::Sender;
+use std::time::Instant;
+
+use jm2d_client::PlanOrder;
+use jm2d_client::proto::ServiceReply;
+use jm2d_shared::chain::ChainSpec;
+use jm2d_shared::{Jm2dConfig, NoiseSchedule};
+
+/// Why a step's jobs did not all succeed.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum JobFailure {
+    /// A worker refused the job's input (the request is rejected with this reason).
+    Rejected(String),
+    /// A worker failed, or a job's worker died `max_job_attempts` times.
+    Failed(String),
+    /// The request's deadline passed while its jobs were queued.
+    Deadline,
+}
+
+/// One outer step of one request: all its chain blocks and pair blocks.
+#[derive(Debug)]
+pub struct StepWork {
+    pub request_id: u64,
+    pub spec: Arc<ChainSpec>,
+    pub seed: u64,
+    pub step: usize,
+    pub particles: usize,
+    pub n_chains: usize,
+    pub n_k: usize,
+    pub x_dim: usize,
+    pub k_dim: usize,
+    pub chain_block: usize,
+    /// B × x_dim.
+    pub x_noisy: Vec<f32>,
+    /// cond_dim.
+    pub cond: Arc<Vec<f32>>,
+    /// B × N_K × k_dim.
+    pub k_hat: Vec<f32>,
+    pub context: Arc<Vec<u8>>,
+    pub context_hash: u64,
+    pub deadline: Option<Instant>,
+    /// Output B × N × x_dim (filled by the dispatcher from the workers' replies).
+    pub x_hat: Vec<f32>,
+    /// Output B × N × N_K.
+    pub log_w: Vec<f64>,
+    pub reply: Sender<StepOutcome>,
+}
+
+/// A single block of pairs (final feasibility check, repair).
+#[derive(Debug)]
+pub struct EvalWork {
+    pub request_id: u64,
+    pub xs: Vec<f32>,
+    pub nx: usize,
+    pub ks: Vec<f32>,
+    pub nk: usize,
+    pub x_dim: usize,
+    pub k_dim: usize,
+    pub context: Arc<Vec<u8>>,
+    pub context_hash: u64,
+    pub deadline: Option<Instant>,
+    /// Output nx × nk.
+    pub out: Vec<f64>,
+    pub reply: Sender<StepOutcome>,
+}
+
+/// The buffers of a finished work come back with its result.
+#[derive(Debug)]
+pub struct StepOutcome {
+    pub result: Result<(), JobFailure>,
+    pub x_hat: Vec<f32>,
+    pub log_w: Vec<f64>,
+}
+
+/// The model the denoiser pool serves (reported by its workers).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModelInfo {
+    pub x_dim: usize,
+    pub cond_dim: usize,
+    pub schedule: NoiseSchedule,
+}
+
+/// A request handed to a sampler thread.
+#[derive(Debug)]
+pub struct PlanJob {
+    pub request_id: u64,
+    pub order: Box<PlanOrder>,
+    pub info: ModelInfo,
+    pub defaults: Jm2dConfig,
+    pub deadline: Option<Instant>,
+}
+
+/// Sampler thread → dispatcher.
+#[derive(Debug)]
+pub enum ToDispatcher {
+    Step(Box<StepWork>),
+    Eval(Box<EvalWork>),
+    PlanDone {
+        request_id: u64,
+        reply: Box<ServiceReply>,
+    },
+}

@@ -1,0 +1,3 @@
+fn main() -> anyhow::Result<()> {
+    jm2d_service::cli::run(std::env::args_os())
+}

@@ -1,0 +1,152 @@
+//! Sampler threads: each runs one request at a time through `Jm2dSampler<ServiceBackend>`.
+
+use std::sync::mpsc::{Receiver, Sender};
+use std::sync::{Arc, Mutex};
+
+use iceoryx2::prelude::*;
+use jm2d_client::Limits;
+use jm2d_client::ipc::{ChainLayout, IpcError, Names, PairLayout, event_open, ipc_err};
+use jm2d_client::proto::ServiceReply;
+use jm2d_shared::{Jm2dConfig, Jm2dSampler, SampleError};
+use tracing::{info, info_span, warn};
+
+use crate::backend::{BackendError, DispatchLink, ServiceBackend};
+use crate::dispatch::messages::{PlanJob, ToDispatcher};
+
+/// Checks a request against the service's limits (what every job message of it will be checked
+/// against too); the reason names the field and the limit.
+pub fn check_limits(cfg: &Jm2dConfig, job: &PlanJob, limits: &Limits) -> Result<(), String> {
+    let o = &job.order;
+    let over = |field: &str, v: usize, max: usize| {
+        if v > max {
+            Err(format!("`{field}` = {v} is over the service limit {max}"))
+        } else {
+            Ok(())
+        }
+    };
+    over("particles", o.request.particles, limits.max_particles)?;
+    over("n_chains", cfg.n_chains, limits.max_chains)?;
+    over("chain_block", cfg.chain_block, limits.max_chains)?;
+    over("n_k", cfg.n_k, limits.max_n_k)?;
+    over("steps", cfg.steps, limits.max_steps)?;
+    over("k_dim", o.k_dim, limits.max_dim)?;
+    over("context", o.context.len(), limits.max_context_bytes)?;
+    let (xd, cd, kd) = (job.info.x_dim, job.info.cond_dim, o.k_dim);
+    let block = cfg.chain_block.min(cfg.n_chains);
+    let levels = cfg.steps * cfg.inner_substeps.max(1) + 1;
+    let chain_req = ChainLayout::new(levels, xd, cd).total;
+    let pair_req = PairLayout::new(o.context.len(), block * xd, cfg.n_k * kd).total;
+    let replies = [block * xd * 4, block * cfg.n_k * 8];
+    let biggest = chain_req.max(pair_req).max(replies[0]).max(replies[1]);
+    over(
+        "chain_block × (x_dim, n_k) job size in bytes (limits.max_request_bytes)",
+        biggest,
+        limits.max_request_bytes,
+    )?;
+    Ok(())
+}
+
+/// Runs one request; every outcome becomes a reply.
+pub fn run_plan(link: &DispatchLink, job: PlanJob, limits: &Limits) -> ServiceReply {
+    let span = info_span!(
+        "request",
+        id = job.request_id,
+        seed = job.order.request.seed
+    );
+    let _e = span.enter();
+    let cfg = job
+        .order
+        .config
+        .clone()
+        .unwrap_or_else(|| job.defaults.clone());
+    if let Err(reason) = check_limits(&cfg, &job, limits) {
+        return ServiceReply::Rejected { reason };
+    }
+    let backend = ServiceBackend::new(
+        link,
+        job.request_id,
+        &job.info,
+        job.order.k_dim,
+        cfg.chain_block,
+        job.order.context.clone(),
+        job.deadline,
+    );
+    let mut sampler = match Jm2dSampler::new(backend, cfg) {
+        Ok(s) => s,
+        Err(e) => {
+            return ServiceReply::Rejected {
+                reason: e.to_string(),
+            };
+        }
+    };
+    match sampler.sample(&job.order.request) {
+        Ok(plan) => ServiceReply::Plan(Box::new(plan)),
+        Err(SampleError::Config(e)) => ServiceReply::Rejected {
+            reason: e.to_string(),
+        },
+        Err(SampleError::Backend(e)) => match e.downcast_ref::<BackendError>() {
+            Some(BackendError::Deadline) => ServiceReply::DeadlinePassed,
+            Some(BackendError::Rejected(m)) => ServiceReply::Rejected { reason: m.clone() },
+            Some(other) => ServiceReply::Failed {
+                reason: other.to_string(),
+            },
+            None => ServiceReply::Failed {
+                reason: e.to_string(),
+            },
+        },
+        Err(e) => ServiceReply::Failed {
+            reason: e.to_string(),
+        },
+    }
+}
+
+/// The body of a sampler thread: take requests until the dispatcher closes the queue.
+pub fn sampler_thread(
+    index: usize,
+    names: Names,
+    jobs: Arc<Mutex<Receiver<PlanJob>>>,
+    tx: Sender<ToDispatcher>,
+    limits: Limits,
+) -> Result<(), IpcError> {
+    // Own node and notifier: iceoryx2 `ipc` ports are bound to their thread.
+    let node = NodeBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .map_err(ipc_err("create sampler-thread node"))?;
+    let wake = event_open(&node, &names.sampler_events()?)?
+        .ok_or_else(|| IpcError {
+            context: "sampler thread".into(),
+            detail: "sampler event service missing".into(),
+        })?
+        .notifier_builder()
+        .create()
+        .map_err(ipc_err("create sampler-thread notifier"))?;
+    let link = DispatchLink { tx, wake };
+    loop {
+        let job = {
+            let Ok(rx) = jobs.lock() else {
+                break;
+            };
+            match rx.recv() {
+                Ok(j) => j,
+                Err(_) => break,
+            }
+        };
+        let request_id = job.request_id;
+        let reply = run_plan(&link, job, &limits);
+        if let ServiceReply::Failed { reason } = &reply {
+            warn!(request_id, %reason, "plan failed");
+        }
+        if link
+            .send(ToDispatcher::PlanDone {
+                request_id,
+                reply: Box::new(reply),
+            })
+            .is_err()
+        {
+            break;
+        }
+    }
+    info!(index, "sampler thread exits");
+    Ok(())
+}

@@ -1,0 +1,249 @@
+//! Cross-process tests: they start the real service binary (which spawns the real denoiser
+//! workers) and the tests' own evaluator binary, and compare with the in-process engine.
+
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use jm2d_client::{Client, ClientError, PlanOrder};
+use jm2d_shared::{InProcessBackend, Jm2dConfig, Jm2dSampler, Plan, PlanRequest};
+use jm2d_tests::{
+    TestPotential, alive, services_of, start, test_config, test_context, test_model, unique_name,
+};
+
+const SERVICE: &str = env!("CARGO_BIN_EXE_jm2d-test-service");
+const EVALUATOR: &str = env!("CARGO_BIN_EXE_jm2d-test-evaluator");
+
+fn small_config(chain_block: usize) -> Jm2dConfig {
+    Jm2dConfig {
+        steps: 8,
+        n_chains: 12,
+        n_k: 10,
+        chain_block,
+        ..Jm2dConfig::default()
+    }
+}
+
+fn order(seed: u64, particles: usize, cfg: &Jm2dConfig) -> PlanOrder {
+    PlanOrder {
+        request: PlanRequest {
+            seed,
+            particles,
+            cond: vec![],
+        },
+        config: Some(cfg.clone()),
+        k_dim: 2,
+        context: test_context().encode(),
+        deadline_unix_ms: None,
+    }
+}
+
+fn in_process(seed: u64, particles: usize, cfg: &Jm2dConfig) -> Plan {
+    let denoiser = test_model().denoiser().unwrap();
+    let potential = TestPotential {
+        ctx: test_context(),
+    };
+    let backend = InProcessBackend::new(&denoiser, &potential, cfg.chain_block);
+    let mut s = Jm2dSampler::new(backend, cfg.clone()).unwrap();
+    s.sample(&PlanRequest {
+        seed,
+        particles,
+        cond: vec![],
+    })
+    .unwrap()
+}
+
+fn deadline() -> Instant {
+    Instant::now() + Duration::from_secs(60)
+}
+
+#[test]
+fn service_returns_the_in_process_plan_for_any_pools_and_block_size() {
+    for (d, e, block) in [(1, 1, 16), (2, 1, 5), (1, 2, 3), (2, 2, 1)] {
+        let name = unique_name(&format!("same-{d}-{e}-{block}"));
+        let service = start(SERVICE, &test_config(&name, EVALUATOR, d, e));
+        let mut client = service.connect().unwrap();
+        for seed in [3u64, 11] {
+            let cfg = small_config(block);
+            let via = client.plan(order(seed, 3, &cfg), deadline()).unwrap();
+            // The in-process reference with a different block size: blocking must not matter.
+            let reference = in_process(seed, 3, &small_config(4));
+            assert_eq!(via, reference, "D={d} E={e} block={block} seed={seed}");
+            assert!(
+                via.log_weight.iter().any(|w| w.is_finite()),
+                "test scenario should have feasible plans"
+            );
+        }
+    }
+}
+
+#[test]
+fn several_requests_in_flight_are_answered_and_each_matches() {
+    let name = unique_name("inflight");
+    let mut cfg = test_config(&name, EVALUATOR, 2, 2);
+    cfg.max_in_flight = 3;
+    let service = start(SERVICE, &cfg);
+    let mut client = service.connect().unwrap();
+    let sc = small_config(4);
+    let tickets: Vec<_> = (0..4u64)
+        .map(|seed| {
+            (
+                seed,
+                client
+                    .submit(order(seed, 2, &sc), Some(deadline()))
+                    .unwrap(),
+            )
+        })
+        .collect();
+    // Non-blocking poll of a fresh request: not ready yet, or ready; never an error.
+    let _ = client.poll(tickets[0].1).unwrap();
+    for (seed, t) in tickets {
+        let plan = client.wait(t).unwrap();
+        assert_eq!(plan, in_process(seed, 2, &sc), "seed {seed}");
+    }
+    let status = client.status(Duration::from_secs(5)).unwrap();
+    assert_eq!(status.workers.len(), 4);
+    assert!(status.in_flight.is_empty());
+    assert!(status.plans_answered >= 4);
+}
+
+#[test]
+fn a_killed_worker_is_restarted_and_the_request_still_answered() {
+    let name = unique_name("kill");
+    let service = start(SERVICE, &test_config(&name, EVALUATOR, 1, 1));
+    let mut client = service.connect().unwrap();
+    // Large enough that the plan runs for a while on one denoiser.
+    let cfg = Jm2dConfig {
+        steps: 25,
+        n_chains: 128,
+        n_k: 32,
+        chain_block: 8,
+        ..Jm2dConfig::default()
+    };
+    let reference = in_process(5, 1, &cfg);
+    for pool in ["denoiser", "evaluator"] {
+        let before = client.status(Duration::from_secs(5)).unwrap();
+        let victim = before.workers.iter().find(|w| w.pool == pool).unwrap();
+        let pid = victim.pid.unwrap();
+        let t = client.submit(order(5, 1, &cfg), Some(deadline())).unwrap();
+        std::thread::sleep(Duration::from_millis(30));
+        let killed = Command::new("kill")
+            .args(["-9", &pid.to_string()])
+            .status()
+            .unwrap();
+        assert!(killed.success());
+        let plan = client.wait(t).unwrap();
+        assert_eq!(plan, reference, "after killing the {pool}");
+        let after = client.status(Duration::from_secs(5)).unwrap();
+        let w = after.workers.iter().find(|w| w.pool == pool).unwrap();
+        assert_eq!(w.restarts, victim.restarts + 1, "{pool} restarted once");
+        assert_ne!(w.pid, Some(pid));
+        assert!(!alive(pid));
+    }
+    // And the service keeps answering.
+    let again = client.plan(order(5, 1, &cfg), deadline()).unwrap();
+    assert_eq!(again, reference);
+}
+
+fn rejected(r: Result<Plan, ClientError>) -> String {
+    match r {
+        Err(ClientError::Rejected { reason }) => reason,
+        other => panic!("expected a rejection, got {other:?}"),
+    }
+}
+
+#[test]
+fn bad_requests_are_rejected_with_a_reason_naming_the_field() {
+    let name = unique_name("reject");
+    let service = start(SERVICE, &test_config(&name, EVALUATOR, 1, 1));
+    let mut client = service.connect().unwrap();
+    let good = small_config(4);
+
+    let zero = Jm2dConfig {
+        n_chains: 0,
+        ..good.clone()
+    };
+    let r = rejected(client.plan(order(1, 1, &zero), deadline()));
+    assert!(r.contains("n_chains"), "{r}");
+
+    let mut o = order(1, 1, &good);
+    o.request.cond = vec![1.0];
+    let r = rejected(client.plan(o, deadline()));
+    assert!(r.contains("cond"), "{r}");
+
+    let mut o = order(1, 1, &good);
+    o.k_dim = 3;
+    let r = rejected(client.plan(o, deadline()));
+    assert!(r.contains("k_dim"), "{r}");
+
+    let r = rejected(client.plan(order(1, 100_000, &good), deadline()));
+    assert!(r.contains("particles"), "{r}");
+
+    let mut o = order(1, 1, &good);
+    o.context = vec![1, 2, 3];
+    let r = rejected(client.plan(o, deadline()));
+    assert!(r.contains("context"), "{r}");
+
+    let big_block = Jm2dConfig {
+        chain_block: 1 << 20,
+        ..good.clone()
+    };
+    let r = rejected(client.plan(order(1, 1, &big_block), deadline()));
+    assert!(r.contains("chain_block"), "{r}");
+
+    // A deadline already passed is reported as such, not as a plan.
+    let past = Instant::now();
+    match client.plan(order(1, 1, &good), past) {
+        Err(ClientError::DeadlinePassed) => {}
+        other => panic!("expected DeadlinePassed, got {other:?}"),
+    }
+    // The service is still fine afterwards.
+    let plan = client.plan(order(1, 1, &good), deadline()).unwrap();
+    assert_eq!(plan, in_process(1, 1, &good));
+}
+
+#[test]
+fn no_service_is_a_typed_error() {
+    match Client::connect(&unique_name("nobody-home")) {
+        Err(ClientError::NoService { name }) => assert!(name.contains("nobody-home")),
+        other => panic!("expected NoService, got {other:?}"),
+    }
+}
+
+#[test]
+fn sigterm_stops_workers_and_leaves_no_shared_memory() {
+    let name = unique_name("sigterm");
+    let service = start(SERVICE, &test_config(&name, EVALUATOR, 2, 1));
+    let mut client = service.connect().unwrap();
+    let cfg = small_config(4);
+    client.plan(order(2, 1, &cfg), deadline()).unwrap();
+    let status = client.status(Duration::from_secs(5)).unwrap();
+    let pids: Vec<u32> = status.workers.iter().filter_map(|w| w.pid).collect();
+    assert_eq!(pids.len(), 3);
+    assert!(!services_of(&name).is_empty());
+    drop(client);
+    let pid = service.pid().unwrap();
+    let term = Command::new("kill")
+        .args(["-TERM", &pid.to_string()])
+        .status()
+        .unwrap();
+    assert!(term.success());
+    let exit = service.shutdown(Duration::from_secs(10)).unwrap();
+    assert!(exit.success(), "service exit status {exit}");
+    for p in pids {
+        assert!(!alive(p), "worker {p} still alive");
+    }
+    assert_eq!(services_of(&name), Vec::<String>::new());
+    assert!(matches!(
+        Client::connect(&name),
+        Err(ClientError::NoService { .. })
+    ));
+}
+
+#[test]
+fn shutdown_request_on_drop_leaves_no_shared_memory() {
+    let name = unique_name("drop");
+    let service = start(SERVICE, &test_config(&name, EVALUATOR, 1, 1));
+    assert!(!services_of(&name).is_empty());
+    drop(service);
+    assert_eq!(services_of(&name), Vec::<String>::new());
+}
