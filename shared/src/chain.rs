@@ -66,6 +66,9 @@ pub struct ChainJob {
     pub chain_count: usize,
 }
 
+/// A hook run after every reverse step with (level reached, rows); projection baselines use it.
+pub type AfterStep<'a> = &'a mut dyn FnMut(usize, &mut [f32]) -> Result<(), DenoiseError>;
+
 /// Scratch rows for [`denoise_rows`], reused across calls of one job.
 #[derive(Debug, Default)]
 pub struct ChainScratch {
@@ -190,7 +193,7 @@ pub fn denoise_rows<D: Denoiser + ?Sized>(
     cond: &[f32],
     rngs: &mut [ChaCha8Rng],
     scratch: &mut ChainScratch,
-    after_step: &mut dyn FnMut(usize, &mut [f32]) -> Result<(), DenoiseError>,
+    after_step: AfterStep<'_>,
 ) -> Result<(), DenoiseError> {
     let dim = denoiser.x_dim();
     if dim == 0 {

@@ -25,7 +25,14 @@ impl Potential for GaussianCoupling {
     fn k_dim(&self) -> usize {
         self.dim
     }
-    fn log_weights(&self, xs: &[f32], nx: usize, ks: &[f32], nk: usize, out: &mut [f64]) -> Result<(), PotentialError> {
+    fn log_weights(
+        &self,
+        xs: &[f32],
+        nx: usize,
+        ks: &[f32],
+        nk: usize,
+        out: &mut [f64],
+    ) -> Result<(), PotentialError> {
         check_pair_shapes(self, xs, ks, out, nx, nk)?;
         let d = self.dim;
         for j in 0..nx {
@@ -46,11 +53,17 @@ impl Potential for GaussianCoupling {
 
 /// A one-component "mixture": p_θ(x) = N(μ, σ² I).
 pub fn gaussian_prior(dim: usize, mean: f64, std: f64) -> Gmm {
-    Gmm::new(vec![Component { weight: 1.0, mean: vec![mean; dim], std }]).expect("valid")
+    Gmm::new(vec![Component {
+        weight: 1.0,
+        mean: vec![mean; dim],
+        std,
+    }])
+    .expect("valid")
 }
 
 /// A backend whose clean candidates are *exact* posterior draws p_θ(x0 | x_i) of a GMM prior, so
 /// that the only approximation left is the importance-sampling estimator under test.
+#[derive(Debug)]
 pub struct ExactPosteriorBackend<'a, P> {
     pub gmm: Gmm,
     pub schedule: NoiseSchedule,
@@ -70,26 +83,46 @@ impl<P: Potential> StepBackend for ExactPosteriorBackend<'_, P> {
     fn train_schedule(&self) -> &NoiseSchedule {
         &self.schedule
     }
-    fn candidates(&mut self, spec: &ChainSpec, input: &StepInput<'_>, x_hat: &mut [f32], log_w: &mut [f64]) -> Result<(), SampleError> {
+    fn candidates(
+        &mut self,
+        spec: &ChainSpec,
+        input: &StepInput<'_>,
+        x_hat: &mut [f32],
+        log_w: &mut [f64],
+    ) -> Result<(), SampleError> {
         let (xd, kd, n, nk) = (self.x_dim(), self.k_dim(), input.n_chains, input.n_k);
         let alpha = spec.schedule.alpha(input.step * spec.substeps);
         for b in 0..input.particles {
-            let xi: Vec<f64> = input.x_noisy[b * xd..(b + 1) * xd].iter().map(|v| *v as f64).collect();
+            let xi: Vec<f64> = input.x_noisy[b * xd..(b + 1) * xd]
+                .iter()
+                .map(|v| *v as f64)
+                .collect();
             for j in 0..n {
                 let mut rng = stream(input.seed, input.step, b, Lane::Chain(j as u32));
                 let s = self.gmm.sample_posterior(&xi, alpha, &mut rng);
-                for (o, v) in x_hat[(b * n + j) * xd..(b * n + j + 1) * xd].iter_mut().zip(&s) {
+                for (o, v) in x_hat[(b * n + j) * xd..(b * n + j + 1) * xd]
+                    .iter_mut()
+                    .zip(&s)
+                {
                     *o = *v as f32;
                 }
             }
             let xs = &x_hat[b * n * xd..(b + 1) * n * xd];
             let ks = &input.k_hat[b * nk * kd..(b + 1) * nk * kd];
-            self.potential.log_weights(xs, n, ks, nk, &mut log_w[b * n * nk..(b + 1) * n * nk])?;
+            self.potential
+                .log_weights(xs, n, ks, nk, &mut log_w[b * n * nk..(b + 1) * n * nk])?;
         }
         check_no_nan(log_w, 0)?;
         Ok(())
     }
-    fn evaluate(&mut self, xs: &[f32], nx: usize, ks: &[f32], nk: usize, out: &mut [f64]) -> Result<(), SampleError> {
+    fn evaluate(
+        &mut self,
+        xs: &[f32],
+        nx: usize,
+        ks: &[f32],
+        nk: usize,
+        out: &mut [f64],
+    ) -> Result<(), SampleError> {
         self.potential.log_weights(xs, nx, ks, nk, out)?;
         Ok(())
     }

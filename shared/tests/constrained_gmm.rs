@@ -12,7 +12,9 @@ use common::ExactPosteriorBackend;
 use jm2d_shared::error::PotentialError;
 use jm2d_shared::gmm::{Component, Gmm, GmmDenoiser};
 use jm2d_shared::potential::check_pair_shapes;
-use jm2d_shared::{InProcessBackend, Jm2dConfig, Jm2dSampler, NoiseSchedule, Plan, PlanRequest, Potential};
+use jm2d_shared::{
+    InProcessBackend, Jm2dConfig, Jm2dSampler, NoiseSchedule, Plan, PlanRequest, Potential,
+};
 
 #[derive(Debug)]
 struct Below(f64);
@@ -24,10 +26,21 @@ impl Potential for Below {
     fn k_dim(&self) -> usize {
         0
     }
-    fn log_weights(&self, xs: &[f32], nx: usize, ks: &[f32], nk: usize, out: &mut [f64]) -> Result<(), PotentialError> {
+    fn log_weights(
+        &self,
+        xs: &[f32],
+        nx: usize,
+        ks: &[f32],
+        nk: usize,
+        out: &mut [f64],
+    ) -> Result<(), PotentialError> {
         check_pair_shapes(self, xs, ks, out, nx, nk)?;
         for (o, x) in out.iter_mut().zip(xs) {
-            *o = if (*x as f64) < self.0 { 0.0 } else { f64::NEG_INFINITY };
+            *o = if (*x as f64) < self.0 {
+                0.0
+            } else {
+                f64::NEG_INFINITY
+            };
         }
         Ok(())
     }
@@ -35,8 +48,16 @@ impl Potential for Below {
 
 fn prior() -> Gmm {
     Gmm::new(vec![
-        Component { weight: 1.0, mean: vec![-0.5], std: 0.15 },
-        Component { weight: 1.0, mean: vec![0.5], std: 0.15 },
+        Component {
+            weight: 1.0,
+            mean: vec![-0.5],
+            std: 0.15,
+        },
+        Component {
+            weight: 1.0,
+            mean: vec![0.5],
+            std: 0.15,
+        },
     ])
     .expect("valid")
 }
@@ -66,28 +87,66 @@ const PARTICLES: usize = 400;
 fn check(s: &Summary, what: &str) {
     // 400 particles: the std of a share near 1/3 is 0.024; tolerances are ~4 std plus estimator bias.
     assert!(s.feasible > 0.97, "{what}: only {:.3} feasible", s.feasible);
-    assert!((s.right_share - 1.0 / 3.0).abs() < 0.1, "{what}: right-mode share {:.3}, expected 1/3", s.right_share);
-    assert!((s.right_mean - 0.3803).abs() < 0.05, "{what}: right-mode mean {:.4}, expected 0.3803", s.right_mean);
-    assert!((s.left_mean + 0.5).abs() < 0.05, "{what}: left-mode mean {:.4}, expected −0.5", s.left_mean);
+    assert!(
+        (s.right_share - 1.0 / 3.0).abs() < 0.1,
+        "{what}: right-mode share {:.3}, expected 1/3",
+        s.right_share
+    );
+    assert!(
+        (s.right_mean - 0.3803).abs() < 0.05,
+        "{what}: right-mode mean {:.4}, expected 0.3803",
+        s.right_mean
+    );
+    assert!(
+        (s.left_mean + 0.5).abs() < 0.05,
+        "{what}: left-mode mean {:.4}, expected −0.5",
+        s.left_mean
+    );
 }
 
 #[test]
 fn jm2d_with_exact_posterior_candidates_recovers_the_constrained_distribution() {
     let potential = Below(0.5);
-    let backend = ExactPosteriorBackend { gmm: prior(), schedule: NoiseSchedule::cosine(100).expect("valid"), potential: &potential };
-    let config = Jm2dConfig { n_chains: 64, n_k: 1, clip_x: None, ..Jm2dConfig::default() };
-    let plan = Jm2dSampler::new(backend, config).expect("valid").sample(&PlanRequest { seed: 3, particles: PARTICLES, cond: vec![] }).expect("sample");
+    let backend = ExactPosteriorBackend {
+        gmm: prior(),
+        schedule: NoiseSchedule::cosine(100).expect("valid"),
+        potential: &potential,
+    };
+    let config = Jm2dConfig {
+        n_chains: 64,
+        n_k: 1,
+        clip_x: None,
+        ..Jm2dConfig::default()
+    };
+    let plan = Jm2dSampler::new(backend, config)
+        .expect("valid")
+        .sample(&PlanRequest {
+            seed: 3,
+            particles: PARTICLES,
+            cond: vec![],
+        })
+        .expect("sample");
     check(&summarise(&plan), "exact posterior candidates");
 }
 
 fn nested(substeps: usize) -> Summary {
     let potential = Below(0.5);
     let denoiser = GmmDenoiser::new(prior(), NoiseSchedule::cosine(100).expect("valid"));
-    let config = Jm2dConfig { n_chains: 64, n_k: 1, clip_x: None, inner_substeps: substeps, ..Jm2dConfig::default() };
+    let config = Jm2dConfig {
+        n_chains: 64,
+        n_k: 1,
+        clip_x: None,
+        inner_substeps: substeps,
+        ..Jm2dConfig::default()
+    };
     let backend = InProcessBackend::new(&denoiser, &potential, config.chain_block);
     let plan = Jm2dSampler::new(backend, config)
         .expect("valid")
-        .sample(&PlanRequest { seed: 3, particles: PARTICLES, cond: vec![] })
+        .sample(&PlanRequest {
+            seed: 3,
+            particles: PARTICLES,
+            cond: vec![],
+        })
         .expect("sample");
     summarise(&plan)
 }
@@ -105,8 +164,15 @@ fn jm2d_with_the_papers_nested_chains_is_close_but_loses_boundary_particles() {
     // boundary at level 1 cannot be pulled back. Measured: 0.920 feasible, right share 0.372.
     let s = nested(1);
     assert!(s.feasible > 0.88, "only {:.3} feasible", s.feasible);
-    assert!((s.right_share - 1.0 / 3.0).abs() < 0.1, "right share {:.3}", s.right_share);
-    assert!(s.feasible < nested(4).feasible, "finer chains should not be worse");
+    assert!(
+        (s.right_share - 1.0 / 3.0).abs() < 0.1,
+        "right share {:.3}",
+        s.right_share
+    );
+    assert!(
+        s.feasible < nested(4).feasible,
+        "finer chains should not be worse"
+    );
 }
 
 #[test]
@@ -115,7 +181,11 @@ fn unconstrained_planner_keeps_both_modes_equal() {
     let denoiser = GmmDenoiser::new(prior(), NoiseSchedule::cosine(100).expect("valid"));
     let x = jm2d_shared::baselines::sample_planner(
         &denoiser,
-        jm2d_shared::baselines::PlainSettings { steps: 25, eta: 1.0, clip: None },
+        jm2d_shared::baselines::PlainSettings {
+            steps: 25,
+            eta: 1.0,
+            clip: None,
+        },
         5,
         PARTICLES,
         &[],

@@ -8,7 +8,9 @@
 use jm2d_shared::error::PotentialError;
 use jm2d_shared::gmm::{Component, Gmm, GmmDenoiser};
 use jm2d_shared::potential::check_pair_shapes;
-use jm2d_shared::{InProcessBackend, Jm2dConfig, Jm2dSampler, NoPlanner, NoiseSchedule, PlanRequest, Potential};
+use jm2d_shared::{
+    InProcessBackend, Jm2dConfig, Jm2dSampler, NoPlanner, NoiseSchedule, PlanRequest, Potential,
+};
 
 /// Vx(x) = exp(−2|x − a|²) on x ∈ R², Vk(k) = exp(−|k − b|²) on k ∈ R²,
 /// with a flat p(k). `parts` selects which factors exist (the other variable has width 0).
@@ -25,7 +27,7 @@ fn log_vx(x: &[f32]) -> f64 {
 fn log_vk(k: &[f32]) -> f64 {
     // No hard box here: with one, a step where all k̂ are infeasible falls back to uniform
     // weights in the joint run but not in conditional generation, which Cor. 1 does not cover.
-    -1.0 * ((k[0] as f64 - 0.5).powi(2) + (k[1] as f64 - 0.1).powi(2))
+    -((k[0] as f64 - 0.5).powi(2) + (k[1] as f64 - 0.1).powi(2))
 }
 
 impl Potential for Factored {
@@ -35,12 +37,27 @@ impl Potential for Factored {
     fn k_dim(&self) -> usize {
         if self.k { 2 } else { 0 }
     }
-    fn log_weights(&self, xs: &[f32], nx: usize, ks: &[f32], nk: usize, out: &mut [f64]) -> Result<(), PotentialError> {
+    fn log_weights(
+        &self,
+        xs: &[f32],
+        nx: usize,
+        ks: &[f32],
+        nk: usize,
+        out: &mut [f64],
+    ) -> Result<(), PotentialError> {
         check_pair_shapes(self, xs, ks, out, nx, nk)?;
         for j in 0..nx {
             for l in 0..nk {
-                let lx = if self.x { log_vx(&xs[2 * j..2 * j + 2]) } else { 0.0 };
-                let lk = if self.k { log_vk(&ks[2 * l..2 * l + 2]) } else { 0.0 };
+                let lx = if self.x {
+                    log_vx(&xs[2 * j..2 * j + 2])
+                } else {
+                    0.0
+                };
+                let lk = if self.k {
+                    log_vk(&ks[2 * l..2 * l + 2])
+                } else {
+                    0.0
+                };
                 out[j * nk + l] = lx + lk;
             }
         }
@@ -50,8 +67,16 @@ impl Potential for Factored {
 
 fn prior() -> Gmm {
     Gmm::new(vec![
-        Component { weight: 1.0, mean: vec![-0.5, 0.3], std: 0.2 },
-        Component { weight: 2.0, mean: vec![0.5, -0.3], std: 0.15 },
+        Component {
+            weight: 1.0,
+            mean: vec![-0.5, 0.3],
+            std: 0.2,
+        },
+        Component {
+            weight: 2.0,
+            mean: vec![0.5, -0.3],
+            std: 0.15,
+        },
     ])
     .expect("valid")
 }
@@ -60,8 +85,17 @@ fn prior() -> Gmm {
 fn factorised_potential_splits_into_conditional_generation_and_mbd() {
     let schedule = NoiseSchedule::cosine(100).expect("valid");
     let planner = GmmDenoiser::new(prior(), schedule.clone());
-    let base = Jm2dConfig { n_chains: 16, n_k: 16, steps: 20, ..Jm2dConfig::default() };
-    let req = PlanRequest { seed: 11, particles: 8, cond: vec![] };
+    let base = Jm2dConfig {
+        n_chains: 16,
+        n_k: 16,
+        steps: 20,
+        ..Jm2dConfig::default()
+    };
+    let req = PlanRequest {
+        seed: 11,
+        particles: 8,
+        cond: vec![],
+    };
 
     let joint_v = Factored { x: true, k: true };
     let joint = Jm2dSampler::new(InProcessBackend::new(&planner, &joint_v, 4), base.clone())
@@ -70,21 +104,46 @@ fn factorised_potential_splits_into_conditional_generation_and_mbd() {
         .expect("joint");
 
     let cond_v = Factored { x: true, k: false };
-    let cond = Jm2dSampler::new(InProcessBackend::new(&planner, &cond_v, 4), Jm2dConfig { n_k: 1, ..base.clone() })
-        .expect("valid")
-        .sample(&req)
-        .expect("conditional");
+    let cond = Jm2dSampler::new(
+        InProcessBackend::new(&planner, &cond_v, 4),
+        Jm2dConfig {
+            n_k: 1,
+            ..base.clone()
+        },
+    )
+    .expect("valid")
+    .sample(&req)
+    .expect("conditional");
 
     let none = NoPlanner::new(schedule);
     let mbd_v = Factored { x: false, k: true };
-    let mbd = Jm2dSampler::new(InProcessBackend::new(&none, &mbd_v, 4), Jm2dConfig { n_chains: 1, ..base })
-        .expect("valid")
-        .sample(&req)
-        .expect("mbd");
+    let mbd = Jm2dSampler::new(
+        InProcessBackend::new(&none, &mbd_v, 4),
+        Jm2dConfig {
+            n_chains: 1,
+            ..base
+        },
+    )
+    .expect("valid")
+    .sample(&req)
+    .expect("mbd");
 
-    let max_dx = joint.x.iter().zip(&cond.x).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
-    let max_dk = joint.k.iter().zip(&mbd.k).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
-    assert!(max_dx < 1e-4, "x differs from conditional generation by {max_dx}");
+    let max_dx = joint
+        .x
+        .iter()
+        .zip(&cond.x)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    let max_dk = joint
+        .k
+        .iter()
+        .zip(&mbd.k)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    assert!(
+        max_dx < 1e-4,
+        "x differs from conditional generation by {max_dx}"
+    );
     assert!(max_dk < 1e-4, "k differs from MBD by {max_dk}");
     // And the comparison is not vacuous: the potential moved the samples.
     assert!(joint.x.iter().any(|v| v.abs() > 0.05) && joint.k.iter().any(|v| v.abs() > 0.05));
@@ -103,10 +162,19 @@ fn a_coupled_potential_does_not_split() {
         fn k_dim(&self) -> usize {
             2
         }
-        fn log_weights(&self, xs: &[f32], nx: usize, ks: &[f32], nk: usize, out: &mut [f64]) -> Result<(), PotentialError> {
+        fn log_weights(
+            &self,
+            xs: &[f32],
+            nx: usize,
+            ks: &[f32],
+            nk: usize,
+            out: &mut [f64],
+        ) -> Result<(), PotentialError> {
             for j in 0..nx {
                 for l in 0..nk {
-                    let d: f64 = (0..2).map(|t| (xs[2 * j + t] as f64 - ks[2 * l + t] as f64).powi(2)).sum();
+                    let d: f64 = (0..2)
+                        .map(|t| (xs[2 * j + t] as f64 - ks[2 * l + t] as f64).powi(2))
+                        .sum();
                     out[j * nk + l] = log_vx(&xs[2 * j..2 * j + 2]) - 4.0 * d;
                 }
             }
@@ -115,11 +183,34 @@ fn a_coupled_potential_does_not_split() {
     }
     let schedule = NoiseSchedule::cosine(100).expect("valid");
     let planner = GmmDenoiser::new(prior(), schedule);
-    let base = Jm2dConfig { n_chains: 16, n_k: 16, steps: 20, ..Jm2dConfig::default() };
-    let req = PlanRequest { seed: 11, particles: 8, cond: vec![] };
-    let joint = Jm2dSampler::new(InProcessBackend::new(&planner, &Coupled, 4), base.clone()).expect("valid").sample(&req).expect("joint");
+    let base = Jm2dConfig {
+        n_chains: 16,
+        n_k: 16,
+        steps: 20,
+        ..Jm2dConfig::default()
+    };
+    let req = PlanRequest {
+        seed: 11,
+        particles: 8,
+        cond: vec![],
+    };
+    let joint = Jm2dSampler::new(InProcessBackend::new(&planner, &Coupled, 4), base.clone())
+        .expect("valid")
+        .sample(&req)
+        .expect("joint");
     let cond_v = Factored { x: true, k: false };
-    let cond = Jm2dSampler::new(InProcessBackend::new(&planner, &cond_v, 4), Jm2dConfig { n_k: 1, ..base }).expect("valid").sample(&req).expect("cond");
-    let max_dx = joint.x.iter().zip(&cond.x).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+    let cond = Jm2dSampler::new(
+        InProcessBackend::new(&planner, &cond_v, 4),
+        Jm2dConfig { n_k: 1, ..base },
+    )
+    .expect("valid")
+    .sample(&req)
+    .expect("cond");
+    let max_dx = joint
+        .x
+        .iter()
+        .zip(&cond.x)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
     assert!(max_dx > 1e-3, "coupling had no effect ({max_dx})");
 }

@@ -2,7 +2,9 @@
 
 use jm2d_shared::error::PotentialError;
 use jm2d_shared::gmm::{Component, Gmm, GmmDenoiser};
-use jm2d_shared::{InProcessBackend, Jm2dConfig, Jm2dSampler, NoiseSchedule, Plan, PlanRequest, Potential};
+use jm2d_shared::{
+    InProcessBackend, Jm2dConfig, Jm2dSampler, NoiseSchedule, Plan, PlanRequest, Potential,
+};
 
 #[derive(Debug)]
 struct HalfPlane;
@@ -14,12 +16,23 @@ impl Potential for HalfPlane {
     fn k_dim(&self) -> usize {
         1
     }
-    fn log_weights(&self, xs: &[f32], nx: usize, ks: &[f32], nk: usize, out: &mut [f64]) -> Result<(), PotentialError> {
+    fn log_weights(
+        &self,
+        xs: &[f32],
+        nx: usize,
+        ks: &[f32],
+        nk: usize,
+        out: &mut [f64],
+    ) -> Result<(), PotentialError> {
         for j in 0..nx {
             for l in 0..nk {
                 let (x, k) = (&xs[2 * j..2 * j + 2], ks[l] as f64);
                 let g = x[0] as f64 + x[1] as f64 - k;
-                out[j * nk + l] = if g <= 0.2 { -(k - 0.3).powi(2) } else { f64::NEG_INFINITY };
+                out[j * nk + l] = if g <= 0.2 {
+                    -(k - 0.3).powi(2)
+                } else {
+                    f64::NEG_INFINITY
+                };
             }
         }
         Ok(())
@@ -32,17 +45,38 @@ fn run(threads: usize, block: usize) -> Plan {
 
 fn run_seed(threads: usize, block: usize, seed: u64) -> Plan {
     let gmm = Gmm::new(vec![
-        Component { weight: 1.0, mean: vec![-0.4, 0.4], std: 0.1 },
-        Component { weight: 1.0, mean: vec![0.4, 0.4], std: 0.1 },
+        Component {
+            weight: 1.0,
+            mean: vec![-0.4, 0.4],
+            std: 0.1,
+        },
+        Component {
+            weight: 1.0,
+            mean: vec![0.4, 0.4],
+            std: 0.1,
+        },
     ])
     .expect("valid");
     let denoiser = GmmDenoiser::new(gmm, NoiseSchedule::cosine(100).expect("valid"));
-    let config = Jm2dConfig { n_chains: 12, n_k: 10, steps: 10, chain_block: block, ..Jm2dConfig::default() };
-    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("pool");
+    let config = Jm2dConfig {
+        n_chains: 12,
+        n_k: 10,
+        steps: 10,
+        chain_block: block,
+        ..Jm2dConfig::default()
+    };
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .expect("pool");
     pool.install(|| {
         Jm2dSampler::new(InProcessBackend::new(&denoiser, &HalfPlane, block), config)
             .expect("valid")
-            .sample(&PlanRequest { seed, particles: 6, cond: vec![] })
+            .sample(&PlanRequest {
+                seed,
+                particles: 6,
+                cond: vec![],
+            })
             .expect("sample")
     })
 }
@@ -52,8 +86,14 @@ fn plans_are_bitwise_equal_across_threads_and_block_sizes() {
     let reference = run(1, 12);
     for (threads, block) in [(2, 12), (1, 5), (2, 1), (2, 7)] {
         let other = run(threads, block);
-        assert_eq!(reference.x, other.x, "x differs at threads={threads} block={block}");
-        assert_eq!(reference.k, other.k, "k differs at threads={threads} block={block}");
+        assert_eq!(
+            reference.x, other.x,
+            "x differs at threads={threads} block={block}"
+        );
+        assert_eq!(
+            reference.k, other.k,
+            "k differs at threads={threads} block={block}"
+        );
         assert_eq!(reference.log_weight, other.log_weight);
     }
 }

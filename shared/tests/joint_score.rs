@@ -18,7 +18,12 @@ const C: f64 = 0.2;
 const S: f64 = 0.7;
 
 fn exact_score(x: f64, k: f64, ax: f64, ak: f64) -> (f64, f64) {
-    let p = Matrix2::new(1.0 / (SX * SX) + 1.0 / (S * S), -1.0 / (S * S), -1.0 / (S * S), 1.0 + 1.0 / (S * S));
+    let p = Matrix2::new(
+        1.0 / (SX * SX) + 1.0 / (S * S),
+        -1.0 / (S * S),
+        -1.0 / (S * S),
+        1.0 + 1.0 / (S * S),
+    );
     let h = Vector2::new(MU / (SX * SX) + C / (S * S), -C / (S * S));
     let sigma = p.try_inverse().expect("positive definite");
     let m = sigma * h;
@@ -33,8 +38,17 @@ fn mse(n: usize, reps: u64, i: usize) -> (f64, f64) {
     let dim = 1;
     let potential = GaussianCoupling { dim, c: C, s: S };
     let schedule = NoiseSchedule::cosine(100).expect("valid");
-    let backend = ExactPosteriorBackend { gmm: gaussian_prior(dim, MU, SX), schedule, potential: &potential };
-    let config = Jm2dConfig { n_chains: n, n_k: n, clip_x: None, ..Jm2dConfig::default() };
+    let backend = ExactPosteriorBackend {
+        gmm: gaussian_prior(dim, MU, SX),
+        schedule,
+        potential: &potential,
+    };
+    let config = Jm2dConfig {
+        n_chains: n,
+        n_k: n,
+        clip_x: None,
+        ..Jm2dConfig::default()
+    };
     let mut sampler = Jm2dSampler::new(backend, config).expect("valid config");
     let (sx_sched, sk_sched) = sampler.schedules();
     let (ax, ak) = (sx_sched.alpha(i), sk_sched.alpha(i));
@@ -42,7 +56,9 @@ fn mse(n: usize, reps: u64, i: usize) -> (f64, f64) {
     let (ex, ek) = exact_score(x as f64, k as f64, ax, ak);
     let mut err = 0.0;
     for seed in 0..reps {
-        let (sx, sk) = sampler.score_estimate(seed, i, &[x], &[k], &[]).expect("estimate");
+        let (sx, sk) = sampler
+            .score_estimate(seed, i, &[x], &[k], &[])
+            .expect("estimate");
         err += ((sx[0] - ex).powi(2) + (sk[0] - ek).powi(2)) / reps as f64;
     }
     (err, ex * ex + ek * ek)
@@ -54,8 +70,14 @@ fn mc_joint_score_converges_to_the_exact_score() {
         let (small, scale) = mse(16, 40, i);
         let (large, _) = mse(1024, 40, i);
         // IS error variance falls as 1/N: 64× more candidates should cut the MSE by far more than 8×.
-        assert!(large < small / 8.0, "level {i}: mse(N=1024) = {large:e} vs mse(N=16) = {small:e}");
+        assert!(
+            large < small / 8.0,
+            "level {i}: mse(N=1024) = {large:e} vs mse(N=16) = {small:e}"
+        );
         // And the large-N estimate is close in relative terms.
-        assert!(large < 0.01 * scale.max(1e-3), "level {i}: mse {large:e} vs |score|² {scale:e}");
+        assert!(
+            large < 0.01 * scale.max(1e-3),
+            "level {i}: mse {large:e} vs |score|² {scale:e}"
+        );
     }
 }

@@ -18,6 +18,14 @@ struct Cli {
 enum Command {
     /// The paper's Donut toy experiments: joint sampling (Fig. 3) and constrained generation (Fig. 9).
     Donut(cli::donut::DonutArgs),
+    /// PointMaze (D4RL maze2d): demonstrations and the safety-filter experiments (Fig. 5, 6, Table 1).
+    Maze(cli::maze::MazeArgs),
+    /// Train a scenario's diffusion planner (writes a safetensors model file).
+    #[command(subcommand)]
+    Train(cli::train::TrainCommand),
+    /// Throughput benchmarks of the planner network and the trainer.
+    #[command(subcommand)]
+    Bench(cli::bench::BenchCommand),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -30,5 +38,8 @@ fn main() -> anyhow::Result<()> {
         .init();
     match Cli::parse().command {
         Command::Donut(args) => cli::donut::run(args),
+        Command::Maze(args) => cli::maze::run(args),
+        Command::Train(cmd) => cli::train::run(cmd),
+        Command::Bench(cmd) => cli::bench::run(cmd),
     }
 }

@@ -10,6 +10,9 @@ pub const BLUE: Rgb = (30, 90, 200);
 pub const RED: Rgb = (210, 40, 40);
 pub const GREEN: Rgb = (30, 150, 60);
 
+/// A point in data units.
+pub type Xy = (f64, f64);
+
 /// One panel of a planar figure.
 #[derive(Debug, Clone, Default)]
 pub struct Panel {
@@ -19,9 +22,9 @@ pub struct Panel {
     /// Polylines (points, colour).
     pub lines: Vec<(Vec<(f64, f64)>, Rgb)>,
     /// Filled discs in data units (centre, radius, colour), drawn translucent.
-    pub discs: Vec<((f64, f64), f64, Rgb)>,
+    pub discs: Vec<(Xy, f64, Rgb)>,
     /// Rectangle outlines (lo, hi, colour).
-    pub rects: Vec<((f64, f64), (f64, f64), Rgb)>,
+    pub rects: Vec<(Xy, Xy, Rgb)>,
 }
 
 /// Errors of writing a figure.
@@ -32,8 +35,16 @@ pub enum PlotError {
 }
 
 /// Draws `panels` side by side into a PNG at `path`, each over the square [lo, hi]².
-pub fn planar_panels(path: &std::path::Path, panels: &[Panel], lo: f64, hi: f64) -> Result<(), PlotError> {
-    let err = |e: &dyn std::fmt::Display| PlotError::Draw { path: path.display().to_string(), message: e.to_string() };
+pub fn planar_panels(
+    path: &std::path::Path,
+    panels: &[Panel],
+    lo: f64,
+    hi: f64,
+) -> Result<(), PlotError> {
+    let err = |e: &dyn std::fmt::Display| PlotError::Draw {
+        path: path.display().to_string(),
+        message: e.to_string(),
+    };
     let width = 420 * panels.len().max(1) as u32;
     let root = BitMapBackend::new(path, (width, 440)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| err(&e))?;
@@ -46,7 +57,11 @@ pub fn planar_panels(path: &std::path::Path, panels: &[Panel], lo: f64, hi: f64)
             .y_label_area_size(32)
             .build_cartesian_2d(lo..hi, lo..hi)
             .map_err(|e| err(&e))?;
-        chart.configure_mesh().disable_mesh().draw().map_err(|e| err(&e))?;
+        chart
+            .configure_mesh()
+            .disable_mesh()
+            .draw()
+            .map_err(|e| err(&e))?;
         for ((cx, cy), r, c) in &panel.discs {
             let n = 48;
             let poly: Vec<(f64, f64)> = (0..n)
@@ -56,21 +71,34 @@ pub fn planar_panels(path: &std::path::Path, panels: &[Panel], lo: f64, hi: f64)
                 })
                 .collect();
             chart
-                .draw_series(std::iter::once(Polygon::new(poly, RGBColor(c.0, c.1, c.2).mix(0.25).filled())))
+                .draw_series(std::iter::once(Polygon::new(
+                    poly,
+                    RGBColor(c.0, c.1, c.2).mix(0.25).filled(),
+                )))
                 .map_err(|e| err(&e))?;
         }
         for ((x0, y0), (x1, y1), c) in &panel.rects {
             chart
-                .draw_series(std::iter::once(Rectangle::new([(*x0, *y0), (*x1, *y1)], RGBColor(c.0, c.1, c.2).stroke_width(2))))
+                .draw_series(std::iter::once(Rectangle::new(
+                    [(*x0, *y0), (*x1, *y1)],
+                    RGBColor(c.0, c.1, c.2).stroke_width(2),
+                )))
                 .map_err(|e| err(&e))?;
         }
         for (pts, c) in &panel.lines {
             chart
-                .draw_series(std::iter::once(PathElement::new(pts.clone(), RGBColor(c.0, c.1, c.2).mix(0.7))))
+                .draw_series(std::iter::once(PathElement::new(
+                    pts.clone(),
+                    RGBColor(c.0, c.1, c.2).mix(0.7),
+                )))
                 .map_err(|e| err(&e))?;
         }
         chart
-            .draw_series(panel.points.iter().map(|(x, y, c, r)| Circle::new((*x, *y), *r, RGBColor(c.0, c.1, c.2).filled())))
+            .draw_series(
+                panel.points.iter().map(|(x, y, c, r)| {
+                    Circle::new((*x, *y), *r, RGBColor(c.0, c.1, c.2).filled())
+                }),
+            )
             .map_err(|e| err(&e))?;
     }
     root.present().map_err(|e| err(&e))?;

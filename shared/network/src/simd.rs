@@ -98,6 +98,58 @@ fn k_silu(pre: &[f32], act: &mut [f32]) {
     }
 }
 
+#[inline(always)]
+fn k_residual_bias_silu(pre: &mut [f32], resid: &[f32], bias: &[f32], act: &mut [f32]) {
+    let c = bias.len();
+    let rows = pre.chunks_exact_mut(c).zip(resid.chunks_exact(c));
+    for ((p, r), a) in rows.zip(act.chunks_exact_mut(c)) {
+        for (((p, r), a), b) in p.iter_mut().zip(r).zip(a.iter_mut()).zip(bias) {
+            let v = *p + *r + *b;
+            *p = v;
+            *a = silu(v);
+        }
+    }
+}
+
+/// Coefficients of one fused AdamW + EMA update (see [`adamw_ema`]).
+#[derive(Debug, Clone, Copy)]
+pub struct AdamCoeffs {
+    pub beta1: f32,
+    pub beta2: f32,
+    /// 1/(1 − β₁ᵗ) and 1/(1 − β₂ᵗ).
+    pub c1: f32,
+    pub c2: f32,
+    pub lr: f32,
+    pub eps: f32,
+    /// 1 − lr·λ (1 for tensors without weight decay).
+    pub decay: f32,
+    /// EMA decay d: ema ← d·ema + (1 − d)·p.
+    pub ema: f32,
+}
+
+#[inline(always)]
+fn k_adamw_ema(
+    p: &mut [f32],
+    g: &[f32],
+    m: &mut [f32],
+    v: &mut [f32],
+    e: &mut [f32],
+    k: &AdamCoeffs,
+) {
+    let n = p.len();
+    let (g, m, v, e) = (&g[..n], &mut m[..n], &mut v[..n], &mut e[..n]);
+    for i in 0..n {
+        let gi = g[i];
+        let mi = k.beta1 * m[i] + (1.0 - k.beta1) * gi;
+        let vi = k.beta2 * v[i] + (1.0 - k.beta2) * gi * gi;
+        m[i] = mi;
+        v[i] = vi;
+        let pi = p[i] * k.decay - k.lr * (mi * k.c1) / ((vi * k.c2).sqrt() + k.eps);
+        p[i] = pi;
+        e[i] = k.ema * e[i] + (1.0 - k.ema) * pi;
+    }
+}
+
 /// Defines a public dispatcher `$name` over the generic body `$body`, compiled for AVX-512F,
 /// AVX2+FMA and the baseline.
 macro_rules! dispatch {
@@ -143,6 +195,16 @@ dispatch!(
 dispatch!(
     /// `act[i] = SiLU(pre[i])`.
     silu_into => k_silu(pre: &[f32], act: &mut [f32])
+);
+
+dispatch!(
+    /// `pre[r, c] += resid[r, c] + bias[c]; act[r, c] = SiLU(pre[r, c])` (a residual block's end).
+    residual_bias_silu => k_residual_bias_silu(pre: &mut [f32], resid: &[f32], bias: &[f32], act: &mut [f32])
+);
+dispatch!(
+    /// One AdamW step of parameters `p` with gradient `g` and moments `m`, `v` (PyTorch AdamW:
+    /// p ← p·decay − lr·m̂/(√v̂ + ε)), followed by the EMA update of `e` towards the new `p`.
+    adamw_ema => k_adamw_ema(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], e: &mut [f32], k: &AdamCoeffs)
 );
 
 /// Clears the upper halves of the vector registers (`vzeroupper`) if the CPU has AVX: call after

@@ -247,7 +247,7 @@ impl<B: StepBackend> Jm2dSampler<B> {
     ) -> Result<Vec<Reduced>, SampleError> {
         let (xd, kd) = (self.backend.x_dim(), self.backend.k_dim());
         let (n, nk) = (self.config.n_chains, self.config.n_k);
-        let bsz = if xd > 0 { x.len() / xd } else { k.len() / kd.max(1) };
+        let bsz = x.len().checked_div(xd).unwrap_or(k.len() / kd.max(1));
         self.draw_k_candidates(seed, i, k, &mut bufs.k_hat);
         let input = StepInput {
             seed,
@@ -259,7 +259,8 @@ impl<B: StepBackend> Jm2dSampler<B> {
             cond,
             k_hat: &bufs.k_hat,
         };
-        self.backend.candidates(spec, &input, &mut bufs.x_hat, &mut bufs.log_w)?;
+        self.backend
+            .candidates(spec, &input, &mut bufs.x_hat, &mut bufs.log_w)?;
         Ok((0..bsz)
             .map(|b| {
                 weighted_estimates(
@@ -290,21 +291,46 @@ impl<B: StepBackend> Jm2dSampler<B> {
     ) -> Result<(Vec<f64>, Vec<f64>), SampleError> {
         let (xd, kd) = (self.backend.x_dim(), self.backend.k_dim());
         if i == 0 || i > self.config.steps {
-            return Err(ConfigError::OutOfRange { field: "step", value: i as f64, min: 1.0, max: self.config.steps as f64 }.into());
+            return Err(ConfigError::OutOfRange {
+                field: "step",
+                value: i as f64,
+                min: 1.0,
+                max: self.config.steps as f64,
+            }
+            .into());
         }
-        let bsz = if xd > 0 { x.len() / xd } else { k.len() / kd.max(1) };
+        let bsz = x.len().checked_div(xd).unwrap_or(k.len() / kd.max(1));
         if x.len() != bsz * xd || k.len() != bsz * kd {
-            return Err(ConfigError::DimensionMismatch { field: "k", expected: bsz * kd, got: k.len() }.into());
+            return Err(ConfigError::DimensionMismatch {
+                field: "k",
+                expected: bsz * kd,
+                got: k.len(),
+            }
+            .into());
         }
-        self.validate_request(&PlanRequest { seed, particles: bsz, cond: cond.to_vec() })?;
+        self.validate_request(&PlanRequest {
+            seed,
+            particles: bsz,
+            cond: cond.to_vec(),
+        })?;
         let spec = self.chain_spec();
         let mut bufs = StepBuffers::new(&self.config, bsz, xd, kd);
         let mut x_bar = vec![0.0; bsz * xd];
         let mut k_bar = vec![0.0; bsz * kd];
-        self.estimate(&spec, &mut bufs, seed, i, x, k, cond, &mut x_bar, &mut k_bar)?;
+        self.estimate(
+            &spec, &mut bufs, seed, i, x, k, cond, &mut x_bar, &mut k_bar,
+        )?;
         let (ax, ak) = (self.x_schedule.alpha(i), self.k_schedule.alpha(i));
-        let sx = x.iter().zip(&x_bar).map(|(v, m)| -(*v as f64 - ax.sqrt() * m) / (1.0 - ax)).collect();
-        let sk = k.iter().zip(&k_bar).map(|(v, m)| -(*v as f64 - ak.sqrt() * m) / (1.0 - ak)).collect();
+        let sx = x
+            .iter()
+            .zip(&x_bar)
+            .map(|(v, m)| -(*v as f64 - ax.sqrt() * m) / (1.0 - ax))
+            .collect();
+        let sk = k
+            .iter()
+            .zip(&k_bar)
+            .map(|(v, m)| -(*v as f64 - ak.sqrt() * m) / (1.0 - ak))
+            .collect();
         Ok((sx, sk))
     }
 
@@ -327,8 +353,14 @@ impl<B: StepBackend> Jm2dSampler<B> {
         let mut x = vec![0.0f32; bsz * xd];
         let mut k = vec![0.0f32; bsz * kd];
         for b in 0..bsz {
-            fill_normal(&mut stream(req.seed, steps + 1, b, Lane::Init), &mut x[b * xd..(b + 1) * xd]);
-            fill_normal(&mut stream(req.seed, steps + 1, b, Lane::InitK), &mut k[b * kd..(b + 1) * kd]);
+            fill_normal(
+                &mut stream(req.seed, steps + 1, b, Lane::Init),
+                &mut x[b * xd..(b + 1) * xd],
+            );
+            fill_normal(
+                &mut stream(req.seed, steps + 1, b, Lane::InitK),
+                &mut k[b * kd..(b + 1) * kd],
+            );
         }
         let mut bufs = StepBuffers::new(&self.config, bsz, xd, kd);
         let mut diagnostics = Vec::with_capacity(steps);
@@ -343,9 +375,17 @@ impl<B: StepBackend> Jm2dSampler<B> {
             let _step = info_span!("outer_step", i).entered();
             let (ax, ax_prev) = (self.x_schedule.alpha(i), self.x_schedule.alpha(i - 1));
             let ak_prev = self.k_schedule.alpha(i - 1);
-            let reduced = self.estimate(&spec, &mut bufs, req.seed, i, &x, &k, &req.cond, &mut x_bar, &mut k_bar)?;
+            let reduced = self.estimate(
+                &spec, &mut bufs, req.seed, i, &x, &k, &req.cond, &mut x_bar, &mut k_bar,
+            )?;
 
-            let mut diag = StepDiagnostics { step: i, ess_mean: 0.0, ess_min: f64::INFINITY, feasible_share: 0.0, fallback_particles: 0 };
+            let mut diag = StepDiagnostics {
+                step: i,
+                ess_mean: 0.0,
+                ess_min: f64::INFINITY,
+                feasible_share: 0.0,
+                fallback_particles: 0,
+            };
             let sigma = ddim_sigma(ax, ax_prev, self.config.eta);
             for (b, red) in reduced.iter().enumerate() {
                 diag.ess_mean += red.ess / bsz as f64;
@@ -370,12 +410,19 @@ impl<B: StepBackend> Jm2dSampler<B> {
                 }
                 ddim_update(xb, &x_bar_f, &eps, ax_prev, sigma, &z);
                 // MBD-style deterministic update in k.
-                for (kv, m) in k[b * kd..(b + 1) * kd].iter_mut().zip(&k_bar[b * kd..(b + 1) * kd]) {
+                for (kv, m) in k[b * kd..(b + 1) * kd]
+                    .iter_mut()
+                    .zip(&k_bar[b * kd..(b + 1) * kd])
+                {
                     *kv = (ak_prev.sqrt() * m) as f32;
                 }
             }
             if diag.fallback_particles > 0 {
-                debug!(step = i, particles = diag.fallback_particles, "all pairs infeasible: uniform weights");
+                debug!(
+                    step = i,
+                    particles = diag.fallback_particles,
+                    "all pairs infeasible: uniform weights"
+                );
             }
             diagnostics.push(diag);
         }

@@ -260,7 +260,7 @@ fn planner(args: PlannerArgs) -> anyhow::Result<()> {
     for r in &rows_out {
         println!(
             "{:>6} {:>14.0} {:>10.1} {:>12.1} {:>7.2}",
-            r["batch"], r["rows_per_s"].as_f64().unwrap_or(f64::NAN), r["gflops"].as_f64().unwrap_or(f64::NAN),
+            r["batch"].as_u64().unwrap_or(0), r["rows_per_s"].as_f64().unwrap_or(f64::NAN), r["gflops"].as_f64().unwrap_or(f64::NAN),
             r["gemm_gflops"].as_f64().unwrap_or(f64::NAN), r["ratio"].as_f64().unwrap_or(f64::NAN)
         );
     }

@@ -67,7 +67,8 @@ pub fn run(args: DonutArgs) -> anyhow::Result<()> {
         ..Jm2dConfig::default()
     };
     config.validate()?;
-    std::fs::create_dir_all(&args.out_dir).with_context(|| format!("creating {}", args.out_dir.display()))?;
+    std::fs::create_dir_all(&args.out_dir)
+        .with_context(|| format!("creating {}", args.out_dir.display()))?;
 
     // (a) Joint sampling, Fig. 3.
     let joint_denoiser = GmmDenoiser::new(joint_prior(), schedule.clone());
@@ -75,9 +76,20 @@ pub fn run(args: DonutArgs) -> anyhow::Result<()> {
     let mut joint_panels = Vec::new();
     let mut joint_rows = Vec::new();
     for method in JointMethod::ALL {
-        let m = joint::run(method, &joint_denoiser, &scenario.joint, &config, args.gibbs_rounds, args.samples, args.seed)?;
+        let m = joint::run(
+            method,
+            &joint_denoiser,
+            &scenario.joint,
+            &config,
+            args.gibbs_rounds,
+            args.samples,
+            args.seed,
+        )?;
         joint_rows.push((method.name(), m.compatible, m.compatible_unrepaired));
-        joint_results.insert(method.name().into(), json!({"compatible": m.compatible, "compatible_unrepaired": m.compatible_unrepaired}));
+        joint_results.insert(
+            method.name().into(),
+            json!({"compatible": m.compatible, "compatible_unrepaired": m.compatible_unrepaired}),
+        );
         joint_panels.push(joint_panel(method.name(), &m.plan, &scenario));
     }
     let joint_png = args.out_dir.join("joint.png");
@@ -87,9 +99,26 @@ pub fn run(args: DonutArgs) -> anyhow::Result<()> {
     let ring = GmmDenoiser::new(constrained_prior(), schedule);
     let feasible = scenario.constrained.feasible.clone();
     let reference = constrained::reference_samples(&feasible, 1000, args.seed ^ 0xDF);
-    let cfg_c = Jm2dConfig { n_k: 1, ..config.clone() };
-    let jm2d = constrained::run_jm2d(&ring, &feasible, &reference, &cfg_c, args.samples, args.seed)?;
-    let proj = constrained::run_projection(&ring, &feasible, &reference, &cfg_c, args.samples, args.seed)?;
+    let cfg_c = Jm2dConfig {
+        n_k: 1,
+        ..config.clone()
+    };
+    let jm2d = constrained::run_jm2d(
+        &ring,
+        &feasible,
+        &reference,
+        &cfg_c,
+        args.samples,
+        args.seed,
+    )?;
+    let proj = constrained::run_projection(
+        &ring,
+        &feasible,
+        &reference,
+        &cfg_c,
+        args.samples,
+        args.seed,
+    )?;
     let background = constrained::run_planner(&ring, &cfg_c, 256, args.seed ^ 0xB6)?;
     let constrained_png = args.out_dir.join("constrained.png");
     planar_panels(
@@ -117,17 +146,33 @@ pub fn run(args: DonutArgs) -> anyhow::Result<()> {
     if args.json {
         println!("{}", serde_json::to_string(&out)?);
     } else {
-        println!("Donut, joint sampling (Fig. 3): share of mutually compatible samples out of {}", args.samples);
+        println!(
+            "Donut, joint sampling (Fig. 3): share of mutually compatible samples out of {}",
+            args.samples
+        );
         println!("{:<12} {:>11} {:>13}", "method", "compatible", "w/o repair");
         for (name, c, u) in joint_rows {
             println!("{name:<12} {c:>11.3} {u:>13.3}");
         }
         println!();
-        println!("Donut, constrained generation (Fig. 9): {} samples", args.samples);
+        println!(
+            "Donut, constrained generation (Fig. 9): {} samples",
+            args.samples
+        );
         println!("{:<12} {:>6} {:>8} {:>6}", "method", "CA", "DF", "OOD");
-        println!("{:<12} {:>6.3} {:>8.4} {:>6.3}", "jm2d", jm2d.ca, jm2d.df, jm2d.ood);
-        println!("{:<12} {:>6.3} {:>8.4} {:>6.3}", "projection", proj.ca, proj.df, proj.ood);
-        println!("\nfigures: {} {}\nwall time: {wall:.1} s", joint_png.display(), constrained_png.display());
+        println!(
+            "{:<12} {:>6.3} {:>8.4} {:>6.3}",
+            "jm2d", jm2d.ca, jm2d.df, jm2d.ood
+        );
+        println!(
+            "{:<12} {:>6.3} {:>8.4} {:>6.3}",
+            "projection", proj.ca, proj.df, proj.ood
+        );
+        println!(
+            "\nfigures: {} {}\nwall time: {wall:.1} s",
+            joint_png.display(),
+            constrained_png.display()
+        );
     }
     Ok(())
 }
@@ -142,7 +187,10 @@ fn ring_outline() -> Vec<(f64, f64)> {
 }
 
 fn joint_panel(name: &str, plan: &jm2d_shared::Plan, scenario: &DonutScenario) -> Panel {
-    let mut p = Panel { title: format!("{name} (blue: compatible)"), ..Panel::default() };
+    let mut p = Panel {
+        title: format!("{name} (blue: compatible)"),
+        ..Panel::default()
+    };
     p.lines.push((ring_outline(), GRAY));
     for o in &scenario.joint.obstacles {
         p.discs.push(((o.center[0], o.center[1]), o.radius, RED));
@@ -151,20 +199,43 @@ fn joint_panel(name: &str, plan: &jm2d_shared::Plan, scenario: &DonutScenario) -
         let x = plan.x_row(b);
         let k = plan.k_row(b);
         let c = if plan.feasible(b) { BLUE } else { RED };
-        p.lines.push((vec![(x[0] as f64, x[1] as f64), (k[0] as f64, k[1] as f64), (x[2] as f64, x[3] as f64)], c));
+        p.lines.push((
+            vec![
+                (x[0] as f64, x[1] as f64),
+                (k[0] as f64, k[1] as f64),
+                (x[2] as f64, x[3] as f64),
+            ],
+            c,
+        ));
         p.points.push((x[0] as f64, x[1] as f64, c, 3));
         p.points.push((x[2] as f64, x[3] as f64, c, 3));
     }
     p
 }
 
-fn constrained_panel(name: &str, samples: &[[f64; 2]], background: &[[f64; 2]], feasible: &jm2d_sim::donut::geometry::BoxUnion) -> Panel {
-    let mut p = Panel { title: format!("{name} (green: feasible)"), ..Panel::default() };
-    p.points.extend(background.iter().map(|q| (q[0], q[1], GRAY, 2)));
+fn constrained_panel(
+    name: &str,
+    samples: &[[f64; 2]],
+    background: &[[f64; 2]],
+    feasible: &jm2d_sim::donut::geometry::BoxUnion,
+) -> Panel {
+    let mut p = Panel {
+        title: format!("{name} (green: feasible)"),
+        ..Panel::default()
+    };
+    p.points
+        .extend(background.iter().map(|q| (q[0], q[1], GRAY, 2)));
     for b in &feasible.0 {
-        p.rects.push(((b.lo[0], b.lo[1]), (b.hi[0], b.hi[1]), GREEN));
+        p.rects
+            .push(((b.lo[0], b.lo[1]), (b.hi[0], b.hi[1]), GREEN));
     }
-    p.points.extend(samples.iter().map(|q| (q[0], q[1], if feasible.contains(*q) { GREEN } else { RED }, 3)));
+    p.points.extend(samples.iter().map(|q| {
+        (
+            q[0],
+            q[1],
+            if feasible.contains(*q) { GREEN } else { RED },
+            3,
+        )
+    }));
     p
 }
-

@@ -1,16 +1,145 @@
-//! `jm2d-sim train <scenario>`: trains a scenario's planner. One variant per scenario.
+//! `jm2d-sim train <scenario>`: trains a scenario's planner with `jm2d_network::train` and writes
+//! the model file (safetensors, see shared/network/FORMAT.md). One variant per scenario.
 
-use clap::Subcommand;
+use std::path::PathBuf;
 
-/// Which scenario's planner to train.
+use anyhow::Context;
+use clap::{Args, Subcommand};
+use jm2d_network::train::{Dataset, TrainConfig, train_with_report};
+use jm2d_sim::donut::constrained_prior;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde_json::json;
+
+/// Which planner to train.
 #[derive(Debug, Subcommand)]
 pub enum TrainCommand {
+    /// The Donut planner: an unconditional 2-D ε-network on samples of the constrained-Donut prior
+    /// (the ring mixture of `jm2d_sim::donut::constrained_prior`), in the Donut's own units.
+    Donut(DonutTrainArgs),
     /// PointMaze: the Diffusion-Policy planner on `jm2d-sim maze demos` data.
     Maze(super::maze::train::TrainArgs),
 }
 
+/// Options of `train donut`.
+#[derive(Debug, Args)]
+pub struct DonutTrainArgs {
+    /// Output model file.
+    #[arg(long, default_value = "models/donut.safetensors")]
+    out: PathBuf,
+    /// Trainer settings (TOML, keys of `jm2d_network::train::TrainConfig`); flags below override.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Optimiser steps.
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Rows per optimiser step.
+    #[arg(long)]
+    batch_size: Option<usize>,
+    /// Hidden width of the MLP.
+    #[arg(long)]
+    hidden: Option<usize>,
+    /// Residual blocks.
+    #[arg(long)]
+    blocks: Option<usize>,
+    /// Peak learning rate.
+    #[arg(long)]
+    lr: Option<f64>,
+    /// Number of prior samples to train on (5% held out for validation).
+    #[arg(long, default_value_t = 20_000)]
+    samples: usize,
+    /// Seed of the data draw and of the trainer.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Hide the progress bar.
+    #[arg(long)]
+    quiet: bool,
+    /// Print the training report as JSON on stdout.
+    #[arg(long)]
+    json: bool,
+}
+
+/// The Donut planner's default trainer settings: a small net (the data is 2-D), cosine T = 100 as
+/// the exact denoiser the Donut experiment compares against, data already in [−1, 1]² so no
+/// re-normalisation (the network is a drop-in for the exact `GmmDenoiser`).
+pub fn donut_defaults() -> TrainConfig {
+    TrainConfig {
+        hidden: 128,
+        blocks: 3,
+        time_embed_dim: 32,
+        steps: 12_000,
+        batch_size: 512,
+        lr: 2e-3,
+        warmup_steps: 300,
+        eval_every: 500,
+        normalize: false,
+        ..TrainConfig::default()
+    }
+}
+
 pub fn run(cmd: TrainCommand) -> anyhow::Result<()> {
     match cmd {
-        TrainCommand::Maze(args) => super::maze::train::run(args),
+        TrainCommand::Donut(a) => donut(a),
+        TrainCommand::Maze(a) => super::maze::train::run(a),
     }
+}
+
+fn donut(a: DonutTrainArgs) -> anyhow::Result<()> {
+    let mut config = match &a.config {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            toml::from_str(&text).with_context(|| format!("parsing {}", p.display()))?
+        }
+        None => donut_defaults(),
+    };
+    if let Some(v) = a.steps {
+        config.steps = v;
+    }
+    if let Some(v) = a.batch_size {
+        config.batch_size = v;
+    }
+    if let Some(v) = a.hidden {
+        config.hidden = v;
+    }
+    if let Some(v) = a.blocks {
+        config.blocks = v;
+    }
+    if let Some(v) = a.lr {
+        config.lr = v;
+    }
+    config.seed = a.seed;
+    config.progress = !a.quiet;
+    anyhow::ensure!(a.samples >= 2, "--samples must be at least 2, got {}", a.samples);
+
+    let prior = constrained_prior();
+    let mut rng = ChaCha8Rng::seed_from_u64(jm2d_shared::rng::derive_seed(a.seed, 0xD0));
+    let x: Vec<f32> = (0..a.samples)
+        .flat_map(|_| prior.sample(&mut rng).into_iter().map(|v| v as f32))
+        .collect();
+    let data = Dataset::new(x, prior.dim(), Vec::new(), 0)?;
+    let (model, report) = train_with_report(&config, &data)?;
+    if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let info = json!({
+        "scenario": "donut-constrained",
+        "data": {"source": "jm2d_sim::donut::constrained_prior", "samples": a.samples, "seed": a.seed},
+        "config": config,
+        "report": report,
+        "command": std::env::args().collect::<Vec<_>>().join(" "),
+    });
+    model.save(&a.out, Some(&info)).with_context(|| format!("writing {}", a.out.display()))?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&info)?);
+    } else {
+        println!(
+            "trained donut planner: {} steps ({:.1} steps/s), final train loss {:.4}, best val loss {}, wrote {}",
+            report.steps_run,
+            report.steps_per_s,
+            report.final_train_loss,
+            report.best_val_loss.map(|v| format!("{v:.4}")).unwrap_or_else(|| "n/a".into()),
+            a.out.display()
+        );
+    }
+    Ok(())
 }

@@ -28,11 +28,22 @@ impl Potential for BoxPotential {
     fn k_dim(&self) -> usize {
         0
     }
-    fn log_weights(&self, xs: &[f32], nx: usize, ks: &[f32], nk: usize, out: &mut [f64]) -> Result<(), PotentialError> {
+    fn log_weights(
+        &self,
+        xs: &[f32],
+        nx: usize,
+        ks: &[f32],
+        nk: usize,
+        out: &mut [f64],
+    ) -> Result<(), PotentialError> {
         check_pair_shapes(self, xs, ks, out, nx, nk)?;
         for (j, row) in out.chunks_mut(nk.max(1)).enumerate().take(nx) {
             let p = [xs[2 * j] as f64, xs[2 * j + 1] as f64];
-            let v = if self.feasible.contains(p) { 0.0 } else { f64::NEG_INFINITY };
+            let v = if self.feasible.contains(p) {
+                0.0
+            } else {
+                f64::NEG_INFINITY
+            };
             row.iter_mut().for_each(|o| *o = v);
         }
         Ok(())
@@ -54,7 +65,11 @@ impl Projection for BoxProjection {
             let mut v = p[d] as f32;
             if !self.feasible.contains(with(p, d, v as f64)) {
                 let up = v.next_up();
-                v = if self.feasible.contains(with(p, d, up as f64)) { up } else { v.next_down() };
+                v = if self.feasible.contains(with(p, d, up as f64)) {
+                    up
+                } else {
+                    v.next_down()
+                };
             }
             x[d] = v;
         }
@@ -82,9 +97,21 @@ pub struct ConstrainedMetrics {
     pub samples: Vec<[f64; 2]>,
 }
 
-fn metrics(samples: Vec<[f64; 2]>, feasible: &BoxUnion, reference: &[[f64; 2]], repaired: usize) -> ConstrainedMetrics {
-    let ca = samples.iter().filter(|p| feasible.contains(**p)).count() as f64 / samples.len().max(1) as f64;
-    ConstrainedMetrics { ca, df: chamfer(&samples, reference), ood: ood_share(&samples), repaired, samples }
+fn metrics(
+    samples: Vec<[f64; 2]>,
+    feasible: &BoxUnion,
+    reference: &[[f64; 2]],
+    repaired: usize,
+) -> ConstrainedMetrics {
+    let ca = samples.iter().filter(|p| feasible.contains(**p)).count() as f64
+        / samples.len().max(1) as f64;
+    ConstrainedMetrics {
+        ca,
+        df: chamfer(&samples, reference),
+        ood: ood_share(&samples),
+        repaired,
+        samples,
+    }
 }
 
 /// `count` samples of the donut prior that are feasible (rejection sampling, exact).
@@ -107,7 +134,9 @@ pub fn reference_samples(feasible: &BoxUnion, count: usize, seed: u64) -> Vec<[f
 }
 
 fn rows_to_points(x: &[f32]) -> Vec<[f64; 2]> {
-    x.chunks_exact(2).map(|r| [r[0] as f64, r[1] as f64]).collect()
+    x.chunks_exact(2)
+        .map(|r| [r[0] as f64, r[1] as f64])
+        .collect()
 }
 
 /// Runs JM2D (conditional generation) with `config`.
@@ -119,11 +148,26 @@ pub fn run_jm2d<D: Denoiser + ?Sized>(
     samples: usize,
     seed: u64,
 ) -> Result<ConstrainedMetrics, SampleError> {
-    let potential = BoxPotential { feasible: feasible.clone() };
-    let req = PlanRequest { seed, particles: samples, cond: vec![] };
+    let potential = BoxPotential {
+        feasible: feasible.clone(),
+    };
+    let req = PlanRequest {
+        seed,
+        particles: samples,
+        cond: vec![],
+    };
     let plan = jm2d_shared::baselines::conditional(denoiser, &potential, config, &req)?;
-    let repaired = plan.repair.iter().filter(|r| **r != jm2d_shared::RepairKind::None).count();
-    Ok(metrics(rows_to_points(&plan.x), feasible, reference, repaired))
+    let repaired = plan
+        .repair
+        .iter()
+        .filter(|r| **r != jm2d_shared::RepairKind::None)
+        .count();
+    Ok(metrics(
+        rows_to_points(&plan.x),
+        feasible,
+        reference,
+        repaired,
+    ))
 }
 
 /// Runs the projection baseline with the same I, η and clipping as `config`.
@@ -135,12 +179,32 @@ pub fn run_projection<D: Denoiser + ?Sized>(
     samples: usize,
     seed: u64,
 ) -> Result<ConstrainedMetrics, SampleError> {
-    let x = projected(denoiser, &BoxProjection { feasible: feasible.clone() }, PlainSettings::from(config), seed, samples, &[])?;
+    let x = projected(
+        denoiser,
+        &BoxProjection {
+            feasible: feasible.clone(),
+        },
+        PlainSettings::from(config),
+        seed,
+        samples,
+        &[],
+    )?;
     Ok(metrics(rows_to_points(&x), feasible, reference, 0))
 }
 
 /// Unconstrained samples of the planner (for the plot's background and as a sanity check).
-pub fn run_planner<D: Denoiser + ?Sized>(denoiser: &D, config: &Jm2dConfig, samples: usize, seed: u64) -> Result<Vec<[f64; 2]>, SampleError> {
-    let x = jm2d_shared::baselines::sample_planner(denoiser, PlainSettings::from(config), seed, samples, &[])?;
+pub fn run_planner<D: Denoiser + ?Sized>(
+    denoiser: &D,
+    config: &Jm2dConfig,
+    samples: usize,
+    seed: u64,
+) -> Result<Vec<[f64; 2]>, SampleError> {
+    let x = jm2d_shared::baselines::sample_planner(
+        denoiser,
+        PlainSettings::from(config),
+        seed,
+        samples,
+        &[],
+    )?;
     Ok(rows_to_points(&x))
 }

@@ -36,7 +36,10 @@ impl Aabb {
 
     /// Euclidean projection onto the box.
     pub fn project(&self, p: [f64; 2]) -> [f64; 2] {
-        [p[0].clamp(self.lo[0], self.hi[0]), p[1].clamp(self.lo[1], self.hi[1])]
+        [
+            p[0].clamp(self.lo[0], self.hi[0]),
+            p[1].clamp(self.lo[1], self.hi[1]),
+        ]
     }
 }
 
@@ -85,7 +88,10 @@ mod tests {
         assert!((segment_point_distance([0.0, 0.0], [2.0, 0.0], [1.0, 1.0]) - 1.0).abs() < 1e-12);
         // Beyond the end point the distance is to the end point.
         assert!((segment_point_distance([0.0, 0.0], [2.0, 0.0], [3.0, 0.0]) - 1.0).abs() < 1e-12);
-        let d = Disc { center: [1.0, 0.5], radius: 0.4 };
+        let d = Disc {
+            center: [1.0, 0.5],
+            radius: 0.4,
+        };
         assert!(!d.hits_segment([0.0, 0.0], [2.0, 0.0]));
         assert!(d.hits_segment([0.0, 0.2], [2.0, 0.2]));
     }
@@ -93,8 +99,14 @@ mod tests {
     #[test]
     fn union_projection_picks_the_nearest_box() {
         let u = BoxUnion(vec![
-            Aabb { lo: [0.3, 0.3], hi: [1.0, 1.0] },
-            Aabb { lo: [-0.15, -0.15], hi: [0.15, 0.15] },
+            Aabb {
+                lo: [0.3, 0.3],
+                hi: [1.0, 1.0],
+            },
+            Aabb {
+                lo: [-0.15, -0.15],
+                hi: [0.15, 0.15],
+            },
         ]);
         assert_eq!(u.project([-0.6, 0.0]), [-0.15, 0.0]);
         assert_eq!(u.project([0.6, 0.2]), [0.6, 0.3]);
@@ -103,7 +115,10 @@ mod tests {
 
     #[test]
     fn box_projection_is_idempotent_and_inside() {
-        let b = Aabb { lo: [0.3, 0.3], hi: [1.0, 1.0] };
+        let b = Aabb {
+            lo: [0.3, 0.3],
+            hi: [1.0, 1.0],
+        };
         let p = b.project([-0.6, 0.5]);
         assert_eq!(p, [0.3, 0.5]);
         assert!(b.contains(p));

@@ -9,7 +9,10 @@
 use jm2d_shared::baselines::{gibbs, sequential};
 use jm2d_shared::error::PotentialError;
 use jm2d_shared::potential::check_pair_shapes;
-use jm2d_shared::{Denoiser, InProcessBackend, Jm2dConfig, Jm2dSampler, Plan, PlanRequest, Potential, RepairKind, SampleError};
+use jm2d_shared::{
+    Denoiser, InProcessBackend, Jm2dConfig, Jm2dSampler, Plan, PlanRequest, Potential, RepairKind,
+    SampleError,
+};
 use serde::{Deserialize, Serialize};
 
 use super::geometry::{Disc, dist};
@@ -46,7 +49,14 @@ impl Potential for PathPotential {
     fn k_dim(&self) -> usize {
         2
     }
-    fn log_weights(&self, xs: &[f32], nx: usize, ks: &[f32], nk: usize, out: &mut [f64]) -> Result<(), PotentialError> {
+    fn log_weights(
+        &self,
+        xs: &[f32],
+        nx: usize,
+        ks: &[f32],
+        nk: usize,
+        out: &mut [f64],
+    ) -> Result<(), PotentialError> {
         check_pair_shapes(self, xs, ks, out, nx, nk)?;
         for j in 0..nx {
             let x = [0, 1, 2, 3].map(|d| xs[4 * j + d] as f64);
@@ -68,7 +78,11 @@ pub enum JointMethod {
 }
 
 impl JointMethod {
-    pub const ALL: [JointMethod; 3] = [JointMethod::Sequential, JointMethod::Gibbs, JointMethod::Jm2d];
+    pub const ALL: [JointMethod; 3] = [
+        JointMethod::Sequential,
+        JointMethod::Gibbs,
+        JointMethod::Jm2d,
+    ];
     pub fn name(self) -> &'static str {
         match self {
             JointMethod::Sequential => "sequential",
@@ -99,7 +113,11 @@ pub fn run<D: Denoiser + ?Sized>(
     samples: usize,
     seed: u64,
 ) -> Result<JointMetrics, SampleError> {
-    let req = PlanRequest { seed, particles: samples, cond: vec![] };
+    let req = PlanRequest {
+        seed,
+        particles: samples,
+        cond: vec![],
+    };
     let plan = match method {
         JointMethod::Sequential => sequential(denoiser, potential, config, &req)?,
         JointMethod::Gibbs => gibbs(denoiser, potential, config, &req, gibbs_rounds)?,
@@ -114,5 +132,9 @@ pub fn run<D: Denoiser + ?Sized>(
         .filter(|b| plan.feasible(*b) && plan.repair[*b] == RepairKind::None)
         .count() as f64
         / n;
-    Ok(JointMetrics { compatible, compatible_unrepaired, plan })
+    Ok(JointMetrics {
+        compatible,
+        compatible_unrepaired,
+        plan,
+    })
 }

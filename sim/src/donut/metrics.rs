@@ -13,7 +13,13 @@ pub fn chamfer(a: &[[f64; 2]], b: &[[f64; 2]]) -> f64 {
         return f64::INFINITY;
     }
     let one_way = |from: &[[f64; 2]], to: &[[f64; 2]]| {
-        from.iter().map(|p| to.iter().map(|q| dist(*p, *q)).fold(f64::INFINITY, f64::min)).sum::<f64>()
+        from.iter()
+            .map(|p| {
+                to.iter()
+                    .map(|q| dist(*p, *q))
+                    .fold(f64::INFINITY, f64::min)
+            })
+            .sum::<f64>()
             / from.len() as f64
     };
     one_way(a, b) + one_way(b, a)
@@ -24,7 +30,11 @@ pub fn ood_share(points: &[[f64; 2]]) -> f64 {
     if points.is_empty() {
         return 0.0;
     }
-    points.iter().filter(|p| ring_offset_in_std(**p) > OOD_STDS).count() as f64 / points.len() as f64
+    points
+        .iter()
+        .filter(|p| ring_offset_in_std(**p) > OOD_STDS)
+        .count() as f64
+        / points.len() as f64
 }
 
 #[cfg(test)]

@@ -35,7 +35,7 @@ use crate::model::MlpDenoiser;
 use crate::norm::{MinMax, Normalization};
 use crate::weights::Weights;
 use net::Tape;
-use optim::{AdamW, ema_update, learning_rate};
+use optim::{AdamW, learning_rate};
 
 /// What happened during a run, besides the model.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
@@ -271,8 +271,8 @@ pub fn train_with_report(
             return Err(TrainError::Diverged { step });
         }
         net::backward(&arch, &params, &mut tape, bs, &dy, &mut grads);
-        opt.step(&mut params, &grads, learning_rate(config, step));
-        ema_update(&mut ema, &params, config.ema_decay, step);
+        let lr = learning_rate(config, step);
+        opt.step(&mut params, &grads, &mut ema, lr, config.ema_decay, step);
         report.steps_run = step + 1;
         recent.push_back(loss);
         if recent.len() > 100 {

@@ -4,7 +4,7 @@
 
 use crate::arch::Architecture;
 use crate::gemm::{gemm, linear, rm, rm_mut};
-use crate::simd::{add_bias, bias_silu_split, mul_silu_grad};
+use crate::simd::{add_bias, bias_silu_split, mul_silu_grad, residual_bias_silu};
 use crate::weights::Weights;
 
 /// Activations of one batch of `capacity` rows (all row-major, rows × width).

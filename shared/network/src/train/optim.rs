@@ -1,6 +1,7 @@
 //! AdamW (decoupled weight decay, PyTorch semantics), the EMA of the weights, and the
 //! warm-up + cosine learning-rate schedule.
 
+use crate::simd::{AdamCoeffs, adamw_ema};
 use crate::train::config::TrainConfig;
 use crate::weights::Weights;
 
@@ -49,61 +50,111 @@ impl AdamW {
     }
 
     /// One update of `params` with gradient `grads` at learning rate `lr`:
-    /// p ← p·(1 − lr·λ) − lr·m̂/(√v̂ + ε) (λ on weight matrices only).
-    pub fn step(&mut self, params: &mut Weights, grads: &Weights, lr: f64) {
+    /// p ← p·(1 − lr·λ) − lr·m̂/(√v̂ + ε) (λ on weight matrices only), then the EMA update
+    /// ema ← d·ema + (1 − d)·p with d = min(`ema_cap`, (1 + s)/(10 + s)) at step `s`, fused in one
+    /// vectorised pass.
+    pub fn step(
+        &mut self,
+        params: &mut Weights,
+        grads: &Weights,
+        ema: &mut Weights,
+        lr: f64,
+        ema_cap: f64,
+        s: usize,
+    ) {
         self.t += 1;
-        let (b1, b2) = (self.beta1 as f32, self.beta2 as f32);
-        let c1 = 1.0 / (1.0 - self.beta1.powi(self.t)) as f32;
-        let c2 = 1.0 / (1.0 - self.beta2.powi(self.t)) as f32;
-        let (lr32, eps) = (lr as f32, self.eps as f32);
-        let decay = (1.0 - lr * self.weight_decay) as f32;
+        let base = AdamCoeffs {
+            beta1: self.beta1 as f32,
+            beta2: self.beta2 as f32,
+            c1: 1.0 / (1.0 - self.beta1.powi(self.t)) as f32,
+            c2: 1.0 / (1.0 - self.beta2.powi(self.t)) as f32,
+            lr: lr as f32,
+            eps: self.eps as f32,
+            decay: (1.0 - lr * self.weight_decay) as f32,
+            ema: ema_decay(ema_cap, s),
+        };
+        let no_decay = AdamCoeffs { decay: 1.0, ..base };
         let layers = params
             .layers
             .iter_mut()
             .zip(&grads.layers)
-            .zip(self.m.layers.iter_mut().zip(self.v.layers.iter_mut()));
-        for ((p, g), (m, v)) in layers {
-            let tensors = [
-                (
-                    &mut p.weight,
-                    &g.weight,
-                    &mut m.weight,
-                    &mut v.weight,
-                    decay,
-                ),
-                (&mut p.bias, &g.bias, &mut m.bias, &mut v.bias, 1.0),
-            ];
-            for (p, g, m, v, decay) in tensors {
-                for (((p, g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
-                    *m = b1 * *m + (1.0 - b1) * *g;
-                    *v = b2 * *v + (1.0 - b2) * *g * *g;
-                    let mh = *m * c1;
-                    let vh = *v * c2;
-                    *p = *p * decay - lr32 * mh / (vh.sqrt() + eps);
-                }
-            }
+            .zip(self.m.layers.iter_mut().zip(self.v.layers.iter_mut()))
+            .zip(ema.layers.iter_mut());
+        for (((p, g), (m, v)), e) in layers {
+            adamw_ema(
+                &mut p.weight,
+                &g.weight,
+                &mut m.weight,
+                &mut v.weight,
+                &mut e.weight,
+                &base,
+            );
+            adamw_ema(
+                &mut p.bias,
+                &g.bias,
+                &mut m.bias,
+                &mut v.bias,
+                &mut e.bias,
+                &no_decay,
+            );
         }
     }
 }
 
-/// ema ← d·ema + (1 − d)·params with d = min(cap, (1 + s)/(10 + s)) at step `s`.
-pub fn ema_update(ema: &mut Weights, params: &Weights, cap: f64, s: usize) {
-    let d = cap.min((1.0 + s as f64) / (10.0 + s as f64)) as f32;
-    for (e, p) in ema.layers.iter_mut().zip(&params.layers) {
-        for (e, p) in e
-            .weight
-            .iter_mut()
-            .zip(&p.weight)
-            .chain(e.bias.iter_mut().zip(&p.bias))
-        {
-            *e = d * *e + (1.0 - d) * *p;
-        }
-    }
+/// The EMA decay at step `s`: min(cap, (1 + s)/(10 + s)).
+pub fn ema_decay(cap: f64, s: usize) -> f32 {
+    cap.min((1.0 + s as f64) / (10.0 + s as f64)) as f32
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::weights::Linear;
+
+    #[test]
+    fn adamw_first_step_moves_by_lr_and_ema_follows() {
+        // With m̂ = g and v̂ = g² on step 1, AdamW moves each parameter by lr·sign(g) (ε ≈ 0),
+        // after the decoupled decay p·(1 − lr·λ) on weights only.
+        let c = TrainConfig {
+            weight_decay: 0.1,
+            adam_eps: 1e-12,
+            ..TrainConfig::default()
+        };
+        let mut p = Weights {
+            layers: vec![Linear {
+                inp: 2,
+                out: 1,
+                weight: vec![1.0, -2.0],
+                bias: vec![0.5],
+            }],
+        };
+        let g = Weights {
+            layers: vec![Linear {
+                inp: 2,
+                out: 1,
+                weight: vec![3.0, -0.5],
+                bias: vec![-1.0],
+            }],
+        };
+        let mut e = p.clone();
+        let mut opt = AdamW::new(&p, &c);
+        opt.step(&mut p, &g, &mut e, 0.01, 0.999, 0);
+        let w = &p.layers[0];
+        assert!(
+            (w.weight[0] - (1.0 * (1.0 - 0.001) - 0.01)).abs() < 1e-6,
+            "{:?}",
+            w.weight
+        );
+        assert!(
+            (w.weight[1] - (-2.0 * (1.0 - 0.001) + 0.01)).abs() < 1e-6,
+            "{:?}",
+            w.weight
+        );
+        assert!((w.bias[0] - (0.5 + 0.01)).abs() < 1e-6);
+        // d = min(0.999, 1/10) = 0.1 at step 0.
+        let d = 0.1f32;
+        assert!((e.layers[0].bias[0] - (d * 0.5 + (1.0 - d) * w.bias[0])).abs() < 1e-6);
+    }
 
     #[test]
     fn lr_warms_up_then_decays_to_min() {
