@@ -89,11 +89,12 @@ pub fn forward(arch: &Architecture, w: &Weights, tape: &mut Tape, rows: usize) {
             hd,
         );
         bias_silu_split(&mut tape.upre[b][..n], &fc1.bias, &mut tape.uact[b][..n]);
+        // pre[b+1] = uact·W_2ᵀ, then pre[b+1] += pre[b] + b_2 and act = SiLU in one pass.
         let (lo, hi) = tape.pre.split_at_mut(b + 1);
-        hi[0][..n].copy_from_slice(&lo[b][..n]);
-        linear(&mut hi[0], true, &tape.uact[b], rows, &fc2.weight, hd, hd);
-        bias_silu_split(
-            &mut tape.pre[b + 1][..n],
+        linear(&mut hi[0], false, &tape.uact[b], rows, &fc2.weight, hd, hd);
+        residual_bias_silu(
+            &mut hi[0][..n],
+            &lo[b][..n],
             &fc2.bias,
             &mut tape.act[b + 1][..n],
         );
