@@ -100,3 +100,32 @@ impl Denoiser for NoPlanner {
         Ok(())
     }
 }
+
+/// Boxed and shared denoisers are denoisers (a binary picks its model at run time).
+macro_rules! forward_denoiser {
+    ($($ptr:ident)::+) => {
+        impl<D: Denoiser + ?Sized> Denoiser for $($ptr)::+<D> {
+            fn x_dim(&self) -> usize {
+                (**self).x_dim()
+            }
+            fn cond_dim(&self) -> usize {
+                (**self).cond_dim()
+            }
+            fn train_schedule(&self) -> &NoiseSchedule {
+                (**self).train_schedule()
+            }
+            fn predict_eps(
+                &self,
+                level: NoiseLevel,
+                x: &[f32],
+                cond: &[f32],
+                eps: &mut [f32],
+            ) -> Result<(), DenoiseError> {
+                (**self).predict_eps(level, x, cond, eps)
+            }
+        }
+    };
+}
+
+forward_denoiser!(Box);
+forward_denoiser!(std::sync::Arc);

@@ -6,13 +6,23 @@ use std::time::Instant;
 use anyhow::Context;
 use clap::Args;
 use jm2d_shared::gmm::GmmDenoiser;
-use jm2d_shared::{Jm2dConfig, NoiseSchedule};
+use jm2d_shared::{Denoiser, Jm2dConfig, NoiseSchedule};
 use serde_json::json;
 
 use jm2d_sim::donut::joint::{self, JointMethod};
 use jm2d_sim::donut::scenario::DonutScenario;
-use jm2d_sim::donut::{RING_RADIUS, constrained, constrained_prior, joint_prior};
+use jm2d_sim::donut::pair::PairDenoiser;
+use jm2d_sim::donut::{RING_RADIUS, constrained, constrained_prior};
 use jm2d_sim::plot::{BLUE, GRAY, GREEN, Panel, RED, planar_panels};
+
+/// Which planner the Donut experiments sample from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum DonutModel {
+    /// The exact ring-mixture denoiser (closed-form noisy score).
+    Exact,
+    /// The trained ε-network (`jm2d-sim train donut`; default file models/donut.safetensors).
+    Net,
+}
 
 /// Options of the Donut experiments.
 #[derive(Debug, Args)]
@@ -20,6 +30,12 @@ pub struct DonutArgs {
     /// Print one JSON object instead of the tables.
     #[arg(long)]
     json: bool,
+    /// Planner: the exact mixture denoiser or the trained network.
+    #[arg(long, value_enum, default_value_t = DonutModel::Exact)]
+    model: DonutModel,
+    /// Network model file for `--model net` (default: the shipped models/donut.safetensors).
+    #[arg(long)]
+    model_path: Option<PathBuf>,
     /// Scenario file (TOML) with the inference-time constraints; default: the shipped donut.toml.
     #[arg(long)]
     scenario: Option<PathBuf>,
@@ -58,7 +74,24 @@ pub fn run(args: DonutArgs) -> anyhow::Result<()> {
         Some(p) => DonutScenario::load(p)?,
         None => DonutScenario::default_scenario(),
     };
-    let schedule = NoiseSchedule::cosine(args.train_steps)?;
+    let (ring, model_name): (Box<dyn Denoiser>, String) = match args.model {
+        DonutModel::Exact => (
+            Box::new(GmmDenoiser::new(constrained_prior(), NoiseSchedule::cosine(args.train_steps)?)),
+            "exact".into(),
+        ),
+        DonutModel::Net => {
+            let path = match &args.model_path {
+                Some(p) => p.clone(),
+                None => jm2d_network::models::default_path("donut").with_context(|| {
+                    format!("no shipped Donut model; looked in {:?} (train one: jm2d-sim train donut)", jm2d_network::models::candidates("donut"))
+                })?,
+            };
+            let net = jm2d_network::MlpDenoiser::load(&path).with_context(|| format!("loading {}", path.display()))?;
+            anyhow::ensure!(net.x_dim() == 2 && net.cond_dim() == 0, "{}: the Donut needs an unconditional 2-D model, got x_dim {} cond_dim {}", path.display(), net.x_dim(), net.cond_dim());
+            (Box::new(net), path.display().to_string())
+        }
+    };
+    let ring: std::sync::Arc<dyn Denoiser> = ring.into();
     let config = Jm2dConfig {
         steps: args.steps,
         n_chains: args.n,
@@ -71,7 +104,8 @@ pub fn run(args: DonutArgs) -> anyhow::Result<()> {
         .with_context(|| format!("creating {}", args.out_dir.display()))?;
 
     // (a) Joint sampling, Fig. 3.
-    let joint_denoiser = GmmDenoiser::new(joint_prior(), schedule.clone());
+    // Start and goal are independent ring draws, so the ring denoiser on both halves is exact.
+    let joint_denoiser = PairDenoiser::new(ring.clone())?;
     let mut joint_results = serde_json::Map::new();
     let mut joint_panels = Vec::new();
     let mut joint_rows = Vec::new();
@@ -96,7 +130,6 @@ pub fn run(args: DonutArgs) -> anyhow::Result<()> {
     planar_panels(&joint_png, &joint_panels, -1.05, 1.05)?;
 
     // (b) Constrained generation, Fig. 9.
-    let ring = GmmDenoiser::new(constrained_prior(), schedule);
     let feasible = scenario.constrained.feasible.clone();
     let reference = constrained::reference_samples(&feasible, 1000, args.seed ^ 0xDF);
     let cfg_c = Jm2dConfig {
@@ -139,7 +172,7 @@ pub fn run(args: DonutArgs) -> anyhow::Result<()> {
             "projection": {"ca": proj.ca, "df": proj.df, "ood": proj.ood},
         },
         "config": {"samples": args.samples, "seed": args.seed, "steps": args.steps, "n": args.n, "nk": args.nk,
-                   "gibbs_rounds": args.gibbs_rounds, "inner_substeps": args.inner_substeps, "model": "exact", "threads": rayon::current_num_threads()},
+                   "gibbs_rounds": args.gibbs_rounds, "inner_substeps": args.inner_substeps, "model": model_name, "threads": rayon::current_num_threads()},
         "figures": [joint_png.display().to_string(), constrained_png.display().to_string()],
         "wall_s": wall,
     });

@@ -13,6 +13,7 @@ pub mod constrained;
 pub mod geometry;
 pub mod joint;
 pub mod metrics;
+pub mod pair;
 pub mod scenario;
 
 use jm2d_shared::gmm::{Component, Gmm};
