@@ -8,3 +8,5 @@
 
 pub mod donut;
 pub mod plot;
+pub mod service_ctx;
+pub mod service_run;

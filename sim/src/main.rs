@@ -18,8 +18,13 @@ struct Cli {
 enum Command {
     /// The paper's Donut toy experiments: joint sampling (Fig. 3) and constrained generation (Fig. 9).
     Donut(cli::donut::DonutArgs),
+    /// A potential-evaluator worker for the JM2D service, serving the sim's scenarios (started by
+    /// the service's evaluator pool, which passes the worker arguments).
+    Evaluator(cli::evaluator::EvaluatorArgs),
     /// PointMaze (D4RL maze2d): demonstrations and the safety-filter experiments (Fig. 5, 6, Table 1).
     Maze(cli::maze::MazeArgs),
+    /// D3IL Avoiding (Sec. 6.2): demos, planner check, Table 2 (`eval`), Table 3 (`ablation-u`).
+    Avoiding(cli::avoiding::AvoidingArgs),
     /// Train a scenario's diffusion planner (writes a safetensors model file).
     #[command(subcommand)]
     Train(cli::train::TrainCommand),
@@ -38,6 +43,8 @@ fn main() -> anyhow::Result<()> {
         .init();
     match Cli::parse().command {
         Command::Donut(args) => cli::donut::run(args),
+        Command::Evaluator(args) => cli::evaluator::run(args),
+        Command::Avoiding(args) => cli::avoiding::run(args),
         Command::Maze(args) => cli::maze::run(args),
         Command::Train(cmd) => cli::train::run(cmd),
         Command::Bench(cmd) => cli::bench::run(cmd),

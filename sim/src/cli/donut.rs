@@ -63,6 +63,17 @@ pub struct DonutArgs {
     /// Training steps T of the planner's cosine schedule (the exact denoiser uses it too).
     #[arg(long, default_value_t = 100)]
     train_steps: usize,
+    /// Run JM2D through the IPC service (started here with `jm2d-sim evaluator` workers) and check
+    /// it against the in-process engine on the same seeds. Needs `--model exact` (the joint
+    /// experiment's workers serve the exact 4-D product mixture).
+    #[arg(long)]
+    via_service: bool,
+    /// Denoiser workers of the service (`--via-service`).
+    #[arg(long, default_value_t = 1)]
+    denoisers: usize,
+    /// Potential evaluators of the service (`--via-service`).
+    #[arg(long, default_value_t = 1)]
+    evaluators: usize,
     /// Directory for the PNG figures.
     #[arg(long, default_value = "out/donut")]
     out_dir: PathBuf,
@@ -102,6 +113,10 @@ pub fn run(args: DonutArgs) -> anyhow::Result<()> {
     config.validate()?;
     std::fs::create_dir_all(&args.out_dir)
         .with_context(|| format!("creating {}", args.out_dir.display()))?;
+
+    if args.via_service {
+        return via_service(&args, &scenario, &config);
+    }
 
     // (a) Joint sampling, Fig. 3.
     // Start and goal are independent ring draws, so the ring denoiser on both halves is exact.
@@ -271,4 +286,93 @@ fn constrained_panel(
         )
     }));
     p
+}
+
+/// JM2D on both experiments through the service, next to the in-process engine on the same seeds
+/// and the same (exact mixture) planners.
+fn via_service(args: &DonutArgs, scenario: &DonutScenario, config: &Jm2dConfig) -> anyhow::Result<()> {
+    use jm2d_client::PlanOrder;
+    use jm2d_service::model::GmmModelFile;
+    use jm2d_shared::schedule::ScheduleKind;
+    use jm2d_shared::{InProcessBackend, Jm2dSampler, PlanRequest};
+    use jm2d_sim::service_ctx::SimContext;
+    use jm2d_sim::service_run::{SimService, unique_name};
+
+    anyhow::ensure!(args.model == DonutModel::Exact, "--via-service needs --model exact (see --help)");
+    let started = Instant::now();
+    let mut out = serde_json::Map::new();
+    let experiments = [
+        ("joint", jm2d_sim::donut::joint_prior(), SimContext::DonutJoint(scenario.joint.clone()), config.clone()),
+        (
+            "constrained",
+            constrained_prior(),
+            SimContext::DonutConstrained(scenario.constrained.feasible.clone()),
+            Jm2dConfig { n_k: 1, ..config.clone() },
+        ),
+    ];
+    for (name, prior, context, cfg) in experiments {
+        let model = GmmModelFile {
+            train_steps: args.train_steps,
+            schedule: ScheduleKind::Cosine,
+            components: prior.components().to_vec(),
+        };
+        let model_path = args.out_dir.join(format!("donut_{name}_model.toml"));
+        std::fs::write(&model_path, model.to_toml().map_err(anyhow::Error::msg)?)?;
+        let service = SimService {
+            name: unique_name(&format!("donut-{name}")),
+            model: model_path,
+            denoisers: args.denoisers,
+            evaluators: args.evaluators,
+            sampler: cfg.clone(),
+        }
+        .start()?;
+        let mut client = service.connect()?;
+        let request = PlanRequest { seed: args.seed, particles: args.samples, cond: vec![] };
+        let t0 = Instant::now();
+        let order = PlanOrder {
+            request: request.clone(),
+            config: Some(cfg.clone()),
+            k_dim: context.k_dim(),
+            context: context.encode()?,
+            deadline_unix_ms: None,
+        };
+        let remote = client.plan(order, Instant::now() + std::time::Duration::from_secs(600))?;
+        let service_s = t0.elapsed().as_secs_f64();
+        drop(client);
+        drop(service);
+
+        let t1 = Instant::now();
+        let denoiser = GmmDenoiser::new(prior, NoiseSchedule::cosine(args.train_steps)?);
+        let potential = context.potential();
+        let local = Jm2dSampler::new(InProcessBackend::new(&denoiser, potential.as_ref(), cfg.chain_block), cfg)?
+            .sample(&request)?;
+        let inproc_s = t1.elapsed().as_secs_f64();
+        let max_abs_diff = remote.x.iter().zip(&local.x).chain(remote.k.iter().zip(&local.k))
+            .map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        let share = |p: &jm2d_shared::Plan| (0..p.particles()).filter(|b| p.feasible(*b)).count() as f64 / p.particles().max(1) as f64;
+        let same_feasibility = (0..local.particles()).all(|b| local.feasible(b) == remote.feasible(b));
+        out.insert(name.into(), json!({
+            "jm2d_service": {"feasible": share(&remote), "wall_s": service_s},
+            "jm2d_inproc": {"feasible": share(&local), "wall_s": inproc_s},
+            "max_abs_diff": max_abs_diff,
+            "same_feasibility": same_feasibility,
+        }));
+        if !args.json {
+            println!(
+                "{name:<12} JM2D feasible share: service {:.3} ({service_s:.1} s), in-process {:.3} ({inproc_s:.1} s); max |Δ| = {max_abs_diff:.2e}, same feasibility: {same_feasibility}",
+                share(&remote),
+                share(&local)
+            );
+        }
+        anyhow::ensure!(same_feasibility && max_abs_diff <= 1e-5, "{name}: the service's plan differs from the in-process plan (max |Δ| = {max_abs_diff:e})");
+    }
+    let wall = started.elapsed().as_secs_f64();
+    out.insert("wall_s".into(), json!(wall));
+    out.insert("config".into(), json!({"samples": args.samples, "seed": args.seed, "steps": args.steps, "n": args.n, "nk": args.nk, "denoisers": args.denoisers, "evaluators": args.evaluators}));
+    if args.json {
+        println!("{}", serde_json::to_string(&out)?);
+    } else {
+        println!("wall time: {wall:.1} s");
+    }
+    Ok(())
 }

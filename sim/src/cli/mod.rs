@@ -1,6 +1,8 @@
 //! Subcommands of `jm2d-sim`, one module each.
 
-pub mod donut;
-pub mod train;
+pub mod avoiding;
 pub mod bench;
+pub mod donut;
+pub mod evaluator;
 pub mod maze;
+pub mod train;

@@ -1,0 +1,68 @@
+//! The sim's scenarios as service evaluators.
+//!
+//! A plan request through the service carries a [`SimContext`] as its opaque, versioned context
+//! bytes; `jm2d-sim evaluator` (started by the service's evaluator pool) decodes it into the
+//! scenario's [`Potential`]. The sampler process never learns which scenario it serves.
+
+use jm2d_client::{decode_context, encode_context};
+use jm2d_shared::{Potential, PotentialError};
+use serde::{Deserialize, Serialize};
+
+use crate::donut::constrained::BoxPotential;
+use crate::donut::geometry::BoxUnion;
+use crate::donut::joint::PathPotential;
+
+/// Schema version of [`SimContext`]; bump on any change of its encoding.
+pub const CONTEXT_VERSION: u32 = 1;
+
+/// The scenario a request is for, with everything its potential needs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum SimContext {
+    /// Donut joint sampling: start–goal pairs with a via point (x 4-D, k 2-D).
+    DonutJoint(PathPotential),
+    /// Donut constrained generation: x 2-D inside a union of boxes, no k.
+    DonutConstrained(BoxUnion),
+}
+
+impl SimContext {
+    pub fn encode(&self) -> Result<Vec<u8>, jm2d_client::proto::WireError> {
+        encode_context(CONTEXT_VERSION, self)
+    }
+
+    /// Width of the model-based variable of this scenario's potential.
+    pub fn k_dim(&self) -> usize {
+        match self {
+            SimContext::DonutJoint(_) => 2,
+            SimContext::DonutConstrained(_) => 0,
+        }
+    }
+
+    /// The potential this context describes.
+    pub fn potential(self) -> Box<dyn Potential> {
+        match self {
+            SimContext::DonutJoint(p) => Box::new(p),
+            SimContext::DonutConstrained(f) => Box::new(BoxPotential { feasible: f }),
+        }
+    }
+}
+
+/// The evaluator's factory: context bytes → the scenario's potential (errors name the problem).
+pub fn build_potential(ctx: &[u8]) -> Result<Box<dyn Potential>, PotentialError> {
+    let context: SimContext = decode_context(CONTEXT_VERSION, ctx)?;
+    Ok(context.potential())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn contexts_round_trip_and_garbage_is_refused() {
+        let s = crate::donut::scenario::DonutScenario::default_scenario();
+        let ctx = SimContext::DonutJoint(s.joint.clone());
+        let p = build_potential(&ctx.encode().expect("encode")).expect("decode");
+        assert_eq!((p.x_dim(), p.k_dim()), (4, 2));
+        let e = build_potential(b"not a context").err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(e.contains("context"), "{e}");
+    }
+}
