@@ -19,6 +19,8 @@ pub enum TrainCommand {
     Donut(DonutTrainArgs),
     /// PointMaze: the Diffusion-Policy planner on `jm2d-sim maze demos` data.
     Maze(super::maze::train::TrainArgs),
+    /// D3IL Avoiding: the Diffuser-style (s, a) planner (H = 8, inpainted s_0) on the scripted demos.
+    Avoiding(super::avoiding::TrainArgs),
 }
 
 /// Options of `train donut`.
@@ -81,13 +83,15 @@ pub fn run(cmd: TrainCommand) -> anyhow::Result<()> {
     match cmd {
         TrainCommand::Donut(a) => donut(a),
         TrainCommand::Maze(a) => super::maze::train::run(a),
+        TrainCommand::Avoiding(a) => super::avoiding::train(&a),
     }
 }
 
 fn donut(a: DonutTrainArgs) -> anyhow::Result<()> {
     let mut config = match &a.config {
         Some(p) => {
-            let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            let text =
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
             toml::from_str(&text).with_context(|| format!("parsing {}", p.display()))?
         }
         None => donut_defaults(),

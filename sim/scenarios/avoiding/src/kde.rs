@@ -58,7 +58,7 @@ impl KdeDenoiser {
         known: &[usize],
         schedule: NoiseSchedule,
     ) -> Result<Self, ConfigError> {
-        if dim == 0 || means.is_empty() || means.len() % dim != 0 {
+        if dim == 0 || means.is_empty() || !means.len().is_multiple_of(dim) {
             return Err(ConfigError::DimensionMismatch {
                 field: "means",
                 expected: dim,

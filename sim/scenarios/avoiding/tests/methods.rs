@@ -38,8 +38,8 @@ fn dpcc_projection_satisfies_dynamics_bounds_and_tightened_constraints() {
     let mut rng = ChaCha8Rng::seed_from_u64(9);
     for name in BUILTIN {
         let sc = Scenario::builtin(name).expect("loads");
-        let mut solved = 0;
-        for w in 0..40 {
+        let (mut solved, mut attempted) = (0, 0);
+        for w in 0..80 {
             let r = rng.random_range(0..rows.len() / X_DIM);
             let base: Vec<f64> = rows[r * X_DIM..(r + 1) * X_DIM]
                 .iter()
@@ -57,6 +57,7 @@ fn dpcc_projection_satisfies_dynamics_bounds_and_tightened_constraints() {
                 .iter()
                 .map(|v| v + rng.random_range(-0.03..0.03))
                 .collect();
+            attempted += 1;
             let proj = DpccProjection::new(&sc, &codec, s0, 0.025, 10);
             let Some(z) = proj.project_raw(&noisy) else {
                 continue;
@@ -91,7 +92,10 @@ fn dpcc_projection_satisfies_dynamics_bounds_and_tightened_constraints() {
                 }
             }
         }
-        assert!(solved >= 10, "{name}: only {solved} QPs solved");
+        assert!(
+            attempted >= 10 && solved as f64 >= 0.9 * attempted as f64,
+            "{name}: {solved} of {attempted} QPs solved"
+        );
     }
 }
 

@@ -10,7 +10,8 @@
 //!         c_t ∈ tightened constraint set for t ≥ 1, each constraint linearised at ĉ_t
 //!         (exact for half-planes, the tangent half-plane of the inflated circle for circles),
 //!
-//! with ẑ the denormalised sample (noisy for t > 0, as in DPCC). The linear model here is the
+//! with ẑ the denormalised sample (noisy for t > 0, as in DPCC; see [`DpccProjection::project_raw`]
+//! for the linearisation points). The linear model here is the
 //! simulator's own (it is linear), so DPCC's model error is zero in this planar stand-in; the
 //! tightening stays. A QP that fails (e.g. the tightened set is empty from the current state)
 //! leaves the sample unchanged and is counted.
@@ -64,8 +65,16 @@ impl<'a> DpccProjection<'a> {
         }
     }
 
-    /// Projects a raw plan `z_hat` (48 values); None when the QP fails.
+    /// Projects a raw plan `z_hat` (48 values); None when the QP fails. Circles are linearised at
+    /// the sample's own positions first; a noisy position on the far side of a circle gives a
+    /// tangent half-plane the robot cannot reach within H steps (an infeasible QP), so on failure
+    /// the circles are linearised once more at the current position c_0 (the robot-facing
+    /// tangent), which is feasible whenever the robot is outside the tightened circles.
     pub fn project_raw(&self, z_hat: &[f64]) -> Option<Vec<f64>> {
+        self.solve(z_hat, false).or_else(|| self.solve(z_hat, true))
+    }
+
+    fn solve(&self, z_hat: &[f64], at_current: bool) -> Option<Vec<f64>> {
         let n = X_DIM;
         let w: Vec<f64> = (0..n).map(|d| self.codec.scale(d).powi(2)).collect();
         // ½ zᵀ P z + qᵀ z with P = 2W, q = −2Wẑ.
@@ -123,7 +132,11 @@ impl<'a> DpccProjection<'a> {
             row(&[(a_idx(t, 1), -1.0)], 0.0);
         }
         for t in 1..H {
-            let at = current_xy(z_hat, t);
+            let at = if at_current {
+                [self.state[2], self.state[3]]
+            } else {
+                current_xy(z_hat, t)
+            };
             for con in &self.scenario.constraints {
                 let lin = con.linearise(at, self.tighten);
                 row(&[(s_idx(t, 2), lin.a[0]), (s_idx(t, 3), lin.a[1])], lin.b);
@@ -141,7 +154,10 @@ impl<'a> DpccProjection<'a> {
         solver.solve();
         match solver.solution.status {
             SolverStatus::Solved | SolverStatus::AlmostSolved => Some(solver.solution.x.clone()),
-            _ => None,
+            other => {
+                tracing::debug!(status = ?other, "DPCC projection QP did not solve");
+                None
+            }
         }
     }
 }
