@@ -88,7 +88,12 @@ fn random_model(arch: Architecture) -> anyhow::Result<MlpDenoiser> {
         x: MinMax::identity(arch.x_dim),
         cond: MinMax::identity(arch.cond_dim),
     };
-    Ok(MlpDenoiser::new(arch, w, norm, NoiseSchedule::cosine(100)?)?)
+    Ok(MlpDenoiser::new(
+        arch,
+        w,
+        norm,
+        NoiseSchedule::cosine(100)?,
+    )?)
 }
 
 /// Repeats `f` until `min` has passed; returns calls per second. Best of `rounds` rounds.
@@ -128,14 +133,34 @@ impl GemmOnly {
             let xb = &x[start * xd..(start + rows) * xd];
             let cb = &cond[start * cd..(start + rows) * cd];
             let w_in = rm(&self.w.input().weight, hd, ar.in_dim());
-            gemm(rm_mut(&mut self.h, rows, hd), false, rm(xb, rows, xd), w_in.subcols(0, xd).transpose());
+            gemm(
+                rm_mut(&mut self.h, rows, hd),
+                false,
+                rm(xb, rows, xd),
+                w_in.subcols(0, xd).transpose(),
+            );
             if cd > 0 {
-                gemm(rm_mut(&mut self.h, rows, hd), true, rm(cb, rows, cd), w_in.subcols(xd, cd).transpose());
+                gemm(
+                    rm_mut(&mut self.h, rows, hd),
+                    true,
+                    rm(cb, rows, cd),
+                    w_in.subcols(xd, cd).transpose(),
+                );
             }
             for b in 0..ar.blocks {
                 let (f1, f2) = self.w.block(b);
-                gemm(rm_mut(&mut self.u, rows, hd), false, rm(&self.a, rows, hd), rm(&f1.weight, hd, hd).transpose());
-                gemm(rm_mut(&mut self.h, rows, hd), true, rm(&self.u, rows, hd), rm(&f2.weight, hd, hd).transpose());
+                gemm(
+                    rm_mut(&mut self.u, rows, hd),
+                    false,
+                    rm(&self.a, rows, hd),
+                    rm(&f1.weight, hd, hd).transpose(),
+                );
+                gemm(
+                    rm_mut(&mut self.h, rows, hd),
+                    true,
+                    rm(&self.u, rows, hd),
+                    rm(&f2.weight, hd, hd).transpose(),
+                );
             }
             let o = self.w.output();
             gemm(
@@ -154,12 +179,23 @@ impl GemmOnly {
 /// matmul (the AVX→SSE transition case of DESIGN §7).
 fn activation_study(min: Duration) -> serde_json::Value {
     let n = 256usize;
-    let w: Vec<f32> = (0..n * n).map(|i| ((i % 97) as f32 - 48.0) * 1e-3).collect();
-    let x: Vec<f32> = (0..n * n).map(|i| ((i % 89) as f32 - 44.0) * 1e-2).collect();
+    let w: Vec<f32> = (0..n * n)
+        .map(|i| ((i % 97) as f32 - 48.0) * 1e-3)
+        .collect();
+    let x: Vec<f32> = (0..n * n)
+        .map(|i| ((i % 89) as f32 - 44.0) * 1e-2)
+        .collect();
     let bias = vec![0.01f32; n];
     let mut y = vec![0.0f32; n * n];
     let elems = (n * n) as f64;
-    let gemm_rate = rate(min, 2, || gemm(rm_mut(&mut y, n, n), false, rm(&x, n, n), rm(&w, n, n).transpose()));
+    let gemm_rate = rate(min, 2, || {
+        gemm(
+            rm_mut(&mut y, n, n),
+            false,
+            rm(&x, n, n),
+            rm(&w, n, n).transpose(),
+        )
+    });
     let with = |variant: u8, y: &mut Vec<f32>| {
         rate(min, 2, || {
             if variant == 2 {
@@ -173,7 +209,12 @@ fn activation_study(min: Duration) -> serde_json::Value {
                     faer::Par::Seq,
                 );
             } else {
-                gemm(rm_mut(y, n, n), false, rm(&x, n, n), rm(&w, n, n).transpose());
+                gemm(
+                    rm_mut(y, n, n),
+                    false,
+                    rm(&x, n, n),
+                    rm(&w, n, n).transpose(),
+                );
             }
             if variant == 0 {
                 simd::bias_silu(y, &bias);
@@ -218,7 +259,10 @@ fn planner(args: PlannerArgs) -> anyhow::Result<()> {
         let x: Vec<f32> = (0..b * xd).map(|_| rng.random_range(-1.0..1.0)).collect();
         let c: Vec<f32> = (0..b * cd).map(|_| rng.random_range(-1.0..1.0)).collect();
         let mut eps = vec![0.0f32; b * xd];
-        let level = NoiseLevel { timestep: 50, alpha_bar: model.train_schedule().alpha_bar(50) };
+        let level = NoiseLevel {
+            timestep: 50,
+            alpha_bar: model.train_schedule().alpha_bar(50),
+        };
         let mut err = None;
         // Interleave the two variants so load from other processes hits both alike.
         let (mut fwd, mut mm) = (0.0f64, 0.0f64);
@@ -236,8 +280,10 @@ fn planner(args: PlannerArgs) -> anyhow::Result<()> {
         let rows_per_s = fwd * b as f64;
         let gflops = rows_per_s * flops / 1e9;
         let gemm_gflops = mm * b as f64 * flops / 1e9;
-        rows_out.push(json!({"batch": b, "rows_per_s": rows_per_s, "gflops": gflops,
-                             "gemm_gflops": gemm_gflops, "ratio": gflops / gemm_gflops}));
+        rows_out.push(
+            json!({"batch": b, "rows_per_s": rows_per_s, "gflops": gflops,
+                             "gemm_gflops": gemm_gflops, "ratio": gflops / gemm_gflops}),
+        );
     }
     let activation = activation_study(min);
     let out = json!({
@@ -256,29 +302,49 @@ fn planner(args: PlannerArgs) -> anyhow::Result<()> {
         "planner forward: x_dim {xd}, cond_dim {cd}, hidden {hd}, {} blocks, {:.0} FLOP/row, 1 thread (Par::Seq)",
         arch.blocks, flops
     );
-    println!("{:>6} {:>14} {:>10} {:>12} {:>7}", "batch", "rows/s", "GFLOP/s", "gemm GFLOP/s", "ratio");
+    println!(
+        "{:>6} {:>14} {:>10} {:>12} {:>7}",
+        "batch", "rows/s", "GFLOP/s", "gemm GFLOP/s", "ratio"
+    );
     for r in &rows_out {
         println!(
             "{:>6} {:>14.0} {:>10.1} {:>12.1} {:>7.2}",
-            r["batch"].as_u64().unwrap_or(0), r["rows_per_s"].as_f64().unwrap_or(f64::NAN), r["gflops"].as_f64().unwrap_or(f64::NAN),
-            r["gemm_gflops"].as_f64().unwrap_or(f64::NAN), r["ratio"].as_f64().unwrap_or(f64::NAN)
+            r["batch"].as_u64().unwrap_or(0),
+            r["rows_per_s"].as_f64().unwrap_or(f64::NAN),
+            r["gflops"].as_f64().unwrap_or(f64::NAN),
+            r["gemm_gflops"].as_f64().unwrap_or(f64::NAN),
+            r["ratio"].as_f64().unwrap_or(f64::NAN)
         );
     }
     println!(
         "activation after a 256×256 matmul, ns/element: fused polynomial SiLU {:.2}, libm SiLU {:.2}, libm SiLU without vzeroupper {:.2}",
-        activation["poly_silu_ns_per_elem"].as_f64().unwrap_or(f64::NAN),
-        activation["libm_silu_ns_per_elem"].as_f64().unwrap_or(f64::NAN),
-        activation["libm_silu_no_vzeroupper_ns_per_elem"].as_f64().unwrap_or(f64::NAN)
+        activation["poly_silu_ns_per_elem"]
+            .as_f64()
+            .unwrap_or(f64::NAN),
+        activation["libm_silu_ns_per_elem"]
+            .as_f64()
+            .unwrap_or(f64::NAN),
+        activation["libm_silu_no_vzeroupper_ns_per_elem"]
+            .as_f64()
+            .unwrap_or(f64::NAN)
     );
     Ok(())
 }
 
 fn train_bench(args: TrainBenchArgs) -> anyhow::Result<()> {
-    let arch = Architecture { hidden: args.hidden, blocks: args.blocks, ..maze_shape() };
+    let arch = Architecture {
+        hidden: args.hidden,
+        blocks: args.blocks,
+        ..maze_shape()
+    };
     let n = 4096;
     let mut rng = ChaCha8Rng::seed_from_u64(2);
-    let x: Vec<f32> = (0..n * arch.x_dim).map(|_| rng.random_range(-1.0..1.0)).collect();
-    let c: Vec<f32> = (0..n * arch.cond_dim).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let x: Vec<f32> = (0..n * arch.x_dim)
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect();
+    let c: Vec<f32> = (0..n * arch.cond_dim)
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect();
     let data = Dataset::new(x, arch.x_dim, c, arch.cond_dim)?;
     let config = |steps| TrainConfig {
         hidden: arch.hidden,

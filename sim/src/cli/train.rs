@@ -113,7 +113,11 @@ fn donut(a: DonutTrainArgs) -> anyhow::Result<()> {
     }
     config.seed = a.seed;
     config.progress = !a.quiet;
-    anyhow::ensure!(a.samples >= 2, "--samples must be at least 2, got {}", a.samples);
+    anyhow::ensure!(
+        a.samples >= 2,
+        "--samples must be at least 2, got {}",
+        a.samples
+    );
 
     let prior = constrained_prior();
     let mut rng = ChaCha8Rng::seed_from_u64(jm2d_shared::rng::derive_seed(a.seed, 0xD0));
@@ -125,14 +129,23 @@ fn donut(a: DonutTrainArgs) -> anyhow::Result<()> {
     if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
+    let check = compare_with_exact(
+        &model,
+        &prior,
+        20_000,
+        jm2d_shared::rng::derive_seed(a.seed, 0xE7),
+    )?;
     let info = json!({
         "scenario": "donut-constrained",
+        "against_exact": check,
         "data": {"source": "jm2d_sim::donut::constrained_prior", "samples": a.samples, "seed": a.seed},
         "config": config,
         "report": report,
         "command": std::env::args().collect::<Vec<_>>().join(" "),
     });
-    model.save(&a.out, Some(&info)).with_context(|| format!("writing {}", a.out.display()))?;
+    model
+        .save(&a.out, Some(&info))
+        .with_context(|| format!("writing {}", a.out.display()))?;
     if a.json {
         println!("{}", serde_json::to_string_pretty(&info)?);
     } else {
@@ -141,9 +154,60 @@ fn donut(a: DonutTrainArgs) -> anyhow::Result<()> {
             report.steps_run,
             report.steps_per_s,
             report.final_train_loss,
-            report.best_val_loss.map(|v| format!("{v:.4}")).unwrap_or_else(|| "n/a".into()),
+            report
+                .best_val_loss
+                .map(|v| format!("{v:.4}"))
+                .unwrap_or_else(|| "n/a".into()),
             a.out.display()
+        );
+        println!(
+            "on fresh draws (τ ~ U{{0..T-1}}): ε-loss of the network {:.4} vs the exact denoiser {:.4} (the floor); mean |ε_net − ε_exact|² {:.4}",
+            check["net_loss"].as_f64().unwrap_or(f64::NAN),
+            check["exact_loss"].as_f64().unwrap_or(f64::NAN),
+            check["net_vs_exact"].as_f64().unwrap_or(f64::NAN)
         );
     }
     Ok(())
+}
+
+/// ε-prediction loss of the network and of the exact mixture denoiser (the Bayes-optimal floor of
+/// the training objective) on `rows` fresh (x₀, τ, ε) draws, and their mean squared difference.
+fn compare_with_exact(
+    net: &jm2d_network::MlpDenoiser,
+    prior: &jm2d_shared::gmm::Gmm,
+    rows: usize,
+    seed: u64,
+) -> anyhow::Result<serde_json::Value> {
+    use jm2d_shared::{Denoiser, NoiseLevel};
+    use rand::Rng;
+    let schedule = net.train_schedule().clone();
+    let exact = jm2d_shared::gmm::GmmDenoiser::new(prior.clone(), schedule.clone());
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let (mut net_loss, mut exact_loss, mut gap) = (0.0f64, 0.0f64, 0.0f64);
+    let (mut e_net, mut e_exact) = ([0.0f32; 2], [0.0f32; 2]);
+    for _ in 0..rows {
+        let t = rng.random_range(0..schedule.train_steps());
+        let ab = schedule.alpha_bar(t);
+        let x0 = prior.sample(&mut rng);
+        let mut eps = [0.0f32; 2];
+        jm2d_shared::rng::fill_normal(&mut rng, &mut eps);
+        let x: Vec<f32> = (0..2)
+            .map(|d| (ab.sqrt() * x0[d] + (1.0 - ab).sqrt() * eps[d] as f64) as f32)
+            .collect();
+        let level = NoiseLevel {
+            timestep: t,
+            alpha_bar: ab,
+        };
+        net.predict_eps(level, &x, &[], &mut e_net)?;
+        exact.predict_eps(level, &x, &[], &mut e_exact)?;
+        for d in 0..2 {
+            net_loss += ((e_net[d] - eps[d]) as f64).powi(2);
+            exact_loss += ((e_exact[d] - eps[d]) as f64).powi(2);
+            gap += ((e_net[d] - e_exact[d]) as f64).powi(2);
+        }
+    }
+    let n = (2 * rows) as f64;
+    Ok(
+        json!({"rows": rows, "net_loss": net_loss / n, "exact_loss": exact_loss / n, "net_vs_exact": gap / n}),
+    )
 }
