@@ -10,7 +10,11 @@
 //! - Model files: safetensors, PyTorch `nn.Linear` layout, architecture / schedule /
 //!   normalisation in `__metadata__` ([`MlpDenoiser::load`], [`MlpDenoiser::save`]; the format is
 //!   documented in `shared/network/FORMAT.md`, and `python/export_model.py` writes one from NumPy).
-//! - [`train`]: the trainer (hand-written backprop on faer, AdamW, EMA, warm-up + cosine LR).
+//! - [`train`]: the trainer (hand-written backprop on faer, AdamW, EMA, warm-up + cosine LR,
+//!   validation loss and early stopping, inpainted coordinates). Measured with
+//!   `jm2d-sim bench train`: ~110–125 optimiser steps/s at batch 256 for the maze shape
+//!   (hidden 256, 3 blocks) on one core of the 2-vCPU AVX-512 machines, under load from others.
+//! - [`models`]: where binaries find shipped default models (`models/NAME.safetensors`).
 //!
 //! ## Training API (stable; used by the Donut, maze and Avoiding scenarios)
 //!
@@ -26,6 +30,18 @@
 //! model.save(std::path::Path::new("models/my.safetensors"), None)?;
 //! # Ok(()) }
 //! ```
+//!
+//! - `Dataset::new(x, x_dim, cond, cond_dim)`: raw units, n ≥ 2 rows, finite values.
+//! - `TrainConfig` (serde/TOML, unknown keys rejected; `TrainConfig::default()` documents every
+//!   default): widths, schedule (cosine T = 100 default), AdamW, EMA, LR schedule, validation
+//!   split / interval / patience, `seed`, `inpaint` (x coordinates replaced by their clean values
+//!   in the noisy input and excluded from the loss), `normalize` (fit min-max statistics, or
+//!   store the identity for data already in sampler units), `progress`.
+//! - `train_with_report` also returns a [`train::TrainReport`] (losses, validation history,
+//!   steps/s).
+//! - The returned model predicts ε in normalised units: normalise x and cond with
+//!   [`MlpDenoiser::normalize_x`] / [`MlpDenoiser::normalize_cond`] before sampling and
+//!   [`MlpDenoiser::denormalize_x`] the result.
 
 pub mod arch;
 pub mod embed;

@@ -51,7 +51,6 @@ impl Workspace {
 /// [`Denoiser::predict_eps`] works in *normalised* units (min-max to [−1, 1] per dimension, the
 /// statistics stored in the model): use [`MlpDenoiser::normalize_x`] / [`MlpDenoiser::normalize_cond`]
 /// on raw inputs and [`MlpDenoiser::denormalize_x`] on sampled plans.
-#[derive(Debug)]
 pub struct MlpDenoiser {
     arch: Architecture,
     weights: Weights,
@@ -60,6 +59,17 @@ pub struct MlpDenoiser {
     /// Free workspaces; a call pops one (or allocates the first time it runs concurrently with
     /// all existing ones) and pushes it back, so steady-state calls do not allocate.
     pool: Mutex<Vec<Workspace>>,
+}
+
+impl std::fmt::Debug for MlpDenoiser {
+    // Not derived: the weights would print hundreds of thousands of floats.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("MlpDenoiser")
+            .field("arch", &self.arch)
+            .field("parameters", &self.arch.parameter_count())
+            .field("train_steps", &self.schedule.train_steps())
+            .finish_non_exhaustive()
+    }
 }
 
 impl Clone for MlpDenoiser {
