@@ -73,6 +73,8 @@ pub struct StatusReport {
     pub queued_chain_jobs: usize,
     pub queued_pair_jobs: usize,
     pub plans_answered: u64,
+    /// Jobs sent again because their worker died (or hung) while running them.
+    pub jobs_redispatched: u64,
     /// The `[sampler]` defaults a request with `config: None` runs with.
     #[serde(with = "json_inside")]
     pub default_config: Option<Jm2dConfig>,

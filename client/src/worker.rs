@@ -208,7 +208,7 @@ impl PotentialCache {
 /// use jm2d_client::{EvaluatorWorker, decode_context};
 /// use jm2d_shared::{Potential, PotentialError};
 /// # fn my_potential(_: f64) -> Box<dyn Potential> { unimplemented!() }
-/// fn main() -> anyhow::Result<()> {
+/// fn main() -> Result<(), Box<dyn std::error::Error>> {
 ///     EvaluatorWorker::new(|ctx: &[u8]| -> Result<Box<dyn Potential>, PotentialError> {
 ///         let padding: f64 = decode_context(1, ctx)?;
 ///         Ok(my_potential(padding))

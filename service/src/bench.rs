@@ -14,11 +14,11 @@ use hdrhistogram::Histogram;
 use jm2d_client::{PlanOrder, ServiceConfig, ServiceProcess, encode_context};
 use jm2d_shared::gmm::Component;
 use jm2d_shared::schedule::ScheduleKind;
-use jm2d_shared::{InProcessBackend, Jm2dConfig, Jm2dSampler, PlanRequest};
+use jm2d_shared::{Denoiser, InProcessBackend, Jm2dConfig, Jm2dSampler, PlanRequest};
 use serde::Serialize;
 
 use crate::demo::{DEMO_CONTEXT_VERSION, DemoContext, DemoPotential};
-use crate::model::GmmModelFile;
+use crate::model::{GmmModelFile, load_denoiser};
 
 /// Options of `jm2d-service bench`.
 #[derive(Debug, Clone, Args)]
@@ -44,6 +44,10 @@ pub struct BenchArgs {
     /// Only run the setting with this name ("paper" or "small").
     #[arg(long)]
     pub only: Option<String>,
+    /// Denoiser model file (e.g. `models/maze.safetensors`); default: an exact GMM over
+    /// R^`x-dim`. The condition is all zeros (latency does not depend on its value).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
 }
 
 /// One row of the result table.
@@ -84,7 +88,7 @@ fn context(x_dim: usize) -> DemoContext {
         target: 0.2,
         lambda: 4.0,
         k_max: 2.5,
-        x_limit: 0.4,
+        x_limit: 1.0,
     }
 }
 
@@ -103,12 +107,30 @@ pub fn run_bench(args: &BenchArgs) -> anyhow::Result<()> {
         ("paper", 25usize, 128usize, 128usize),
         ("small", 10, 16, 16),
     ];
-    let model = gmm_model(args.x_dim);
-    let model_path: PathBuf =
-        std::env::temp_dir().join(format!("jm2d-bench-gmm-{}.toml", std::process::id()));
-    std::fs::write(&model_path, model.to_toml().map_err(anyhow::Error::msg)?)?;
-    let denoiser = model.denoiser().map_err(anyhow::Error::msg)?;
-    let ctx = context(args.x_dim);
+    let (model_path, temp_model) = match &args.model {
+        Some(p) => (
+            std::fs::canonicalize(p).with_context(|| p.display().to_string())?,
+            false,
+        ),
+        None => {
+            let p =
+                std::env::temp_dir().join(format!("jm2d-bench-gmm-{}.toml", std::process::id()));
+            std::fs::write(
+                &p,
+                gmm_model(args.x_dim)
+                    .to_toml()
+                    .map_err(anyhow::Error::msg)?,
+            )?;
+            (p, true)
+        }
+    };
+    let denoiser = load_denoiser(&model_path)?;
+    let (x_dim, cond_dim) = (denoiser.x_dim(), denoiser.cond_dim());
+    eprintln!(
+        "model {}: x_dim {x_dim}, cond_dim {cond_dim}",
+        model_path.display()
+    );
+    let ctx = context(x_dim);
     let ctx_bytes = encode_context(DEMO_CONTEXT_VERSION, &ctx)?;
     let potential = DemoPotential { ctx };
     let pool = rayon::ThreadPoolBuilder::new()
@@ -131,12 +153,12 @@ pub fn run_bench(args: &BenchArgs) -> anyhow::Result<()> {
         let request = |seed: u64| PlanRequest {
             seed,
             particles: 1,
-            cond: vec![],
+            cond: vec![0.0; cond_dim],
         };
         // In-process.
         let mut inproc = Histogram::<u64>::new(3)?;
         let mut first_inproc = None;
-        let backend = InProcessBackend::new(&denoiser, &potential, cfg.chain_block);
+        let backend = InProcessBackend::new(&*denoiser, &potential, cfg.chain_block);
         let mut sampler = Jm2dSampler::new(backend, cfg.clone())?;
         for i in 0..args.plans + 3 {
             let t = Instant::now();
@@ -208,7 +230,9 @@ pub fn run_bench(args: &BenchArgs) -> anyhow::Result<()> {
             service_ms_p99: sp99,
         });
     }
-    let _ = std::fs::remove_file(&model_path);
+    if temp_model {
+        let _ = std::fs::remove_file(&model_path);
+    }
     let report = BenchReport { rows };
     if args.json {
         println!("{}", serde_json::to_string(&report)?);

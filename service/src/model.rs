@@ -2,8 +2,8 @@
 //!
 //! - `.toml` / `.json`: a [`GmmModelFile`], the exact denoiser of a Gaussian mixture
 //!   ([`jm2d_shared::gmm::GmmDenoiser`]) with its training schedule (tests, the Donut toy);
-//! - `.safetensors`: the planner's ε-network (needs `jm2d-network`'s `MlpDenoiser::load`, which
-//!   is not available in this build yet: such a file is refused with a clear error).
+//! - `.safetensors`: the planner's ε-network ([`jm2d_network::MlpDenoiser::load`], format in
+//!   `shared/network/FORMAT.md`).
 
 use std::path::Path;
 
@@ -45,10 +45,8 @@ pub enum ModelError {
     Parse { path: String, message: String },
     #[error("{path}: {message}")]
     Invalid { path: String, message: String },
-    #[error(
-        "{0}: `.safetensors` network models need jm2d-network's MlpDenoiser::load, which this build does not have yet"
-    )]
-    NetworkUnavailable(String),
+    #[error("{path}: {message}")]
+    Network { path: String, message: String },
     #[error("{0}: unknown model format (expected .toml, .json or .safetensors)")]
     Format(String),
 }
@@ -86,7 +84,13 @@ pub fn load_denoiser(path: &Path) -> Result<Box<dyn Denoiser>, ModelError> {
             path: p.clone(),
             message: e.to_string(),
         })?,
-        "safetensors" => return Err(ModelError::NetworkUnavailable(p)),
+        "safetensors" => {
+            let m = jm2d_network::MlpDenoiser::load(path).map_err(|e| ModelError::Network {
+                path: p.clone(),
+                message: e.to_string(),
+            })?;
+            return Ok(Box::new(m));
+        }
         _ => return Err(ModelError::Format(p)),
     };
     let d = file.denoiser().map_err(|message| ModelError::Invalid {
@@ -116,7 +120,7 @@ mod tests {
         assert_eq!(back, f);
         let d = back.denoiser().unwrap();
         assert_eq!(d.x_dim(), 2);
-        assert!(toml::from_str::<GmmModelFile>(&format!("{text}\nbogus = 1")).is_err());
+        assert!(toml::from_str::<GmmModelFile>(&format!("bogus = 1\n{text}")).is_err());
         let bad = GmmModelFile {
             components: vec![],
             ..f

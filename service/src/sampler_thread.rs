@@ -150,3 +150,60 @@ pub fn sampler_thread(
     info!(index, "sampler thread exits");
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dispatch::messages::ModelInfo;
+    use jm2d_client::{PlanOrder, ServiceConfig};
+    use jm2d_shared::{NoiseSchedule, PlanRequest};
+
+    fn job(particles: usize, ctx: usize) -> PlanJob {
+        PlanJob {
+            request_id: 1,
+            order: Box::new(PlanOrder {
+                request: PlanRequest {
+                    seed: 0,
+                    particles,
+                    cond: vec![],
+                },
+                config: None,
+                k_dim: 2,
+                context: vec![0; ctx],
+                deadline_unix_ms: None,
+            }),
+            info: ModelInfo {
+                x_dim: 64,
+                cond_dim: 10,
+                schedule: NoiseSchedule::cosine(100).unwrap(),
+            },
+            defaults: Jm2dConfig::default(),
+            deadline: None,
+        }
+    }
+
+    #[test]
+    fn limits_name_the_field_and_the_limit() {
+        let limits = Limits::default();
+        let cfg = Jm2dConfig::default();
+        assert!(check_limits(&cfg, &job(1, 10), &limits).is_ok());
+        let e = check_limits(&cfg, &job(limits.max_particles + 1, 10), &limits).unwrap_err();
+        assert!(e.contains("particles") && e.contains("256"), "{e}");
+        let e = check_limits(&cfg, &job(1, limits.max_context_bytes + 1), &limits).unwrap_err();
+        assert!(e.contains("context"), "{e}");
+        let small = Limits {
+            max_request_bytes: 1000,
+            ..Limits::default()
+        };
+        let e = check_limits(&cfg, &job(1, 10), &small).unwrap_err();
+        assert!(e.contains("max_request_bytes"), "{e}");
+    }
+
+    #[test]
+    fn the_example_config_parses_and_validates() {
+        let cfg: ServiceConfig = toml::from_str(include_str!("../service.example.toml")).unwrap();
+        cfg.validate().unwrap();
+        assert_eq!(cfg.sampler.steps, 25);
+        assert_eq!(cfg.denoiser.command[1], "denoiser-worker");
+    }
+}

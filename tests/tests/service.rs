@@ -38,18 +38,18 @@ fn order(seed: u64, particles: usize, cfg: &Jm2dConfig) -> PlanOrder {
 }
 
 fn in_process(seed: u64, particles: usize, cfg: &Jm2dConfig) -> Plan {
-    let denoiser = test_model().denoiser().unwrap();
+    let denoiser = test_model().denoiser().expect("test model");
     let potential = TestPotential {
         ctx: test_context(),
     };
     let backend = InProcessBackend::new(&denoiser, &potential, cfg.chain_block);
-    let mut s = Jm2dSampler::new(backend, cfg.clone()).unwrap();
+    let mut s = Jm2dSampler::new(backend, cfg.clone()).expect("test config");
     s.sample(&PlanRequest {
         seed,
         particles,
         cond: vec![],
     })
-    .unwrap()
+    .expect("in-process plan")
 }
 
 fn deadline() -> Instant {
@@ -119,13 +119,25 @@ fn a_killed_worker_is_restarted_and_the_request_still_answered() {
         chain_block: 8,
         ..Jm2dConfig::default()
     };
-    let reference = in_process(5, 1, &cfg);
+    let reference = in_process(5, 4, &cfg);
     for pool in ["denoiser", "evaluator"] {
         let before = client.status(Duration::from_secs(5)).unwrap();
         let victim = before.workers.iter().find(|w| w.pool == pool).unwrap();
         let pid = victim.pid.unwrap();
-        let t = client.submit(order(5, 1, &cfg), Some(deadline())).unwrap();
-        std::thread::sleep(Duration::from_millis(30));
+        let t = client.submit(order(5, 4, &cfg), Some(deadline())).unwrap();
+        // Kill the worker while it is running one of this request's jobs.
+        let start = Instant::now();
+        loop {
+            let s = client.status(Duration::from_secs(5)).unwrap();
+            let w = s.workers.iter().find(|w| w.pool == pool).unwrap();
+            if w.state == "busy" {
+                break;
+            }
+            assert!(
+                start.elapsed() < Duration::from_secs(20),
+                "{pool} never busy"
+            );
+        }
         let killed = Command::new("kill")
             .args(["-9", &pid.to_string()])
             .status()
@@ -133,14 +145,30 @@ fn a_killed_worker_is_restarted_and_the_request_still_answered() {
         assert!(killed.success());
         let plan = client.wait(t).unwrap();
         assert_eq!(plan, reference, "after killing the {pool}");
-        let after = client.status(Duration::from_secs(5)).unwrap();
-        let w = after.workers.iter().find(|w| w.pool == pool).unwrap();
+        let start = Instant::now();
+        let w = loop {
+            let s = client.status(Duration::from_secs(5)).unwrap();
+            let w = s.workers.into_iter().find(|w| w.pool == pool).unwrap();
+            if w.restarts > victim.restarts && w.state == "idle" {
+                break w;
+            }
+            assert!(
+                start.elapsed() < Duration::from_secs(20),
+                "{pool} not restarted: {w:?}"
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        };
         assert_eq!(w.restarts, victim.restarts + 1, "{pool} restarted once");
+        let s = client.status(Duration::from_secs(5)).unwrap();
+        assert!(
+            s.jobs_redispatched > before.jobs_redispatched,
+            "the killed {pool}'s job was re-dispatched"
+        );
         assert_ne!(w.pid, Some(pid));
         assert!(!alive(pid));
     }
     // And the service keeps answering.
-    let again = client.plan(order(5, 1, &cfg), deadline()).unwrap();
+    let again = client.plan(order(5, 4, &cfg), deadline()).unwrap();
     assert_eq!(again, reference);
 }
 

@@ -143,6 +143,7 @@ pub struct Dispatcher {
     job_tx: Option<Sender<PlanJob>>,
     threads: Vec<JoinHandle<()>>,
     plans_answered: u64,
+    redispatched: u64,
     shutdown: bool,
     last_supervise: Instant,
 }
@@ -308,6 +309,7 @@ pub fn serve(cfg: ServiceConfig) -> Result<(), ServeError> {
         job_tx: Some(job_tx),
         threads,
         plans_answered: 0,
+        redispatched: 0,
         shutdown: false,
         last_supervise: Instant::now(),
     };
@@ -477,6 +479,7 @@ impl Dispatcher {
             queued_chain_jobs: self.chain_q.len(),
             queued_pair_jobs: self.pair_q.len(),
             plans_answered: self.plans_answered,
+            jobs_redispatched: self.redispatched,
             default_config: Some(self.cfg.sampler.clone()),
         }
     }
@@ -976,6 +979,7 @@ impl Dispatcher {
                 continue;
             }
             info!(pool, index, "re-dispatching the dead worker's job");
+            self.redispatched += 1;
             let t = Task {
                 attempts: t.attempts + 1,
                 ..t

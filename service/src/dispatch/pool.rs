@@ -67,11 +67,8 @@ pub struct Slot<H: std::fmt::Debug + ZeroCopySend, T: std::fmt::Debug + ZeroCopy
     pub wake: Notifier<ipc::Service>,
     pub child: Option<Child>,
     pub state: SlotState,
-    pub job: Option<(
-        Task,
-        u64,
-        PendingResponse<ipc::Service, [u8], H, [T], ReplyHeader>,
-    )>,
+    /// The job in flight: task, job id, and where its reply will arrive.
+    pub job: Option<(Task, u64, Pending<H, T>)>,
     pub restarts: u64,
     pub jobs_done: u64,
 }
@@ -87,6 +84,9 @@ impl<H: std::fmt::Debug + ZeroCopySend, T: std::fmt::Debug + ZeroCopySend + 'sta
             .finish()
     }
 }
+
+/// Where a job's reply arrives.
+pub type Pending<H, T> = PendingResponse<ipc::Service, [u8], H, [T], ReplyHeader>;
 
 /// What the supervisor appends to a worker's command line.
 #[derive(Debug, Clone)]
