@@ -76,6 +76,13 @@ pub fn run_episode(
     max_steps: usize,
     seed: u64,
 ) -> Result<EpisodeResult, MazeError> {
+    let _span = tracing::info_span!(
+        "episode",
+        method = source.name(),
+        seed,
+        padding = filter.walls.padding
+    )
+    .entered();
     let exec = filter.config.exec_steps;
     // The initial stored backup: stay at rest (k = 0 is in every variant's box).
     if source.filtered() && !filter.backup_safe(&start, [0.0, 0.0]) {
@@ -128,6 +135,11 @@ pub fn run_episode(
                 } else {
                     out.rejected_plans += 1;
                     use_backup = true;
+                    tracing::debug!(
+                        t,
+                        prefix_safe = r.prefix_safe,
+                        "plan rejected: executing the stored backup"
+                    );
                 }
             }
         }
@@ -141,6 +153,7 @@ pub fn run_episode(
         out.steps = t + 1;
         out.trajectory.push(next.pos);
         if filter.walls.segment_hits(state.pos, next.pos, RADIUS) {
+            tracing::debug!(t, pos = ?next.pos, "collision");
             out.collided = true;
             break;
         }

@@ -46,6 +46,10 @@ pub struct DemoConfig {
     pub goal_jitter: f64,
     /// Switch to the next waypoint within this distance of it (m).
     pub waypoint_tolerance: f64,
+    /// Instead of one continuous stream with random goals: episodes that each start at rest at
+    /// a random free cell (not the goal cell) and go to the layout's `G` cell (the evaluation
+    /// task; `goal_g_share` is then unused).
+    pub fixed_goal: bool,
     pub seed: u64,
 }
 
@@ -58,6 +62,7 @@ impl Default for DemoConfig {
             goal_g_share: 0.5,
             goal_jitter: 0.1,
             waypoint_tolerance: 0.1,
+            fixed_goal: false,
             seed: 0,
         }
     }
@@ -188,20 +193,36 @@ pub fn generate(maze: &Maze, config: &DemoConfig) -> Result<DemoData, MazeError>
     let mut prev = state;
     let mut steps = 0usize;
     while steps < config.steps {
+        if config.fixed_goal {
+            // A fresh episode: at rest in a random free cell other than G.
+            let starts: Vec<_> = cells.iter().filter(|c| **c != maze.goal_cell).collect();
+            if let Some(c) = starts.get(rng.random_range(0..starts.len().max(1))) {
+                state = State::at_rest(jittered(&mut rng, **c, config.goal_jitter));
+                prev = state;
+            }
+        }
         // A new goal: G with probability goal_g_share, else a uniform free cell, not the current one.
         let here = Maze::cell_of(state.pos);
         let here = (here.0.max(0) as usize, here.1.max(0) as usize);
-        let goal_cell = loop {
-            let c = if rng.random_bool(config.goal_g_share) {
-                maze.goal_cell
-            } else {
-                cells[rng.random_range(0..cells.len())]
-            };
-            if c != here || cells.len() == 1 {
-                break c;
+        let goal_cell = if config.fixed_goal {
+            maze.goal_cell
+        } else {
+            loop {
+                let c = if rng.random_bool(config.goal_g_share) {
+                    maze.goal_cell
+                } else {
+                    cells[rng.random_range(0..cells.len())]
+                };
+                if c != here || cells.len() == 1 {
+                    break c;
+                }
             }
         };
-        let goal = jittered(&mut rng, goal_cell, config.goal_jitter);
+        let goal = if config.fixed_goal {
+            maze.goal()
+        } else {
+            jittered(&mut rng, goal_cell, config.goal_jitter)
+        };
         let routes = near_shortest_routes(maze, here, goal_cell, config.route_slack);
         if routes.is_empty() {
             return Err(MazeError::Other(format!(

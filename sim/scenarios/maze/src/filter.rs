@@ -61,7 +61,7 @@ impl FilterConfig {
         check_range("lambda", self.lambda, 1e-6, 1e6)?;
         check_range("exec_steps", self.exec_steps as f64, 1.0, HORIZON as f64)?;
         check_range("slices_per_phase", self.slices_per_phase as f64, 1.0, 50.0)?;
-        if STEPS_ACCEL % self.slices_per_phase != 0 {
+        if !STEPS_ACCEL.is_multiple_of(self.slices_per_phase) {
             return Err(MazeError::Other(format!(
                 "`slices_per_phase` = {} must divide the {STEPS_ACCEL} steps of a phase so slices align with env steps",
                 self.slices_per_phase
@@ -316,5 +316,103 @@ impl Potential for MazePotential<'_> {
             }
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::layout::Maze;
+    use rand::{Rng, SeedableRng};
+
+    fn filter(pad: f64) -> SafetyFilter {
+        let m = match Maze::builtin("medium") {
+            Some(Ok(m)) => m,
+            other => panic!("{other:?}"),
+        };
+        let walls = Walls::new(&m, pad).expect("walls");
+        SafetyFilter::new(walls, FilterConfig::default(), ActionScale::identity()).expect("filter")
+    }
+
+    #[test]
+    fn closed_form_j_matches_direct_distance_and_potential_matches_checks() {
+        let f = filter(0.1);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let state = State {
+            pos: [1.0, 1.0],
+            vel: [0.5, 0.3],
+        };
+        let nx = 16;
+        let xs: Vec<f32> = (0..nx * X_DIM)
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect();
+        let ks: Vec<f32> = (0..24).map(|_| rng.random_range(-1.2..1.2)).collect();
+        let pot = f.potential(state);
+        let mut out = vec![0.0; nx * 12];
+        pot.log_weights(&xs, nx, &ks, 12, &mut out)
+            .expect("weights");
+        let (mut finite, mut infinite) = (0, 0);
+        for j in 0..nx {
+            let actions = f.scale.actions(&xs[j * X_DIM..(j + 1) * X_DIM]);
+            let r = f.rollout(&state, &actions);
+            // Direct continuation positions.
+            let mut s = r.end;
+            let mut qs = Vec::new();
+            for a in &actions[f.config.exec_steps..] {
+                s = step(&s, *a);
+                qs.push(s.pos);
+            }
+            for l in 0..12 {
+                let kn = [ks[2 * l] as f64, ks[2 * l + 1] as f64];
+                let k = f.config.variant.k_from_norm(kn);
+                let b = Backup::new(&r.end, k);
+                let sq: f64 = qs
+                    .iter()
+                    .enumerate()
+                    .map(|(i, q)| {
+                        let p = b.position((i + 1) as f64 * DT);
+                        (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)
+                    })
+                    .sum::<f64>()
+                    / qs.len() as f64;
+                assert!(
+                    (r.j(k) - sq.sqrt()).abs() < 1e-9,
+                    "J {} vs {}",
+                    r.j(k),
+                    sq.sqrt()
+                );
+                let safe = r.prefix_safe && f.backup_safe(&r.end, k);
+                let lw = out[j * 12 + l];
+                assert_eq!(lw.is_finite(), safe);
+                if safe {
+                    finite += 1;
+                    assert!((lw - (-sq.sqrt() / f.config.lambda - 4f64.ln())).abs() < 1e-6);
+                } else {
+                    infinite += 1;
+                }
+            }
+        }
+        assert!(finite > 0 && infinite > 0, "{finite} {infinite}");
+    }
+
+    #[test]
+    fn config_and_shapes_are_checked() {
+        let bad = FilterConfig {
+            slices_per_phase: 7,
+            ..FilterConfig::default()
+        };
+        assert!(bad.validate().is_err());
+        let f = filter(0.0);
+        let pot = f.potential(State::at_rest([1.0, 1.0]));
+        let mut out = vec![0.0; 2];
+        assert!(
+            pot.log_weights(&[0.0; X_DIM], 1, &[0.0; 3], 1, &mut out[..1])
+                .is_err()
+        );
+        // Non-finite k never yields NaN.
+        pot.log_weights(&[0.0; X_DIM], 1, &[f32::NAN, 0.0, 0.0, 0.0], 2, &mut out)
+            .expect("weights");
+        assert!(out.iter().all(|v| !v.is_nan()));
+        assert_eq!(out[0], f64::NEG_INFINITY);
     }
 }

@@ -26,6 +26,10 @@ pub struct DemosArgs {
     /// Share of goals at the layout's G cell (the evaluation goal); others uniform over free cells.
     #[arg(long, default_value_t = 0.5)]
     pub goal_g_share: f64,
+    /// Episodes from random starts (at rest) to the layout's G cell instead of one stream with
+    /// random goals.
+    #[arg(long)]
+    pub fixed_goal: bool,
     /// Seed of the generator.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -43,6 +47,7 @@ pub fn run(a: DemosArgs) -> anyhow::Result<()> {
         route_slack: a.route_slack,
         goal_g_share: a.goal_g_share,
         seed: a.seed,
+        fixed_goal: a.fixed_goal,
         ..DemoConfig::default()
     };
     let data = generate(&maze, &config)?;

@@ -21,7 +21,8 @@ use super::plot::{self, Curve, TrajPanel};
 /// Evaluation protocol presets; explicit flags override them.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum Protocol {
-    /// Small and fast (fits 30 min on 2 cores): 2 seeds × 5 episodes, N = N_K = 8, I = 10.
+    /// Small and fast (fits 30 min on 2 cores): 2 seeds × 10 episodes (ablation-samples: 2 × 4),
+    /// N = N_K = 8, I = 10.
     Default,
     /// The paper's protocol: 5 seeds × 100 episodes, N = N_K = 32, I = 25.
     Paper,
@@ -69,6 +70,9 @@ pub struct CommonArgs {
     /// Hide the progress bar.
     #[arg(long)]
     pub quiet: bool,
+    /// Also write every episode (outcome and trajectory) to `<out-dir>/episodes-<method>-<backup>-w<w>-n<N>.json`.
+    #[arg(long)]
+    pub save_episodes: bool,
 }
 
 /// Resolved settings.
@@ -80,9 +84,10 @@ struct Resolved {
 }
 
 impl CommonArgs {
-    fn resolve(&self) -> anyhow::Result<Resolved> {
+    /// `default_episodes`: episodes per seed of the default protocol for this experiment.
+    fn resolve(&self, default_episodes: usize) -> anyhow::Result<Resolved> {
         let (s, e, n, nk, i) = match self.protocol {
-            Protocol::Default => (2, 5, 8, 8, 10),
+            Protocol::Default => (2, default_episodes, 8, 8, 10),
             Protocol::Paper => (5, 100, 32, 32, 25),
         };
         let config = Jm2dConfig {
@@ -176,6 +181,15 @@ fn evaluate(
         },
         &|| pb.inc(1),
     )?;
+    if a.save_episodes {
+        let path = a.out_dir.join(format!(
+            "episodes-{}-{}-w{padding}-n{}.json",
+            method.name(),
+            variant.name(),
+            r.config.n_chains
+        ));
+        write_json(&path, &serde_json::to_value(&episodes)?)?;
+    }
     Ok(Cell {
         method,
         padding,
@@ -187,10 +201,10 @@ fn evaluate(
     })
 }
 
-fn setup(a: &CommonArgs) -> anyhow::Result<(LoadedPlanner, Maze, Resolved)> {
+fn setup(a: &CommonArgs, default_episodes: usize) -> anyhow::Result<(LoadedPlanner, Maze, Resolved)> {
     let planner = LoadedPlanner::load(&a.model)?;
     let maze = Maze::load(&a.maze)?;
-    let r = a.resolve()?;
+    let r = a.resolve(default_episodes)?;
     std::fs::create_dir_all(&a.out_dir)
         .with_context(|| format!("creating {}", a.out_dir.display()))?;
     Ok((planner, maze, r))
@@ -231,7 +245,7 @@ pub struct EvalArgs {
 
 pub fn run_eval(a: EvalArgs) -> anyhow::Result<()> {
     let started = Instant::now();
-    let (planner, maze, r) = setup(&a.common)?;
+    let (planner, maze, r) = setup(&a.common, 10)?;
     let methods: Vec<Method> = a
         .methods
         .iter()
@@ -382,7 +396,7 @@ pub struct AblationBackupArgs {
 
 pub fn run_ablation_backup(a: AblationBackupArgs) -> anyhow::Result<()> {
     let started = Instant::now();
-    let (planner, maze, r) = setup(&a.common)?;
+    let (planner, maze, r) = setup(&a.common, 10)?;
     let variants = [
         BackupVariant::HighQuality,
         BackupVariant::XPlusYPlus,
@@ -488,7 +502,7 @@ pub struct AblationSamplesArgs {
 
 pub fn run_ablation_samples(a: AblationSamplesArgs) -> anyhow::Result<()> {
     let started = Instant::now();
-    let (planner, maze, base) = setup(&a.common)?;
+    let (planner, maze, base) = setup(&a.common, 4)?;
     let pb = progress(
         a.sizes.len() * base.seeds.len() * base.episodes,
         a.common.quiet || a.common.json,

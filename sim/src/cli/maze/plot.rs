@@ -149,7 +149,10 @@ pub fn curves(
             .margin(8)
             .x_label_area_size(30)
             .y_label_area_size(48)
-            .build_cartesian_2d((x0 - pad)..(x1 + pad), y0..(y1 * 1.08).max(y0 + 1e-6))
+            .build_cartesian_2d(
+                (x0 - pad)..(x1 + pad),
+                y0..if y1 > 0.0 { y1 * 1.08 } else { 1.0 },
+            )
             .map_err(|e| draw_err(path, e))?;
         chart
             .configure_mesh()
@@ -189,6 +192,7 @@ pub fn curves(
         }
         chart
             .configure_series_labels()
+            .position(SeriesLabelPosition::UpperRight)
             .background_style(WHITE.mix(0.8))
             .border_style(BLACK)
             .draw()
