@@ -15,13 +15,15 @@
 //!
 //! ```no_run
 //! use std::time::{Duration, Instant};
-//! use jm2d_client::{Client, PlanOrder, ServiceConfig, ServiceProcess, encode_context, locate_binary};
+//! use jm2d_client::{PlanOrder, ServiceConfig, ServiceProcess, encode_context, locate_binary};
 //! use jm2d_shared::PlanRequest;
 //!
 //! # fn main() -> Result<(), Box<dyn std::error::Error>> {
 //! // Start the service (skip this and just `Client::connect` when it already runs).
-//! let mut cfg = ServiceConfig::default();
+//! let mut cfg = ServiceConfig::default(); // or ServiceConfig::load(path)
 //! cfg.service_name = "maze-eval".into();
+//! cfg.denoiser.workers = 1;
+//! cfg.evaluator.workers = 1;
 //! cfg.denoiser.command = vec!["{exe}".into(), "denoiser-worker".into(), "--model".into(), "models/maze.safetensors".into()];
 //! cfg.evaluator.command = vec!["target/release/maze-evaluator".into()];
 //! let service = ServiceProcess::spawn(&locate_binary("jm2d-service").unwrap(), &cfg, Duration::from_secs(30))?;
@@ -29,14 +31,10 @@
 //!
 //! // Per control step: the observation goes into the planner condition and the scenario context.
 //! let context = encode_context(1, &(0.1f64 /* e.g. padding, walls, observation */))?;
-//! let order = PlanOrder {
-//!     request: PlanRequest { seed: 42, particles: 1, cond: vec![0.0; 6] },
-//!     config: None, // the service's [sampler] defaults
-//!     k_dim: 2,
-//!     context,
-//!     deadline_unix_ms: None,
-//! };
+//! let request = PlanRequest { seed: 42, particles: 1, cond: vec![0.0; 10] };
+//! let order = PlanOrder::new(request, 2, context); // k_dim 2; the service's [sampler] defaults
 //! let plan = client.plan(order, Instant::now() + Duration::from_secs(5))?;
+//! // Or without blocking: let t = client.submit(order, Some(deadline))?; … client.poll(t)?
 //! println!("x0 = {:?}, feasible = {}", plan.x_row(0), plan.feasible(0));
 //! # Ok(()) }
 //! ```

@@ -23,6 +23,25 @@ pub struct PlanOrder {
     pub deadline_unix_ms: Option<u64>,
 }
 
+impl PlanOrder {
+    /// An order with the service's default sampler settings and no deadline.
+    pub fn new(request: PlanRequest, k_dim: usize, context: Vec<u8>) -> Self {
+        Self {
+            request,
+            config: None,
+            k_dim,
+            context,
+            deadline_unix_ms: None,
+        }
+    }
+
+    /// The same order with its own sampler settings.
+    pub fn with_config(mut self, config: Jm2dConfig) -> Self {
+        self.config = Some(config);
+        self
+    }
+}
+
 /// What a client sends.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum ClientMessage {

@@ -230,6 +230,64 @@ fn bad_requests_are_rejected_with_a_reason_naming_the_field() {
 }
 
 #[test]
+fn a_deadline_passing_mid_plan_is_reported_and_the_service_carries_on() {
+    let name = unique_name("deadline");
+    let service = start(SERVICE, &test_config(&name, EVALUATOR, 1, 1));
+    let mut client = service.connect().unwrap();
+    let slow = Jm2dConfig {
+        steps: 25,
+        n_chains: 256,
+        n_k: 64,
+        chain_block: 8,
+        ..Jm2dConfig::default()
+    };
+    let t0 = Instant::now();
+    match client.plan(
+        order(9, 8, &slow),
+        Instant::now() + Duration::from_millis(30),
+    ) {
+        Err(ClientError::DeadlinePassed) => {}
+        other => panic!("expected DeadlinePassed, got {other:?}"),
+    }
+    assert!(
+        t0.elapsed() < Duration::from_secs(2),
+        "gave up late: {:?}",
+        t0.elapsed()
+    );
+    // The abandoned request stops at its next step; then the service is idle and answers again.
+    let start = Instant::now();
+    while !client
+        .status(Duration::from_secs(5))
+        .unwrap()
+        .in_flight
+        .is_empty()
+    {
+        assert!(
+            start.elapsed() < Duration::from_secs(20),
+            "abandoned request never ended"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let good = small_config(4);
+    let plan = client
+        .plan(
+            PlanOrder::new(
+                PlanRequest {
+                    seed: 1,
+                    particles: 1,
+                    cond: vec![],
+                },
+                2,
+                test_context().encode(),
+            )
+            .with_config(good.clone()),
+            deadline(),
+        )
+        .unwrap();
+    assert_eq!(plan, in_process(1, 1, &good));
+}
+
+#[test]
 fn no_service_is_a_typed_error() {
     match Client::connect(&unique_name("nobody-home")) {
         Err(ClientError::NoService { name }) => assert!(name.contains("nobody-home")),
