@@ -12,7 +12,7 @@ The network (see shared/network/FORMAT.md) is written here as a NumPy mirror of 
         def forward(s, x, t, cond):
             h = s.input(torch.cat([x, cond, SinusoidalPosEmb(temb)(t)], -1))
             for b in s.blocks:
-                h = h + b.fc2(F.silu(b.fc1(F.silu(h))))
+                h = h + b.fc2(F.silu(b.fc1(F.silu(h))))   # or F.mish (--activation mish)
             return s.output(F.silu(h))
 
 so `safetensors.torch.save_file(net.state_dict(), path, metadata)` of that module writes the same
@@ -47,6 +47,10 @@ def silu(v):
     return v / (1.0 + np.exp(-v))
 
 
+def mish(v):
+    return v * np.tanh(np.log1p(np.exp(v)))
+
+
 def linear_init(rng, inp, out):
     """PyTorch's default nn.Linear init: U(-1/sqrt(in), 1/sqrt(in)) for weight and bias."""
     bound = 1.0 / math.sqrt(inp)
@@ -74,6 +78,7 @@ def main():
     ap.add_argument("--time-embed-dim", type=int, default=16)
     ap.add_argument("--rows", type=int, default=9)
     ap.add_argument("--train-steps", type=int, default=100)
+    ap.add_argument("--activation", choices=["silu", "mish"], default="silu")
     a = ap.parse_args()
 
     rng = np.random.default_rng(a.seed)
@@ -97,7 +102,7 @@ def main():
         "format_version": "1",
         "architecture": json.dumps({
             "x_dim": a.x_dim, "cond_dim": a.cond_dim, "hidden": a.hidden, "blocks": a.blocks,
-            "time_embed_dim": a.time_embed_dim, "activation": "silu",
+            "time_embed_dim": a.time_embed_dim, "activation": a.activation,
         }),
         "schedule": json.dumps({"kind": "cosine", "train_steps": a.train_steps}),
         "normalization": json.dumps({
@@ -121,10 +126,11 @@ def main():
     z = np.concatenate([xn32.astype(np.float64), cn32.astype(np.float64),
                         sinusoidal(t, a.time_embed_dim)], axis=-1)
     lin = lambda name, v: v @ f64[name + ".weight"].T + f64[name + ".bias"]
+    silu_ = silu if a.activation == "silu" else mish
     h = lin("input", z)
     for i in range(a.blocks):
-        h = h + lin(f"blocks.{i}.fc2", silu(lin(f"blocks.{i}.fc1", silu(h))))
-    eps = lin("output", silu(h))
+        h = h + lin(f"blocks.{i}.fc2", silu_(lin(f"blocks.{i}.fc1", silu_(h))))
+    eps = lin("output", silu_(h))
     ref = {
         "timesteps": t.tolist(),
         "x_raw": x_raw.tolist(), "cond_raw": c_raw.tolist(),

@@ -10,6 +10,8 @@ use crate::error::ArchError;
 pub enum Activation {
     /// SiLU / swish: x·σ(x) (PyTorch `nn.SiLU`).
     Silu,
+    /// Mish: x·tanh(softplus(x)) (PyTorch `nn.Mish`; Diffusion Policy's choice).
+    Mish,
 }
 
 /// ε_θ(x_τ, τ, c) as a residual MLP (all widths in f32 values per row):

@@ -11,7 +11,7 @@ use crate::embed::sinusoidal;
 use crate::error::{LoadError, NormError};
 use crate::gemm::{gemm, rm, rm_mut};
 use crate::norm::Normalization;
-use crate::simd::{add_bias, bias_silu, bias_silu_split};
+use crate::simd::{add_bias, bias_act, bias_act_split};
 use crate::weights::Weights;
 
 /// Rows per block of the forward pass: the three hidden-width buffers of a block
@@ -189,7 +189,7 @@ impl MlpDenoiser {
         let n = rows * hd;
         let (h, act, u) = (&mut ws.h[..n], &mut ws.a[..n], &mut ws.u[..n]);
         let w_in = rm(&self.weights.input().weight, hd, a.in_dim());
-        // h = x·W_in[:, x]ᵀ + cond·W_in[:, cond]ᵀ + bias_in; act = SiLU(h).
+        // h = x·W_in[:, x]ᵀ + cond·W_in[:, cond]ᵀ + bias_in; act = σ(h) (σ: SiLU or Mish).
         gemm(
             rm_mut(h, rows, hd),
             false,
@@ -204,24 +204,24 @@ impl MlpDenoiser {
                 w_in.subcols(xd, cd).transpose(),
             );
         }
-        bias_silu_split(h, &ws.bias_in, act);
+        bias_act_split(h, &ws.bias_in, act, a.activation);
         for b in 0..a.blocks {
             let (fc1, fc2) = self.weights.block(b);
-            // u = SiLU(act·W_1ᵀ + b_1); h += u·W_2ᵀ + b_2; act = SiLU(h).
+            // u = σ(act·W_1ᵀ + b_1); h += u·W_2ᵀ + b_2; act = σ(h).
             gemm(
                 rm_mut(u, rows, hd),
                 false,
                 rm(act, rows, hd),
                 rm(&fc1.weight, hd, hd).transpose(),
             );
-            bias_silu(u, &fc1.bias);
+            bias_act(u, &fc1.bias, a.activation);
             gemm(
                 rm_mut(h, rows, hd),
                 true,
                 rm(u, rows, hd),
                 rm(&fc2.weight, hd, hd).transpose(),
             );
-            bias_silu_split(h, &fc2.bias, act);
+            bias_act_split(h, &fc2.bias, act, a.activation);
         }
         let out = self.weights.output();
         gemm(

@@ -9,6 +9,8 @@
 //! SSE2) and picked at run time, and [`zeroupper`] cleans the upper state after every matmul
 //! so that any SSE code that follows (ours or the caller's) pays no transition.
 
+use crate::arch::Activation;
+
 /// e^y for y ∈ [−87.3, 88.3] (inputs are clamped to that range; the callers only use e^{−x} inside
 /// σ(x), where the clamp changes σ by < 1e−38), relative error ≈ 2e−7 (Cephes `expf` polynomial).
 /// Written without `as` casts or branches so that it vectorises: n = round(y·log2 e) by the
@@ -52,6 +54,134 @@ pub fn silu(v: f32) -> f32 {
 pub fn silu_grad(v: f32) -> f32 {
     let s = sigmoid(v);
     s * (1.0 + v * (1.0 - s))
+}
+
+/// Mish(v) = v·tanh(softplus(v)) with one exp: for e = eᵛ and n = e(e + 2),
+/// tanh(ln(1 + e)) = n/(n + 2). Above v = 20 Mish(v) = v to f32 precision (and e² would overflow).
+#[inline(always)]
+pub fn mish(v: f32) -> f32 {
+    let e = exp_poly(v.min(20.0));
+    let n = e * (e + 2.0);
+    let m = v * n / (n + 2.0);
+    if v > 20.0 { v } else { m }
+}
+
+/// d Mish / dv = tanh(sp) + v·(1 − tanh²(sp))·σ(v), sp = softplus(v).
+#[inline(always)]
+pub fn mish_grad(v: f32) -> f32 {
+    let e = exp_poly(v.min(20.0));
+    let n = e * (e + 2.0);
+    let w = n / (n + 2.0);
+    let g = w + v * (1.0 - w * w) * (e / (1.0 + e));
+    if v > 20.0 { 1.0 } else { g }
+}
+
+/// An elementwise nonlinearity with its derivative, monomorphised into the loops below.
+trait Act {
+    fn f(v: f32) -> f32;
+    fn grad(v: f32) -> f32;
+}
+
+struct SiluAct;
+struct MishAct;
+
+impl Act for SiluAct {
+    #[inline(always)]
+    fn f(v: f32) -> f32 {
+        silu(v)
+    }
+    #[inline(always)]
+    fn grad(v: f32) -> f32 {
+        silu_grad(v)
+    }
+}
+
+impl Act for MishAct {
+    #[inline(always)]
+    fn f(v: f32) -> f32 {
+        mish(v)
+    }
+    #[inline(always)]
+    fn grad(v: f32) -> f32 {
+        mish_grad(v)
+    }
+}
+
+/// Calls the generic kernel `$k` monomorphised for `$act`.
+macro_rules! by_act {
+    ($act:expr, $k:ident ($($arg:expr),*)) => {
+        match $act {
+            Activation::Silu => $k::<SiluAct>($($arg),*),
+            Activation::Mish => $k::<MishAct>($($arg),*),
+        }
+    };
+}
+
+#[inline(always)]
+fn g_bias_act<A: Act>(buf: &mut [f32], bias: &[f32]) {
+    for row in buf.chunks_exact_mut(bias.len()) {
+        for (v, b) in row.iter_mut().zip(bias) {
+            *v = A::f(*v + *b);
+        }
+    }
+}
+
+#[inline(always)]
+fn g_bias_act_split<A: Act>(pre: &mut [f32], bias: &[f32], act: &mut [f32]) {
+    let c = bias.len();
+    for (p, a) in pre.chunks_exact_mut(c).zip(act.chunks_exact_mut(c)) {
+        for ((p, a), b) in p.iter_mut().zip(a.iter_mut()).zip(bias) {
+            let v = *p + *b;
+            *p = v;
+            *a = A::f(v);
+        }
+    }
+}
+
+#[inline(always)]
+fn g_residual_bias_act<A: Act>(pre: &mut [f32], resid: &[f32], bias: &[f32], act: &mut [f32]) {
+    let c = bias.len();
+    let rows = pre.chunks_exact_mut(c).zip(resid.chunks_exact(c));
+    for ((p, r), a) in rows.zip(act.chunks_exact_mut(c)) {
+        for (((p, r), a), b) in p.iter_mut().zip(r).zip(a.iter_mut()).zip(bias) {
+            let v = *p + *r + *b;
+            *p = v;
+            *a = A::f(v);
+        }
+    }
+}
+
+#[inline(always)]
+fn g_mul_act_grad<A: Act>(pre: &[f32], grad: &mut [f32]) {
+    for (g, p) in grad.iter_mut().zip(pre) {
+        *g *= A::grad(*p);
+    }
+}
+
+#[inline(always)]
+fn k_bias_act(buf: &mut [f32], bias: &[f32], act: Activation) {
+    by_act!(act, g_bias_act(buf, bias))
+}
+
+#[inline(always)]
+fn k_bias_act_split(pre: &mut [f32], bias: &[f32], out: &mut [f32], act: Activation) {
+    by_act!(act, g_bias_act_split(pre, bias, out))
+}
+
+#[inline(always)]
+fn k_residual_bias_act(
+    pre: &mut [f32],
+    resid: &[f32],
+    bias: &[f32],
+    out: &mut [f32],
+    act: Activation,
+) {
+    by_act!(act, g_residual_bias_act(pre, resid, bias, out))
+}
+
+#[inline(always)]
+fn k_mul_act_grad(pre: &[f32], grad: &mut [f32], act: Activation) {
+    by_act!(act, g_mul_act_grad(pre, grad))
 }
 
 #[inline(always)]
@@ -207,6 +337,23 @@ dispatch!(
     adamw_ema => k_adamw_ema(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], e: &mut [f32], k: &AdamCoeffs)
 );
 
+dispatch!(
+    /// `buf[r, c] = act(buf[r, c] + bias[c])` for a row-major block with `bias.len()` columns.
+    bias_act => k_bias_act(buf: &mut [f32], bias: &[f32], act: Activation)
+);
+dispatch!(
+    /// `pre[r, c] += bias[c]; out[r, c] = act(pre[r, c])` (keeps the pre-activation).
+    bias_act_split => k_bias_act_split(pre: &mut [f32], bias: &[f32], out: &mut [f32], act: Activation)
+);
+dispatch!(
+    /// `pre[r, c] += resid[r, c] + bias[c]; out[r, c] = act(pre[r, c])` (a residual block's end).
+    residual_bias_act => k_residual_bias_act(pre: &mut [f32], resid: &[f32], bias: &[f32], out: &mut [f32], act: Activation)
+);
+dispatch!(
+    /// `grad[i] *= act'(pre[i])` (backprop through the activation).
+    mul_act_grad => k_mul_act_grad(pre: &[f32], grad: &mut [f32], act: Activation)
+);
+
 /// Clears the upper halves of the vector registers (`vzeroupper`) if the CPU has AVX: call after
 /// faer kernels so that SSE-encoded code that follows pays no AVX→SSE transition.
 #[inline]
@@ -269,6 +416,20 @@ mod tests {
             let x = pre[i] as f64;
             let fd = (f(x + h) - f(x - h)) / (2.0 * h);
             assert!((g[i] as f64 - fd).abs() < 1e-5, "{i}: {} vs {fd}", g[i]);
+        }
+        let mish_ref = |v: f64| v * (v.exp().ln_1p()).tanh();
+        for &p in &pre {
+            let v = p as f64;
+            let m = mish(p) as f64;
+            assert!(
+                (m - mish_ref(v)).abs() < 1e-6 * (1.0 + v.abs()),
+                "mish({v}) = {m}"
+            );
+            let fd = (mish_ref(v + 1e-4) - mish_ref(v - 1e-4)) / 2e-4;
+            assert!((mish_grad(p) as f64 - fd).abs() < 1e-4, "mish'({v})");
+        }
+        for v in [25.0f32, 100.0, -100.0] {
+            assert!(mish(v).is_finite() && mish_grad(v).is_finite());
         }
         // NaN propagates (the clamp must not turn NaN into a number).
         let mut n = vec![f32::NAN; cols];

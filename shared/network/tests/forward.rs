@@ -6,6 +6,7 @@ mod common;
 
 use common::{arch, random_model, reference_eps, values};
 use jm2d_network::model::BLOCK_ROWS;
+use jm2d_network::{Activation, Architecture};
 use jm2d_shared::{DenoiseError, Denoiser, NoiseLevel};
 
 fn level(t: usize) -> NoiseLevel {
@@ -17,8 +18,17 @@ fn level(t: usize) -> NoiseLevel {
 
 #[test]
 fn forward_matches_f64_reference_across_blocks() {
-    let a = arch(6, 3, 48, 2);
-    let m = random_model(&a, 11);
+    for activation in [Activation::Silu, Activation::Mish] {
+        let a = Architecture {
+            activation,
+            ..arch(6, 3, 48, 2)
+        };
+        forward_matches(&a);
+    }
+}
+
+fn forward_matches(a: &Architecture) {
+    let m = random_model(a, 11);
     for &rows in &[1usize, 7, BLOCK_ROWS + 13] {
         let x = values(rows * 6, rows as u64);
         let c = values(rows * 3, 100 + rows as u64);

@@ -14,20 +14,25 @@ use jm2d_shared::{Denoiser, NoiseLevel};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-fn small_arch() -> Architecture {
+fn small_arch(activation: Activation) -> Architecture {
     Architecture {
         x_dim: 3,
         cond_dim: 2,
         hidden: 12,
         blocks: 2,
         time_embed_dim: 4,
-        activation: Activation::Silu,
+        activation,
     }
 }
 
 #[test]
 fn backprop_matches_central_differences() {
-    let a = small_arch();
+    gradient_check(Activation::Silu);
+    gradient_check(Activation::Mish);
+}
+
+fn gradient_check(activation: Activation) {
+    let a = small_arch(activation);
     let mut rng = ChaCha8Rng::seed_from_u64(4);
     let mut w = Weights::init(&a, &mut rng);
     let rows = 5;
@@ -82,7 +87,7 @@ fn backprop_matches_central_differences() {
                 } as f64;
                 assert!(
                     (fd - an).abs() < 2e-3 + 2e-2 * fd.abs(),
-                    "layer {l} {} [{i}]: analytic {an} vs finite difference {fd}",
+                    "{activation:?} layer {l} {} [{i}]: analytic {an} vs finite difference {fd}",
                     if which == 0 { "weight" } else { "bias" }
                 );
                 checked += 1;

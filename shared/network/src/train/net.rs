@@ -4,7 +4,7 @@
 
 use crate::arch::Architecture;
 use crate::gemm::{gemm, linear, rm, rm_mut};
-use crate::simd::{add_bias, bias_silu_split, mul_silu_grad, residual_bias_silu};
+use crate::simd::{add_bias, bias_act_split, mul_act_grad, residual_bias_act};
 use crate::weights::Weights;
 
 /// Activations of one batch of `capacity` rows (all row-major, rows × width).
@@ -76,7 +76,12 @@ pub fn forward(arch: &Architecture, w: &Weights, tape: &mut Tape, rows: usize) {
         ind,
         hd,
     );
-    bias_silu_split(&mut tape.pre[0][..n], &input.bias, &mut tape.act[0][..n]);
+    bias_act_split(
+        &mut tape.pre[0][..n],
+        &input.bias,
+        &mut tape.act[0][..n],
+        arch.activation,
+    );
     for b in 0..arch.blocks {
         let (fc1, fc2) = w.block(b);
         linear(
@@ -88,15 +93,21 @@ pub fn forward(arch: &Architecture, w: &Weights, tape: &mut Tape, rows: usize) {
             hd,
             hd,
         );
-        bias_silu_split(&mut tape.upre[b][..n], &fc1.bias, &mut tape.uact[b][..n]);
+        bias_act_split(
+            &mut tape.upre[b][..n],
+            &fc1.bias,
+            &mut tape.uact[b][..n],
+            arch.activation,
+        );
         // pre[b+1] = uact·W_2ᵀ, then pre[b+1] += pre[b] + b_2 and act = SiLU in one pass.
         let (lo, hi) = tape.pre.split_at_mut(b + 1);
         linear(&mut hi[0], false, &tape.uact[b], rows, &fc2.weight, hd, hd);
-        residual_bias_silu(
+        residual_bias_act(
             &mut hi[0][..n],
             &lo[b][..n],
             &fc2.bias,
             &mut tape.act[b + 1][..n],
+            arch.activation,
         );
     }
     let out = w.output();
@@ -144,17 +155,17 @@ pub fn backward(
         weight_grad(&mut go.weight, dy, &tape.act[nb], rows, hd, xd);
         col_sum(dy, xd, &mut go.bias);
     }
-    // g = dL/dpre[nb] = (dy·W_out) ⊙ SiLU'(pre[nb]).
+    // g = dL/dpre[nb] = (dy·W_out) ⊙ σ'(pre[nb]).
     gemm(
         rm_mut(&mut tape.g, rows, hd),
         false,
         rm(dy, rows, xd),
         rm(&w.output().weight, xd, hd),
     );
-    mul_silu_grad(&tape.pre[nb][..n], &mut tape.g[..n]);
+    mul_act_grad(&tape.pre[nb][..n], &mut tape.g[..n], arch.activation);
     for b in (0..nb).rev() {
         let (fc1, fc2) = w.block(b);
-        // pre[b+1] = pre[b] + SiLU(upre[b])·W_2ᵀ + b_2,  upre[b] = SiLU(pre[b])·W_1ᵀ + b_1.
+        // pre[b+1] = pre[b] + SiLU(upre[b])·W_2ᵀ + b_2,  upre[b] = σ(pre[b])·W_1ᵀ + b_1.
         {
             let g2 = &mut grads.layers[2 + 2 * b];
             weight_grad(&mut g2.weight, &tape.g[..n], &tape.uact[b], rows, hd, hd);
@@ -166,7 +177,7 @@ pub fn backward(
             rm(&tape.g, rows, hd),
             rm(&fc2.weight, hd, hd),
         );
-        mul_silu_grad(&tape.upre[b][..n], &mut tape.gu[..n]);
+        mul_act_grad(&tape.upre[b][..n], &mut tape.gu[..n], arch.activation);
         {
             let g1 = &mut grads.layers[1 + 2 * b];
             weight_grad(&mut g1.weight, &tape.gu[..n], &tape.act[b], rows, hd, hd);
@@ -178,7 +189,7 @@ pub fn backward(
             rm(&tape.gu, rows, hd),
             rm(&fc1.weight, hd, hd),
         );
-        mul_silu_grad(&tape.pre[b][..n], &mut tape.ga[..n]);
+        mul_act_grad(&tape.pre[b][..n], &mut tape.ga[..n], arch.activation);
         for (g, a) in tape.g[..n].iter_mut().zip(&tape.ga[..n]) {
             *g += *a;
         }

@@ -54,8 +54,11 @@ pub fn values(n: usize, seed: u64) -> Vec<f32> {
         .collect()
 }
 
-fn silu(v: f64) -> f64 {
-    v / (1.0 + (-v).exp())
+fn act(a: Activation, v: f64) -> f64 {
+    match a {
+        Activation::Silu => v / (1.0 + (-v).exp()),
+        Activation::Mish => v * v.exp().ln_1p().tanh(),
+    }
 }
 
 fn lin(w: &jm2d_network::Linear, x: &[f64]) -> Vec<f64> {
@@ -69,7 +72,7 @@ fn lin(w: &jm2d_network::Linear, x: &[f64]) -> Vec<f64> {
         .collect()
 }
 
-/// f64 reference: z = [x | cond | temb(t)], h = W_in z + b; h += fc2(silu(fc1(silu(h)))); out(silu(h)).
+/// f64 reference: z = [x | cond | temb(t)], h = W_in z + b; h += fc2(σ(fc1(σ(h)))); out(σ(h)).
 pub fn reference_eps(m: &MlpDenoiser, t: usize, x: &[f32], cond: &[f32]) -> Vec<f64> {
     let a = m.architecture();
     let w = m.weights();
@@ -81,6 +84,7 @@ pub fn reference_eps(m: &MlpDenoiser, t: usize, x: &[f32], cond: &[f32]) -> Vec<
         .chain(&temb)
         .map(|v| *v as f64)
         .collect();
+    let silu = |v: f64| act(a.activation, v);
     let mut h = lin(w.input(), &z);
     for b in 0..a.blocks {
         let (f1, f2) = w.block(b);
