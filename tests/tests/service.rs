@@ -333,3 +333,45 @@ fn shutdown_request_on_drop_leaves_no_shared_memory() {
     drop(service);
     assert_eq!(services_of(&name), Vec::<String>::new());
 }
+
+#[test]
+fn a_crashed_service_is_cleaned_up_and_its_name_can_be_reused() {
+    let name = unique_name("crash");
+    let cfg = test_config(&name, EVALUATOR, 1, 1);
+    let first = start(SERVICE, &cfg);
+    let mut client = first.connect().unwrap();
+    let pids: Vec<u32> = client
+        .status(Duration::from_secs(5))
+        .unwrap()
+        .workers
+        .iter()
+        .filter_map(|w| w.pid)
+        .collect();
+    drop(client);
+    let pid = first.pid().unwrap();
+    // SIGKILL: no clean-up code runs in the sampler.
+    let killed = Command::new("kill")
+        .args(["-9", &pid.to_string()])
+        .status()
+        .unwrap();
+    assert!(killed.success());
+    // Orphaned workers notice that their supervisor is gone and exit by themselves.
+    let start_t = Instant::now();
+    while pids.iter().any(|p| alive(*p)) {
+        assert!(
+            start_t.elapsed() < Duration::from_secs(10),
+            "orphaned workers still alive"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    drop(first);
+    // A new service of the same name starts (dead nodes and their services are removed) and works.
+    let second = start(SERVICE, &cfg);
+    let mut client = second.connect().unwrap();
+    let good = small_config(4);
+    let plan = client.plan(order(4, 1, &good), deadline()).unwrap();
+    assert_eq!(plan, in_process(4, 1, &good));
+    drop(client);
+    drop(second);
+    assert_eq!(services_of(&name), Vec::<String>::new());
+}
