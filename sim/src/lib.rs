@@ -7,6 +7,7 @@
 //! - PointMaze and Avoiding live in their own crates (`jm2d-maze`, `jm2d-avoiding`).
 
 pub mod donut;
+pub mod maze_service;
 pub mod plot;
 pub mod service_ctx;
 pub mod service_run;

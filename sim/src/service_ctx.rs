@@ -11,6 +11,7 @@ use serde::{Deserialize, Serialize};
 use crate::donut::constrained::BoxPotential;
 use crate::donut::geometry::BoxUnion;
 use crate::donut::joint::PathPotential;
+use crate::maze_service::MazeContext;
 
 /// Schema version of [`SimContext`]; bump on any change of its encoding.
 pub const CONTEXT_VERSION: u32 = 1;
@@ -22,6 +23,8 @@ pub enum SimContext {
     DonutJoint(PathPotential),
     /// Donut constrained generation: x 2-D inside a union of boxes, no k.
     DonutConstrained(BoxUnion),
+    /// PointMaze: the RTD/RAIL safety filter from the current state (x 64-D, k 2-D).
+    Maze(Box<MazeContext>),
 }
 
 impl SimContext {
@@ -34,22 +37,24 @@ impl SimContext {
         match self {
             SimContext::DonutJoint(_) => 2,
             SimContext::DonutConstrained(_) => 0,
+            SimContext::Maze(_) => jm2d_maze::filter::K_DIM,
         }
     }
 
     /// The potential this context describes.
-    pub fn potential(self) -> Box<dyn Potential> {
-        match self {
+    pub fn potential(self) -> Result<Box<dyn Potential>, PotentialError> {
+        Ok(match self {
             SimContext::DonutJoint(p) => Box::new(p),
             SimContext::DonutConstrained(f) => Box::new(BoxPotential { feasible: f }),
-        }
+            SimContext::Maze(m) => Box::new(m.potential()?),
+        })
     }
 }
 
 /// The evaluator's factory: context bytes → the scenario's potential (errors name the problem).
 pub fn build_potential(ctx: &[u8]) -> Result<Box<dyn Potential>, PotentialError> {
     let context: SimContext = decode_context(CONTEXT_VERSION, ctx)?;
-    Ok(context.potential())
+    context.potential()
 }
 
 #[cfg(test)]

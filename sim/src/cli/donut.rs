@@ -343,7 +343,7 @@ fn via_service(args: &DonutArgs, scenario: &DonutScenario, config: &Jm2dConfig) 
 
         let t1 = Instant::now();
         let denoiser = GmmDenoiser::new(prior, NoiseSchedule::cosine(args.train_steps)?);
-        let potential = context.potential();
+        let potential = context.potential()?;
         let local = Jm2dSampler::new(InProcessBackend::new(&denoiser, potential.as_ref(), cfg.chain_block), cfg)?
             .sample(&request)?;
         let inproc_s = t1.elapsed().as_secs_f64();
