@@ -12,10 +12,10 @@ use jm2d_maze::demos::{DemoConfig, generate};
 #[derive(Debug, Args)]
 pub struct DemosArgs {
     /// Maze: a built-in name (umaze, medium, large) or a scenario file (TOML).
-    #[arg(long, default_value = "medium")]
+    #[arg(long, default_value = "umaze")]
     pub maze: String,
-    /// Env steps of the continuous demonstration stream.
-    #[arg(long, default_value_t = 200_000)]
+    /// Env steps of demonstrations in total.
+    #[arg(long, default_value_t = 100_000)]
     pub steps: usize,
     /// Standard deviation of the Gaussian action noise (D4RL: 0.5).
     #[arg(long, default_value_t = 0.5)]
@@ -23,18 +23,18 @@ pub struct DemosArgs {
     /// Routes within this many cells of the shortest are drawn uniformly (multimodality).
     #[arg(long, default_value_t = 2)]
     pub route_slack: usize,
-    /// Share of goals at the layout's G cell (the evaluation goal); others uniform over free cells.
+    /// With --random-goals: share of goals at the G cell; the others are uniform over free cells.
     #[arg(long, default_value_t = 0.5)]
     pub goal_g_share: f64,
-    /// Episodes from random starts (at rest) to the layout's G cell instead of one stream with
-    /// random goals.
+    /// D4RL's continuous stream with a new random goal whenever one is reached, instead of the
+    /// default episodes from random starts (at rest) to the layout's G cell (the evaluation task).
     #[arg(long)]
-    pub fixed_goal: bool,
+    pub random_goals: bool,
     /// Seed of the generator.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Output file (safetensors: `cond` n×10, `x` n×64).
-    #[arg(long, default_value = "out/maze/demos-medium.safetensors")]
+    #[arg(long, default_value = "out/maze/demos-umaze.safetensors")]
     pub out: PathBuf,
 }
 
@@ -47,7 +47,7 @@ pub fn run(a: DemosArgs) -> anyhow::Result<()> {
         route_slack: a.route_slack,
         goal_g_share: a.goal_g_share,
         seed: a.seed,
-        fixed_goal: a.fixed_goal,
+        fixed_goal: !a.random_goals,
         ..DemoConfig::default()
     };
     let data = generate(&maze, &config)?;

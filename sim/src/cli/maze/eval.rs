@@ -21,8 +21,8 @@ use super::plot::{self, Curve, TrajPanel};
 /// Evaluation protocol presets; explicit flags override them.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum Protocol {
-    /// Small and fast (fits 30 min on 2 cores): 2 seeds × 10 episodes (ablation-samples: 2 × 4),
-    /// N = N_K = 8, I = 10.
+    /// Small and fast (each command well within 30 min on 2 shared cores): 2 seeds × 25 episodes
+    /// (ablation-samples: 2 × 8), N = N_K = 8, I = 10.
     Default,
     /// The paper's protocol: 5 seeds × 100 episodes, N = N_K = 32, I = 25.
     Paper,
@@ -31,8 +31,9 @@ pub enum Protocol {
 /// Options shared by the maze experiments.
 #[derive(Debug, Args)]
 pub struct CommonArgs {
-    /// Maze: a built-in name (umaze, medium, large) or a scenario file (TOML).
-    #[arg(long, default_value = "medium")]
+    /// Maze: a built-in name (umaze, medium, large) or a scenario file (TOML). The shipped planner
+    /// is trained on umaze.
+    #[arg(long, default_value = "umaze")]
     pub maze: String,
     /// Planner model file.
     #[arg(long, default_value = super::model::DEFAULT_MODEL)]
@@ -201,7 +202,10 @@ fn evaluate(
     })
 }
 
-fn setup(a: &CommonArgs, default_episodes: usize) -> anyhow::Result<(LoadedPlanner, Maze, Resolved)> {
+fn setup(
+    a: &CommonArgs,
+    default_episodes: usize,
+) -> anyhow::Result<(LoadedPlanner, Maze, Resolved)> {
     let planner = LoadedPlanner::load(&a.model)?;
     let maze = Maze::load(&a.maze)?;
     let r = a.resolve(default_episodes)?;
@@ -245,7 +249,7 @@ pub struct EvalArgs {
 
 pub fn run_eval(a: EvalArgs) -> anyhow::Result<()> {
     let started = Instant::now();
-    let (planner, maze, r) = setup(&a.common, 10)?;
+    let (planner, maze, r) = setup(&a.common, 25)?;
     let methods: Vec<Method> = a
         .methods
         .iter()
@@ -396,7 +400,7 @@ pub struct AblationBackupArgs {
 
 pub fn run_ablation_backup(a: AblationBackupArgs) -> anyhow::Result<()> {
     let started = Instant::now();
-    let (planner, maze, r) = setup(&a.common, 10)?;
+    let (planner, maze, r) = setup(&a.common, 25)?;
     let variants = [
         BackupVariant::HighQuality,
         BackupVariant::XPlusYPlus,
@@ -502,7 +506,7 @@ pub struct AblationSamplesArgs {
 
 pub fn run_ablation_samples(a: AblationSamplesArgs) -> anyhow::Result<()> {
     let started = Instant::now();
-    let (planner, maze, base) = setup(&a.common, 4)?;
+    let (planner, maze, base) = setup(&a.common, 8)?;
     let pb = progress(
         a.sizes.len() * base.seeds.len() * base.episodes,
         a.common.quiet || a.common.json,

@@ -22,13 +22,13 @@ use super::model::LoadedPlanner;
 #[derive(Debug, Args)]
 pub struct TrainArgs {
     /// Dataset written by `jm2d-sim maze demos`.
-    #[arg(long, default_value = "out/maze/demos-medium.safetensors")]
+    #[arg(long, default_value = "out/maze/demos-umaze.safetensors")]
     pub data: PathBuf,
     /// Output model file (safetensors).
     #[arg(long, default_value = super::model::DEFAULT_MODEL)]
     pub out: PathBuf,
     /// Optimiser steps.
-    #[arg(long, default_value_t = 50_000)]
+    #[arg(long, default_value_t = 6_000)]
     pub steps: usize,
     /// Batch size.
     #[arg(long, default_value_t = 256)]
@@ -49,7 +49,7 @@ pub struct TrainArgs {
     #[arg(long, default_value_t = 20)]
     pub eval_episodes: usize,
     /// Maze of the check (built-in name or scenario file).
-    #[arg(long, default_value = "medium")]
+    #[arg(long, default_value = "umaze")]
     pub maze: String,
     /// Diffusion steps I of the check's sampler.
     #[arg(long, default_value_t = 10)]
