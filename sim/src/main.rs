@@ -17,6 +17,9 @@ struct Cli {
 #[derive(Debug, Subcommand)]
 enum Command {
     /// The paper's Donut toy experiments: joint sampling (Fig. 3) and constrained generation (Fig. 9).
+    /// The main job: start the JM2D service and its workers, drive the PointMaze closed loop
+    /// through it on the shipped planner, print the metrics and write a plot.
+    Demo(cli::demo::DemoArgs),
     Donut(cli::donut::DonutArgs),
     /// A potential-evaluator worker for the JM2D service, serving the sim's scenarios (started by
     /// the service's evaluator pool, which passes the worker arguments).
@@ -42,6 +45,7 @@ fn main() -> anyhow::Result<()> {
         .with_writer(std::io::stderr)
         .init();
     match Cli::parse().command {
+        Command::Demo(args) => cli::demo::run(args),
         Command::Donut(args) => cli::donut::run(args),
         Command::Evaluator(args) => cli::evaluator::run(args),
         Command::Avoiding(args) => cli::avoiding::run(args),

@@ -2,6 +2,7 @@
 
 pub mod avoiding;
 pub mod bench;
+pub mod demo;
 pub mod donut;
 pub mod evaluator;
 pub mod maze;
