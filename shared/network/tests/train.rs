@@ -334,3 +334,29 @@ fn inpainted_coordinates_are_clean_inputs_and_not_learned() {
     let (with, without) = (run(vec![1]), run(vec![]));
     assert!(with < 0.5 * without, "inpainted {with} vs plain {without}");
 }
+
+#[test]
+fn early_stopping_keeps_the_best_validation_loss() {
+    // With a vanishing learning rate the validation loss only jitters, so patience 2 must end
+    // the run long before `steps`, and the reported best is the minimum of the history.
+    let (_, data) = ring(400, 4);
+    let c = TrainConfig {
+        lr: 1e-9,
+        min_lr: 0.0,
+        warmup_steps: 0,
+        eval_every: 1,
+        patience: 2,
+        val_fraction: 0.25,
+        ..quick(400)
+    };
+    let (_, r) = train_with_report(&c, &data).expect("trains");
+    assert!(r.stopped_early, "{r:?}");
+    assert!(r.steps_run < 400, "{}", r.steps_run);
+    let min = r
+        .val_history
+        .iter()
+        .map(|(_, v)| *v)
+        .fold(f64::INFINITY, f64::min);
+    assert_eq!(r.best_val_loss, Some(min));
+    assert_eq!(r.val_history.len(), r.steps_run);
+}
