@@ -157,7 +157,7 @@ pub fn run_bench(args: &BenchArgs) -> anyhow::Result<()> {
         };
         // In-process.
         let mut inproc = Histogram::<u64>::new(3)?;
-        let mut first_inproc = None;
+        let mut inproc_plans = Vec::new();
         let backend = InProcessBackend::new(&*denoiser, &potential, cfg.chain_block);
         let mut sampler = Jm2dSampler::new(backend, cfg.clone())?;
         for i in 0..args.plans + 3 {
@@ -167,9 +167,7 @@ pub fn run_bench(args: &BenchArgs) -> anyhow::Result<()> {
             if i >= 3 {
                 inproc.record(us.max(1))?;
             }
-            if i == 3 {
-                first_inproc = Some(plan);
-            }
+            inproc_plans.push(plan);
         }
         // Through the service.
         let svc_cfg = ServiceConfig {
@@ -194,7 +192,7 @@ pub fn run_bench(args: &BenchArgs) -> anyhow::Result<()> {
         let service = ServiceProcess::spawn(&exe, &svc_cfg, Duration::from_secs(60))?;
         let mut client = service.connect()?;
         let mut via = Histogram::<u64>::new(3)?;
-        let mut same = true;
+        let (mut identical, mut same_feasibility, mut max_diff) = (0usize, true, 0.0f64);
         for i in 0..args.plans + 3 {
             let order = PlanOrder {
                 request: request(i as u64),
@@ -209,8 +207,11 @@ pub fn run_bench(args: &BenchArgs) -> anyhow::Result<()> {
             if i >= 3 {
                 via.record(us.max(1))?;
             }
-            if i == 3 {
-                same = first_inproc.as_ref() == Some(&plan);
+            let r = &inproc_plans[i];
+            identical += (*r == plan) as usize;
+            same_feasibility &= (0..plan.particles()).all(|b| plan.feasible(b) == r.feasible(b));
+            for (a, b) in plan.x.iter().chain(&plan.k).zip(r.x.iter().chain(&r.k)) {
+                max_diff = max_diff.max((*a as f64 - *b as f64).abs());
             }
         }
         drop(client);
@@ -218,8 +219,11 @@ pub fn run_bench(args: &BenchArgs) -> anyhow::Result<()> {
         let (ip50, ip99) = quantiles(&inproc);
         let (sp50, sp99) = quantiles(&via);
         eprintln!(
-            "{name}: I={steps} N={n} N_K={nk}, {} plans, T={threads} (D={} E={}), same plan as in-process: {same}",
-            args.plans, args.denoisers, args.evaluators
+            "{name}: I={steps} N={n} N_K={nk}, {} plans, T={threads} (D={} E={}); vs in-process: {identical}/{} bitwise identical, max |Δ| {max_diff:.3e}, same feasibility: {same_feasibility}",
+            args.plans,
+            args.denoisers,
+            args.evaluators,
+            args.plans + 3
         );
         rows.push(BenchRow {
             setting: name.to_string(),

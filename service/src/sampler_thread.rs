@@ -133,7 +133,19 @@ pub fn sampler_thread(
             }
         };
         let request_id = job.request_id;
-        let reply = run_plan(&link, job, &limits);
+        // A panic in the engine must cost one request, not a sampler thread.
+        let reply = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            run_plan(&link, job, &limits)
+        }))
+        .unwrap_or_else(|p| ServiceReply::Failed {
+            reason: format!(
+                "the sampler panicked: {}",
+                p.downcast_ref::<String>()
+                    .map(String::as_str)
+                    .or_else(|| p.downcast_ref::<&str>().copied())
+                    .unwrap_or("(no message)")
+            ),
+        });
         if let ServiceReply::Failed { reason } = &reply {
             warn!(request_id, %reason, "plan failed");
         }
