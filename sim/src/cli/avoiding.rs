@@ -427,6 +427,9 @@ fn run_grid(
         ProgressStyle::with_template("{bar:40} {pos}/{len} episodes  {elapsed} (eta {eta})")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
+    let done = std::sync::atomic::AtomicUsize::new(0);
+    let total = tasks.len();
+    let started = Instant::now();
     let results: Vec<EpisodeResult> = tasks
         .par_iter()
         .map(|&(v, s, seed, e)| {
@@ -443,6 +446,16 @@ fn run_grid(
                 ep_seed,
             );
             bar.inc(1);
+            // The bar is hidden when stderr is not a terminal (background runs): log progress.
+            let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+            if n % (total / 20).max(1) == 0 {
+                tracing::info!(
+                    done = n,
+                    total,
+                    elapsed_s = started.elapsed().as_secs_f64(),
+                    "episodes"
+                );
+            }
             r
         })
         .collect::<Result<_, _>>()?;
