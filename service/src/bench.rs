@@ -108,10 +108,16 @@ pub fn run_bench(args: &BenchArgs) -> anyhow::Result<()> {
         ("small", 10, 16, 16),
     ];
     let (model_path, temp_model) = match &args.model {
-        Some(p) => (
-            std::fs::canonicalize(p).with_context(|| p.display().to_string())?,
-            false,
-        ),
+        Some(p) => {
+            // A private copy: both paths must serve the same bytes even if the file is replaced
+            // (e.g. retrained) while the benchmark runs.
+            let ext = p.extension().and_then(|e| e.to_str()).unwrap_or("bin");
+            let copy =
+                std::env::temp_dir().join(format!("jm2d-bench-model-{}.{ext}", std::process::id()));
+            std::fs::copy(p, &copy).with_context(|| p.display().to_string())?;
+            eprintln!("benchmarking a copy of {}", p.display());
+            (copy, true)
+        }
         None => {
             let p =
                 std::env::temp_dir().join(format!("jm2d-bench-gmm-{}.toml", std::process::id()));
