@@ -90,16 +90,26 @@ impl Potential for OwnedMazePotential {
     }
 }
 
-/// JM2D plans from the service, for the maze closed loop.
+/// JM2D plans from the service, for the maze closed loop. Connects on first use, so one can be
+/// made per episode inside worker threads.
 #[derive(Debug)]
 pub struct ServiceSource {
-    pub client: Client,
+    /// Instance name of the running service.
+    pub service: String,
+    pub client: Option<Client>,
     pub maze: Maze,
     /// The planner's condition normalisation (raw → [−1, 1]).
     pub cond: Affine,
     pub config: Jm2dConfig,
     /// Time allowed per plan.
     pub timeout: Duration,
+}
+
+impl ServiceSource {
+    /// A source for the service `service` (not connected yet).
+    pub fn new(service: &str, maze: Maze, cond: Affine, config: Jm2dConfig, timeout: Duration) -> Self {
+        Self { service: service.into(), client: None, maze, cond, config, timeout }
+    }
 }
 
 impl PlanSource for ServiceSource {
@@ -119,7 +129,11 @@ impl PlanSource for ServiceSource {
             context: context.encode().map_err(|e| err(&e))?,
             deadline_unix_ms: None,
         };
-        let plan = self.client.plan(order, Instant::now() + self.timeout).map_err(|e| err(&e))?;
+        if self.client.is_none() {
+            self.client = Some(Client::connect(&self.service).map_err(|e| err(&e))?);
+        }
+        let client = self.client.as_mut().ok_or_else(|| err(&"not connected"))?;
+        let plan = client.plan(order, Instant::now() + self.timeout).map_err(|e| err(&e))?;
         let actions = q.filter.scale.actions(&plan.x[..X_DIM]);
         let k = q.filter.config.variant.k_from_norm([plan.k[0] as f64, plan.k[1] as f64]);
         Ok(Proposal { actions, k: Some(k) })

@@ -79,13 +79,7 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
         sampler: config.clone(),
     }
     .start()?;
-    let mut source = ServiceSource {
-        client: service.connect()?,
-        maze: maze.clone(),
-        cond: planner.cond.clone(),
-        config,
-        timeout: Duration::from_secs(120),
-    };
+    let mut source = ServiceSource::new(service.name(), maze.clone(), planner.cond.clone(), config, Duration::from_secs(120));
     let goal = maze.goal();
     let mut results = Vec::with_capacity(a.episodes);
     for (e, start) in episode_starts(&maze, a.seed, a.episodes)?.into_iter().enumerate() {
@@ -101,7 +95,7 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
         );
         results.push(r);
     }
-    let status = source.client.status(Duration::from_secs(5)).ok();
+    let status = source.client.as_mut().and_then(|c| c.status(Duration::from_secs(5)).ok());
     drop(source);
     drop(service); // in-band shutdown: workers exit, shared memory is released
 

@@ -8,10 +8,12 @@ use std::time::Instant;
 use anyhow::Context;
 use clap::{Args, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
-use jm2d_maze::controller::EpisodeResult;
+use jm2d_maze::controller::{EpisodeResult, PlanQuery, PlanSource, Proposal};
 use jm2d_maze::experiment::{Summary, run_seeds};
 use jm2d_maze::methods::{InProcessSource, Method, PlannerModel};
-use jm2d_maze::{BackupVariant, FilterConfig, Maze};
+use jm2d_maze::{BackupVariant, FilterConfig, Maze, MazeError};
+use jm2d_sim::maze_service::ServiceSource;
+use jm2d_sim::service_run::{SimService, unique_name};
 use jm2d_shared::Jm2dConfig;
 use serde_json::{Value, json};
 
@@ -71,6 +73,19 @@ pub struct CommonArgs {
     /// Hide the progress bar.
     #[arg(long)]
     pub quiet: bool,
+    /// Run JM2D through the IPC service, started here with this model and `jm2d-sim evaluator`
+    /// workers (dp, rail and gibbs stay in-process). Same seeds give the same plans.
+    #[arg(long, conflicts_with = "connect")]
+    pub via_service: bool,
+    /// Run JM2D through an already running service instance of this name (see `jm2d-service serve`).
+    #[arg(long)]
+    pub connect: Option<String>,
+    /// Denoiser workers of the service started by `--via-service`.
+    #[arg(long, default_value_t = 1)]
+    pub denoisers: usize,
+    /// Potential evaluators of the service started by `--via-service`.
+    #[arg(long, default_value_t = 1)]
+    pub evaluators: usize,
     /// Also write every episode (outcome and trajectory) to `<out-dir>/episodes-<method>-<backup>-w<w>-n<N>.json`.
     #[arg(long)]
     pub save_episodes: bool,
@@ -82,6 +97,8 @@ struct Resolved {
     seeds: Vec<u64>,
     episodes: usize,
     config: Jm2dConfig,
+    /// Service instance JM2D plans come from (None: in-process).
+    service: Option<String>,
 }
 
 impl CommonArgs {
@@ -106,6 +123,7 @@ impl CommonArgs {
             seeds: (0..seeds as u64).collect(),
             episodes,
             config,
+            service: self.connect.clone(),
         })
     }
 
@@ -117,6 +135,7 @@ impl CommonArgs {
             "n": r.config.n_chains, "nk": r.config.n_k, "steps": r.config.steps,
             "lambda": self.lambda, "gibbs_rounds": self.gibbs_rounds,
             "threads": rayon::current_num_threads(),
+            "jm2d_via_service": r.service.is_some(),
         })
     }
 }
@@ -174,11 +193,20 @@ fn evaluate(
         &filter,
         &r.seeds,
         r.episodes,
-        || InProcessSource {
-            method,
-            model,
-            config: r.config.clone(),
-            gibbs_rounds: a.gibbs_rounds,
+        || match (&r.service, method) {
+            (Some(name), Method::Jm2d) => EvalSource::Service(Box::new(ServiceSource::new(
+                name,
+                maze.clone(),
+                planner.cond.clone(),
+                r.config.clone(),
+                std::time::Duration::from_secs(300),
+            ))),
+            _ => EvalSource::InProcess(InProcessSource {
+                method,
+                model,
+                config: r.config.clone(),
+                gibbs_rounds: a.gibbs_rounds,
+            }),
         },
         &|| pb.inc(1),
     )?;
@@ -202,16 +230,58 @@ fn evaluate(
     })
 }
 
-fn setup(
-    a: &CommonArgs,
-    default_episodes: usize,
-) -> anyhow::Result<(LoadedPlanner, Maze, Resolved)> {
+/// Where an episode's plans come from: in-process, or JM2D through the service.
+enum EvalSource<'a> {
+    InProcess(InProcessSource<'a>),
+    Service(Box<ServiceSource>),
+}
+
+impl PlanSource for EvalSource<'_> {
+    fn name(&self) -> &str {
+        match self {
+            EvalSource::InProcess(s) => s.name(),
+            EvalSource::Service(s) => s.name(),
+        }
+    }
+    fn filtered(&self) -> bool {
+        match self {
+            EvalSource::InProcess(s) => s.filtered(),
+            EvalSource::Service(s) => s.filtered(),
+        }
+    }
+    fn propose(&mut self, q: &PlanQuery<'_>) -> Result<Proposal, MazeError> {
+        match self {
+            EvalSource::InProcess(s) => s.propose(q),
+            EvalSource::Service(s) => s.propose(q),
+        }
+    }
+}
+
+/// The planner, the maze, the settings, and the service started for `--via-service` (kept alive
+/// by the caller; dropping it shuts the service down).
+type Setup = (LoadedPlanner, Maze, Resolved, Option<jm2d_client::ServiceProcess>);
+
+fn setup(a: &CommonArgs, default_episodes: usize) -> anyhow::Result<Setup> {
     let planner = LoadedPlanner::load(&a.model)?;
     let maze = Maze::load(&a.maze)?;
-    let r = a.resolve(default_episodes)?;
+    let mut r = a.resolve(default_episodes)?;
+    let service = if a.via_service {
+        let s = SimService {
+            name: unique_name("maze-eval"),
+            model: a.model.clone(),
+            denoisers: a.denoisers,
+            evaluators: a.evaluators,
+            sampler: r.config.clone(),
+        }
+        .start()?;
+        r.service = Some(s.name().to_string());
+        Some(s)
+    } else {
+        None
+    };
     std::fs::create_dir_all(&a.out_dir)
         .with_context(|| format!("creating {}", a.out_dir.display()))?;
-    Ok((planner, maze, r))
+    Ok((planner, maze, r, service))
 }
 
 /// The first seed's episodes of a cell, for trajectory plots.
@@ -249,7 +319,7 @@ pub struct EvalArgs {
 
 pub fn run_eval(a: EvalArgs) -> anyhow::Result<()> {
     let started = Instant::now();
-    let (planner, maze, r) = setup(&a.common, 25)?;
+    let (planner, maze, r, _service) = setup(&a.common, 25)?;
     let methods: Vec<Method> = a
         .methods
         .iter()
@@ -400,7 +470,7 @@ pub struct AblationBackupArgs {
 
 pub fn run_ablation_backup(a: AblationBackupArgs) -> anyhow::Result<()> {
     let started = Instant::now();
-    let (planner, maze, r) = setup(&a.common, 25)?;
+    let (planner, maze, r, _service) = setup(&a.common, 25)?;
     let variants = [
         BackupVariant::HighQuality,
         BackupVariant::XPlusYPlus,
@@ -506,7 +576,7 @@ pub struct AblationSamplesArgs {
 
 pub fn run_ablation_samples(a: AblationSamplesArgs) -> anyhow::Result<()> {
     let started = Instant::now();
-    let (planner, maze, base) = setup(&a.common, 8)?;
+    let (planner, maze, base, _service) = setup(&a.common, 8)?;
     let pb = progress(
         a.sizes.len() * base.seeds.len() * base.episodes,
         a.common.quiet || a.common.json,
