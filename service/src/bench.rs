@@ -199,7 +199,7 @@ pub fn run_bench(args: &BenchArgs) -> anyhow::Result<()> {
         let mut client = service.connect()?;
         let mut via = Histogram::<u64>::new(3)?;
         let (mut identical, mut same_feasibility, mut max_diff) = (0usize, true, 0.0f64);
-        for i in 0..args.plans + 3 {
+        for (i, r) in inproc_plans.iter().enumerate() {
             let order = PlanOrder {
                 request: request(i as u64),
                 config: None,
@@ -213,7 +213,6 @@ pub fn run_bench(args: &BenchArgs) -> anyhow::Result<()> {
             if i >= 3 {
                 via.record(us.max(1))?;
             }
-            let r = &inproc_plans[i];
             identical += (*r == plan) as usize;
             same_feasibility &= (0..plan.particles()).all(|b| plan.feasible(b) == r.feasible(b));
             for (a, b) in plan.x.iter().chain(&plan.k).zip(r.x.iter().chain(&r.k)) {
