@@ -18,6 +18,7 @@ use crate::schedule::NoiseSchedule;
 
 /// One isotropic component of a mixture.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Component {
     pub weight: f64,
     pub mean: Vec<f64>,
