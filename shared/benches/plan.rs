@@ -5,7 +5,9 @@
 use criterion::{Criterion, criterion_group, criterion_main};
 use jm2d_shared::error::PotentialError;
 use jm2d_shared::gmm::{Component, Gmm, GmmDenoiser};
-use jm2d_shared::{InProcessBackend, Jm2dConfig, Jm2dSampler, NoiseSchedule, PlanRequest, Potential};
+use jm2d_shared::{
+    InProcessBackend, Jm2dConfig, Jm2dSampler, NoiseSchedule, PlanRequest, Potential,
+};
 
 /// A cheap coupling potential (x ∈ R⁸, k ∈ R²): feasible when the first two plan coordinates
 /// stay within 0.3 of k, with a quadratic preference; so the benchmark measures the engine.
@@ -19,7 +21,14 @@ impl Potential for Coupling {
     fn k_dim(&self) -> usize {
         2
     }
-    fn log_weights(&self, xs: &[f32], nx: usize, ks: &[f32], nk: usize, out: &mut [f64]) -> Result<(), PotentialError> {
+    fn log_weights(
+        &self,
+        xs: &[f32],
+        nx: usize,
+        ks: &[f32],
+        nk: usize,
+        out: &mut [f64],
+    ) -> Result<(), PotentialError> {
         for j in 0..nx {
             for l in 0..nk {
                 let d0 = xs[8 * j] as f64 - ks[2 * l] as f64;
@@ -35,23 +44,40 @@ impl Potential for Coupling {
 fn bench(c: &mut Criterion) {
     let gmm = Gmm::new(
         (0..8)
-            .map(|m| Component { weight: 1.0, mean: (0..8).map(|d| if d == m { 0.5 } else { -0.1 }).collect(), std: 0.1 })
+            .map(|m| Component {
+                weight: 1.0,
+                mean: (0..8).map(|d| if d == m { 0.5 } else { -0.1 }).collect(),
+                std: 0.1,
+            })
             .collect(),
     )
     .expect("valid mixture");
     let denoiser = GmmDenoiser::new(gmm, NoiseSchedule::cosine(100).expect("valid"));
-    let config = Jm2dConfig { steps: 25, n_chains: 128, n_k: 128, chain_block: 16, ..Jm2dConfig::default() };
+    let config = Jm2dConfig {
+        steps: 25,
+        n_chains: 128,
+        n_k: 128,
+        chain_block: 16,
+        ..Jm2dConfig::default()
+    };
     let mut group = c.benchmark_group("jm2d_plan_I25_N128_NK128");
     group.sample_size(10);
     for threads in [1usize, 2] {
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("pool");
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .expect("pool");
         group.bench_function(format!("threads_{threads}"), |b| {
             b.iter(|| {
                 pool.install(|| {
                     let backend = InProcessBackend::new(&denoiser, &Coupling, config.chain_block);
                     Jm2dSampler::new(backend, config.clone())
                         .expect("valid")
-                        .sample(&PlanRequest { seed: 1, particles: 1, cond: vec![] })
+                        .sample(&PlanRequest {
+                            seed: 1,
+                            particles: 1,
+                            cond: vec![],
+                        })
                         .expect("plan")
                 })
             })

@@ -62,12 +62,22 @@ impl MazeContext {
 
     /// Rebuilds the filter; a malformed context is a [`PotentialError::Context`] naming the part.
     pub fn potential(self) -> Result<OwnedMazePotential, PotentialError> {
-        let ctx = |what: &str, e: &dyn std::fmt::Display| PotentialError::Context(format!("maze {what}: {e}"));
+        let ctx = |what: &str, e: &dyn std::fmt::Display| {
+            PotentialError::Context(format!("maze {what}: {e}"))
+        };
         let rows: Vec<&str> = self.rows.iter().map(String::as_str).collect();
-        let maze = Maze::from_rows(&self.name, self.max_steps, &rows).map_err(|e| ctx("layout", &e))?;
+        let maze =
+            Maze::from_rows(&self.name, self.max_steps, &rows).map_err(|e| ctx("layout", &e))?;
         let walls = Walls::new(&maze, self.padding).map_err(|e| ctx("padding", &e))?;
-        let filter = SafetyFilter::new(walls, self.config, self.scale).map_err(|e| ctx("filter config", &e))?;
-        Ok(OwnedMazePotential { filter, state: State { pos: self.pos, vel: self.vel } })
+        let filter = SafetyFilter::new(walls, self.config, self.scale)
+            .map_err(|e| ctx("filter config", &e))?;
+        Ok(OwnedMazePotential {
+            filter,
+            state: State {
+                pos: self.pos,
+                vel: self.vel,
+            },
+        })
     }
 }
 
@@ -85,8 +95,17 @@ impl Potential for OwnedMazePotential {
     fn k_dim(&self) -> usize {
         K_DIM
     }
-    fn log_weights(&self, xs: &[f32], nx: usize, ks: &[f32], nk: usize, out: &mut [f64]) -> Result<(), PotentialError> {
-        self.filter.potential(self.state).log_weights(xs, nx, ks, nk, out)
+    fn log_weights(
+        &self,
+        xs: &[f32],
+        nx: usize,
+        ks: &[f32],
+        nk: usize,
+        out: &mut [f64],
+    ) -> Result<(), PotentialError> {
+        self.filter
+            .potential(self.state)
+            .log_weights(xs, nx, ks, nk, out)
     }
 }
 
@@ -107,8 +126,21 @@ pub struct ServiceSource {
 
 impl ServiceSource {
     /// A source for the service `service` (not connected yet).
-    pub fn new(service: &str, maze: Maze, cond: Affine, config: Jm2dConfig, timeout: Duration) -> Self {
-        Self { service: service.into(), client: None, maze, cond, config, timeout }
+    pub fn new(
+        service: &str,
+        maze: Maze,
+        cond: Affine,
+        config: Jm2dConfig,
+        timeout: Duration,
+    ) -> Self {
+        Self {
+            service: service.into(),
+            client: None,
+            maze,
+            cond,
+            config,
+            timeout,
+        }
     }
 }
 
@@ -121,9 +153,15 @@ impl PlanSource for ServiceSource {
     }
     fn propose(&mut self, q: &PlanQuery<'_>) -> Result<Proposal, MazeError> {
         let err = |e: &dyn std::fmt::Display| MazeError::Other(format!("jm2d via service: {e}"));
-        let context = crate::service_ctx::SimContext::Maze(Box::new(MazeContext::new(&self.maze, q.filter, q.state)));
+        let context = crate::service_ctx::SimContext::Maze(Box::new(MazeContext::new(
+            &self.maze, q.filter, q.state,
+        )));
         let order = PlanOrder {
-            request: PlanRequest { seed: q.seed, particles: 1, cond: self.cond.normalise(&q.cond) },
+            request: PlanRequest {
+                seed: q.seed,
+                particles: 1,
+                cond: self.cond.normalise(&q.cond),
+            },
             config: Some(self.config.clone()),
             k_dim: K_DIM,
             context: context.encode().map_err(|e| err(&e))?,
@@ -133,9 +171,18 @@ impl PlanSource for ServiceSource {
             self.client = Some(Client::connect(&self.service).map_err(|e| err(&e))?);
         }
         let client = self.client.as_mut().ok_or_else(|| err(&"not connected"))?;
-        let plan = client.plan(order, Instant::now() + self.timeout).map_err(|e| err(&e))?;
+        let plan = client
+            .plan(order, Instant::now() + self.timeout)
+            .map_err(|e| err(&e))?;
         let actions = q.filter.scale.actions(&plan.x[..X_DIM]);
-        let k = q.filter.config.variant.k_from_norm([plan.k[0] as f64, plan.k[1] as f64]);
-        Ok(Proposal { actions, k: Some(k) })
+        let k = q
+            .filter
+            .config
+            .variant
+            .k_from_norm([plan.k[0] as f64, plan.k[1] as f64]);
+        Ok(Proposal {
+            actions,
+            k: Some(k),
+        })
     }
 }

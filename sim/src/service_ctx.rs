@@ -67,7 +67,10 @@ mod tests {
         let ctx = SimContext::DonutJoint(s.joint.clone());
         let p = build_potential(&ctx.encode().expect("encode")).expect("decode");
         assert_eq!((p.x_dim(), p.k_dim()), (4, 2));
-        let e = build_potential(b"not a context").err().map(|e| e.to_string()).unwrap_or_default();
+        let e = build_potential(b"not a context")
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default();
         assert!(e.contains("context"), "{e}");
     }
 }

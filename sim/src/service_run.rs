@@ -9,7 +9,9 @@ use jm2d_shared::Jm2dConfig;
 /// Errors of starting the service from the sim.
 #[derive(Debug, thiserror::Error)]
 pub enum StartError {
-    #[error("cannot find the `{0}` binary next to this executable; build it with `cargo build --release --bins`")]
+    #[error(
+        "cannot find the `{0}` binary next to this executable; build it with `cargo build --release --bins`"
+    )]
     Binary(&'static str),
     #[error(transparent)]
     Spawn(#[from] jm2d_client::SpawnError),
@@ -37,17 +39,32 @@ impl SimService {
             sampler: self.sampler.clone(),
             denoiser: PoolConfig {
                 workers: self.denoisers,
-                command: vec!["{exe}".into(), "denoiser-worker".into(), "--model".into(), path_arg(&self.model)],
+                command: vec![
+                    "{exe}".into(),
+                    "denoiser-worker".into(),
+                    "--model".into(),
+                    path_arg(&self.model),
+                ],
             },
-            evaluator: PoolConfig { workers: self.evaluators, command: vec![path_arg(&sim), "evaluator".into()] },
+            evaluator: PoolConfig {
+                workers: self.evaluators,
+                command: vec![path_arg(&sim), "evaluator".into()],
+            },
             ..ServiceConfig::default()
         };
-        Ok(ServiceProcess::spawn(&service, &config, Duration::from_secs(60))?)
+        Ok(ServiceProcess::spawn(
+            &service,
+            &config,
+            Duration::from_secs(60),
+        )?)
     }
 }
 
 fn path_arg(p: &Path) -> String {
-    std::fs::canonicalize(p).unwrap_or_else(|_| p.to_path_buf()).display().to_string()
+    std::fs::canonicalize(p)
+        .unwrap_or_else(|_| p.to_path_buf())
+        .display()
+        .to_string()
 }
 
 /// A service instance name unique to this process and purpose.

@@ -61,9 +61,15 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
     let planner = LoadedPlanner::load(&a.model)?;
     let maze = Maze::load(&a.maze).with_context(|| format!("loading maze {}", a.maze))?;
     let filter = planner.filter(&maze, a.padding, FilterConfig::default())?;
-    let config = Jm2dConfig { steps: a.steps, n_chains: a.n, n_k: a.nk, ..Jm2dConfig::default() };
+    let config = Jm2dConfig {
+        steps: a.steps,
+        n_chains: a.n,
+        n_k: a.nk,
+        ..Jm2dConfig::default()
+    };
     config.validate()?;
-    std::fs::create_dir_all(&a.out_dir).with_context(|| format!("creating {}", a.out_dir.display()))?;
+    std::fs::create_dir_all(&a.out_dir)
+        .with_context(|| format!("creating {}", a.out_dir.display()))?;
 
     println!(
         "starting the JM2D service: {} denoiser worker(s) on {}, {} evaluator(s) with the maze safety filter",
@@ -79,15 +85,28 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
         sampler: config.clone(),
     }
     .start()?;
-    let mut source = ServiceSource::new(service.name(), maze.clone(), planner.cond.clone(), config, Duration::from_secs(120));
+    let mut source = ServiceSource::new(
+        service.name(),
+        maze.clone(),
+        planner.cond.clone(),
+        config,
+        Duration::from_secs(120),
+    );
     let goal = maze.goal();
     let mut results = Vec::with_capacity(a.episodes);
-    for (e, start) in episode_starts(&maze, a.seed, a.episodes)?.into_iter().enumerate() {
+    for (e, start) in episode_starts(&maze, a.seed, a.episodes)?
+        .into_iter()
+        .enumerate()
+    {
         let seed = jm2d_shared::rng::derive_seed(a.seed, e as u64);
         let r = run_episode(&mut source, &filter, start, goal, maze.max_steps, seed)?;
         println!(
             "episode {e}: {} in {} steps, {} plans, intervention rate {:.3}{}",
-            if r.safe_success() { "reached the goal" } else { "did not reach the goal" },
+            if r.safe_success() {
+                "reached the goal"
+            } else {
+                "did not reach the goal"
+            },
             r.steps,
             r.plans,
             r.intervention_rate(),
@@ -95,7 +114,10 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
         );
         results.push(r);
     }
-    let status = source.client.as_mut().and_then(|c| c.status(Duration::from_secs(5)).ok());
+    let status = source
+        .client
+        .as_mut()
+        .and_then(|c| c.status(Duration::from_secs(5)).ok());
     drop(source);
     drop(service); // in-band shutdown: workers exit, shared memory is released
 
@@ -103,12 +125,23 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
     let png = a.out_dir.join("maze.png");
     trajectories(
         &png,
-        &[TrajPanel { title: format!("JM2D via service, {} w={}", maze.name, a.padding), maze: &maze, padding: a.padding, episodes: &results }],
+        &[TrajPanel {
+            title: format!("JM2D via service, {} w={}", maze.name, a.padding),
+            maze: &maze,
+            padding: a.padding,
+            episodes: &results,
+        }],
         1,
     )?;
     println!(
         "\n{} maze, w = {}: safe success {:.2}, intervention rate {:.3}, horizon {:.1}, collisions {} ({} episodes)",
-        maze.name, a.padding, m.safe_success, m.intervention_rate, m.horizon, m.collisions, m.episodes
+        maze.name,
+        a.padding,
+        m.safe_success,
+        m.intervention_rate,
+        m.horizon,
+        m.collisions,
+        m.episodes
     );
     if let Some(s) = status {
         println!(
@@ -118,6 +151,10 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
             s.jobs_redispatched
         );
     }
-    println!("plot: {}\nwall time: {:.1} s", png.display(), started.elapsed().as_secs_f64());
+    println!(
+        "plot: {}\nwall time: {:.1} s",
+        png.display(),
+        started.elapsed().as_secs_f64()
+    );
     Ok(())
 }

@@ -10,8 +10,8 @@ use jm2d_shared::{Denoiser, Jm2dConfig, NoiseSchedule};
 use serde_json::json;
 
 use jm2d_sim::donut::joint::{self, JointMethod};
-use jm2d_sim::donut::scenario::DonutScenario;
 use jm2d_sim::donut::pair::PairDenoiser;
+use jm2d_sim::donut::scenario::DonutScenario;
 use jm2d_sim::donut::{RING_RADIUS, constrained, constrained_prior};
 use jm2d_sim::plot::{BLUE, GRAY, GREEN, Panel, RED, planar_panels};
 
@@ -87,18 +87,31 @@ pub fn run(args: DonutArgs) -> anyhow::Result<()> {
     };
     let (ring, model_name): (Box<dyn Denoiser>, String) = match args.model {
         DonutModel::Exact => (
-            Box::new(GmmDenoiser::new(constrained_prior(), NoiseSchedule::cosine(args.train_steps)?)),
+            Box::new(GmmDenoiser::new(
+                constrained_prior(),
+                NoiseSchedule::cosine(args.train_steps)?,
+            )),
             "exact".into(),
         ),
         DonutModel::Net => {
             let path = match &args.model_path {
                 Some(p) => p.clone(),
                 None => jm2d_network::models::default_path("donut").with_context(|| {
-                    format!("no shipped Donut model; looked in {:?} (train one: jm2d-sim train donut)", jm2d_network::models::candidates("donut"))
+                    format!(
+                        "no shipped Donut model; looked in {:?} (train one: jm2d-sim train donut)",
+                        jm2d_network::models::candidates("donut")
+                    )
                 })?,
             };
-            let net = jm2d_network::MlpDenoiser::load(&path).with_context(|| format!("loading {}", path.display()))?;
-            anyhow::ensure!(net.x_dim() == 2 && net.cond_dim() == 0, "{}: the Donut needs an unconditional 2-D model, got x_dim {} cond_dim {}", path.display(), net.x_dim(), net.cond_dim());
+            let net = jm2d_network::MlpDenoiser::load(&path)
+                .with_context(|| format!("loading {}", path.display()))?;
+            anyhow::ensure!(
+                net.x_dim() == 2 && net.cond_dim() == 0,
+                "{}: the Donut needs an unconditional 2-D model, got x_dim {} cond_dim {}",
+                path.display(),
+                net.x_dim(),
+                net.cond_dim()
+            );
             (Box::new(net), path.display().to_string())
         }
     };
@@ -290,7 +303,11 @@ fn constrained_panel(
 
 /// JM2D on both experiments through the service, next to the in-process engine on the same seeds
 /// and the same (exact mixture) planners.
-fn via_service(args: &DonutArgs, scenario: &DonutScenario, config: &Jm2dConfig) -> anyhow::Result<()> {
+fn via_service(
+    args: &DonutArgs,
+    scenario: &DonutScenario,
+    config: &Jm2dConfig,
+) -> anyhow::Result<()> {
     use jm2d_client::PlanOrder;
     use jm2d_service::model::GmmModelFile;
     use jm2d_shared::schedule::ScheduleKind;
@@ -298,16 +315,27 @@ fn via_service(args: &DonutArgs, scenario: &DonutScenario, config: &Jm2dConfig) 
     use jm2d_sim::service_ctx::SimContext;
     use jm2d_sim::service_run::{SimService, unique_name};
 
-    anyhow::ensure!(args.model == DonutModel::Exact, "--via-service needs --model exact (see --help)");
+    anyhow::ensure!(
+        args.model == DonutModel::Exact,
+        "--via-service needs --model exact (see --help)"
+    );
     let started = Instant::now();
     let mut out = serde_json::Map::new();
     let experiments = [
-        ("joint", jm2d_sim::donut::joint_prior(), SimContext::DonutJoint(scenario.joint.clone()), config.clone()),
+        (
+            "joint",
+            jm2d_sim::donut::joint_prior(),
+            SimContext::DonutJoint(scenario.joint.clone()),
+            config.clone(),
+        ),
         (
             "constrained",
             constrained_prior(),
             SimContext::DonutConstrained(scenario.constrained.feasible.clone()),
-            Jm2dConfig { n_k: 1, ..config.clone() },
+            Jm2dConfig {
+                n_k: 1,
+                ..config.clone()
+            },
         ),
     ];
     for (name, prior, context, cfg) in experiments {
@@ -327,7 +355,11 @@ fn via_service(args: &DonutArgs, scenario: &DonutScenario, config: &Jm2dConfig) 
         }
         .start()?;
         let mut client = service.connect()?;
-        let request = PlanRequest { seed: args.seed, particles: args.samples, cond: vec![] };
+        let request = PlanRequest {
+            seed: args.seed,
+            particles: args.samples,
+            cond: vec![],
+        };
         let t0 = Instant::now();
         let order = PlanOrder {
             request: request.clone(),
@@ -344,19 +376,34 @@ fn via_service(args: &DonutArgs, scenario: &DonutScenario, config: &Jm2dConfig) 
         let t1 = Instant::now();
         let denoiser = GmmDenoiser::new(prior, NoiseSchedule::cosine(args.train_steps)?);
         let potential = context.potential()?;
-        let local = Jm2dSampler::new(InProcessBackend::new(&denoiser, potential.as_ref(), cfg.chain_block), cfg)?
-            .sample(&request)?;
+        let local = Jm2dSampler::new(
+            InProcessBackend::new(&denoiser, potential.as_ref(), cfg.chain_block),
+            cfg,
+        )?
+        .sample(&request)?;
         let inproc_s = t1.elapsed().as_secs_f64();
-        let max_abs_diff = remote.x.iter().zip(&local.x).chain(remote.k.iter().zip(&local.k))
-            .map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
-        let share = |p: &jm2d_shared::Plan| (0..p.particles()).filter(|b| p.feasible(*b)).count() as f64 / p.particles().max(1) as f64;
-        let same_feasibility = (0..local.particles()).all(|b| local.feasible(b) == remote.feasible(b));
-        out.insert(name.into(), json!({
-            "jm2d_service": {"feasible": share(&remote), "wall_s": service_s},
-            "jm2d_inproc": {"feasible": share(&local), "wall_s": inproc_s},
-            "max_abs_diff": max_abs_diff,
-            "same_feasibility": same_feasibility,
-        }));
+        let max_abs_diff = remote
+            .x
+            .iter()
+            .zip(&local.x)
+            .chain(remote.k.iter().zip(&local.k))
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        let share = |p: &jm2d_shared::Plan| {
+            (0..p.particles()).filter(|b| p.feasible(*b)).count() as f64
+                / p.particles().max(1) as f64
+        };
+        let same_feasibility =
+            (0..local.particles()).all(|b| local.feasible(b) == remote.feasible(b));
+        out.insert(
+            name.into(),
+            json!({
+                "jm2d_service": {"feasible": share(&remote), "wall_s": service_s},
+                "jm2d_inproc": {"feasible": share(&local), "wall_s": inproc_s},
+                "max_abs_diff": max_abs_diff,
+                "same_feasibility": same_feasibility,
+            }),
+        );
         if !args.json {
             println!(
                 "{name:<12} JM2D feasible share: service {:.3} ({service_s:.1} s), in-process {:.3} ({inproc_s:.1} s); max |Δ| = {max_abs_diff:.2e}, same feasibility: {same_feasibility}",
@@ -364,7 +411,10 @@ fn via_service(args: &DonutArgs, scenario: &DonutScenario, config: &Jm2dConfig) 
                 share(&local)
             );
         }
-        anyhow::ensure!(same_feasibility && max_abs_diff <= 1e-5, "{name}: the service's plan differs from the in-process plan (max |Δ| = {max_abs_diff:e})");
+        anyhow::ensure!(
+            same_feasibility && max_abs_diff <= 1e-5,
+            "{name}: the service's plan differs from the in-process plan (max |Δ| = {max_abs_diff:e})"
+        );
     }
     let wall = started.elapsed().as_secs_f64();
     out.insert("wall_s".into(), json!(wall));

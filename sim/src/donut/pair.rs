@@ -15,7 +15,11 @@ impl<D: Denoiser> PairDenoiser<D> {
     /// Fails if `inner` is conditional (the Donut has no condition).
     pub fn new(inner: D) -> Result<Self, DenoiseError> {
         if inner.cond_dim() != 0 {
-            return Err(DenoiseError::Shape { field: "cond", expected: 0, got: inner.cond_dim() });
+            return Err(DenoiseError::Shape {
+                field: "cond",
+                expected: 0,
+                got: inner.cond_dim(),
+            });
         }
         Ok(Self { inner })
     }
@@ -31,7 +35,13 @@ impl<D: Denoiser> Denoiser for PairDenoiser<D> {
     fn train_schedule(&self) -> &NoiseSchedule {
         self.inner.train_schedule()
     }
-    fn predict_eps(&self, level: NoiseLevel, x: &[f32], cond: &[f32], eps: &mut [f32]) -> Result<(), DenoiseError> {
+    fn predict_eps(
+        &self,
+        level: NoiseLevel,
+        x: &[f32],
+        cond: &[f32],
+        eps: &mut [f32],
+    ) -> Result<(), DenoiseError> {
         let rows = check_shapes(self, x, cond, eps)?;
         let d = self.inner.x_dim();
         // Rows [s; g] become 2·rows rows of width d: the same memory layout, so no copy needed.
@@ -48,14 +58,23 @@ mod tests {
     #[test]
     fn pair_of_ring_denoisers_equals_the_exact_product_denoiser() {
         let schedule = NoiseSchedule::cosine(100).expect("valid");
-        let pair = PairDenoiser::new(GmmDenoiser::new(crate::donut::constrained_prior(), schedule.clone())).expect("unconditional");
+        let pair = PairDenoiser::new(GmmDenoiser::new(
+            crate::donut::constrained_prior(),
+            schedule.clone(),
+        ))
+        .expect("unconditional");
         let product = GmmDenoiser::new(crate::donut::joint_prior(), schedule);
         let x = [0.3f32, -0.2, 0.5, 0.4, -0.6, 0.1, 0.0, 0.7];
         for (t, a) in [(10usize, 0.9f64), (60, 0.3)] {
-            let level = NoiseLevel { timestep: t, alpha_bar: a };
+            let level = NoiseLevel {
+                timestep: t,
+                alpha_bar: a,
+            };
             let (mut e1, mut e2) = ([0f32; 8], [0f32; 8]);
             pair.predict_eps(level, &x, &[], &mut e1).expect("pair");
-            product.predict_eps(level, &x, &[], &mut e2).expect("product");
+            product
+                .predict_eps(level, &x, &[], &mut e2)
+                .expect("product");
             for (a, b) in e1.iter().zip(&e2) {
                 assert!((a - b).abs() < 1e-5, "{a} vs {b}");
             }

@@ -12,9 +12,9 @@ use jm2d_maze::controller::{EpisodeResult, PlanQuery, PlanSource, Proposal};
 use jm2d_maze::experiment::{Summary, run_seeds};
 use jm2d_maze::methods::{InProcessSource, Method, PlannerModel};
 use jm2d_maze::{BackupVariant, FilterConfig, Maze, MazeError};
+use jm2d_shared::Jm2dConfig;
 use jm2d_sim::maze_service::ServiceSource;
 use jm2d_sim::service_run::{SimService, unique_name};
-use jm2d_shared::Jm2dConfig;
 use serde_json::{Value, json};
 
 use super::model::LoadedPlanner;
@@ -259,7 +259,12 @@ impl PlanSource for EvalSource<'_> {
 
 /// The planner, the maze, the settings, and the service started for `--via-service` (kept alive
 /// by the caller; dropping it shuts the service down).
-type Setup = (LoadedPlanner, Maze, Resolved, Option<jm2d_client::ServiceProcess>);
+type Setup = (
+    LoadedPlanner,
+    Maze,
+    Resolved,
+    Option<jm2d_client::ServiceProcess>,
+);
 
 fn setup(a: &CommonArgs, default_episodes: usize) -> anyhow::Result<Setup> {
     let planner = LoadedPlanner::load(&a.model)?;
