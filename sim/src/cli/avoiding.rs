@@ -254,7 +254,7 @@ pub fn train(a: &TrainArgs) -> anyhow::Result<()> {
         )
         .with_context(|| format!("parsing {}", p.display()))?,
         None => TrainConfig {
-            steps: 30_000,
+            steps: 90_000,
             batch_size: 256,
             hidden: 256,
             blocks: 3,
