@@ -6,6 +6,7 @@
 //! - [`donut`]: the paper's toy domain (Fig. 3 joint sampling, Fig. 9 constrained generation).
 //! - PointMaze and Avoiding live in their own crates (`jm2d-maze`, `jm2d-avoiding`).
 
+pub mod avoiding_service;
 pub mod donut;
 pub mod maze_service;
 pub mod plot;

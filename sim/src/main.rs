@@ -24,6 +24,9 @@ enum Command {
     /// A potential-evaluator worker for the JM2D service, serving the sim's scenarios (started by
     /// the service's evaluator pool, which passes the worker arguments).
     Evaluator(cli::evaluator::EvaluatorArgs),
+    /// A denoiser worker for the JM2D service serving a wrapped sim planner (Avoiding's
+    /// inpainting); started by the service's denoiser pool.
+    DenoiserWorker(cli::denoiser::DenoiserArgs),
     /// PointMaze (D4RL maze2d): demonstrations and the safety-filter experiments (Fig. 5, 6, Table 1).
     Maze(cli::maze::MazeArgs),
     /// D3IL Avoiding (Sec. 6.2): demos, planner check, Table 2 (`eval`), Table 3 (`ablation-u`).
@@ -48,6 +51,7 @@ fn main() -> anyhow::Result<()> {
         Command::Demo(args) => cli::demo::run(args),
         Command::Donut(args) => cli::donut::run(args),
         Command::Evaluator(args) => cli::evaluator::run(args),
+        Command::DenoiserWorker(args) => cli::denoiser::run(args),
         Command::Avoiding(args) => cli::avoiding::run(args),
         Command::Maze(args) => cli::maze::run(args),
         Command::Train(cmd) => cli::train::run(cmd),

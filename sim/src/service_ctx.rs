@@ -8,6 +8,7 @@ use jm2d_client::{decode_context, encode_context};
 use jm2d_shared::{Potential, PotentialError};
 use serde::{Deserialize, Serialize};
 
+use crate::avoiding_service::AvoidingContext;
 use crate::donut::constrained::BoxPotential;
 use crate::donut::geometry::BoxUnion;
 use crate::donut::joint::PathPotential;
@@ -25,6 +26,8 @@ pub enum SimContext {
     DonutConstrained(BoxUnion),
     /// PointMaze: the RTD/RAIL safety filter from the current state (x 64-D, k 2-D).
     Maze(Box<MazeContext>),
+    /// Avoiding: JM2D as conditional generation under the test-time constraints (x 48-D, no k).
+    Avoiding(Box<AvoidingContext>),
 }
 
 impl SimContext {
@@ -38,6 +41,7 @@ impl SimContext {
             SimContext::DonutJoint(_) => 2,
             SimContext::DonutConstrained(_) => 0,
             SimContext::Maze(_) => jm2d_maze::filter::K_DIM,
+            SimContext::Avoiding(_) => 0,
         }
     }
 
@@ -47,6 +51,7 @@ impl SimContext {
             SimContext::DonutJoint(p) => Box::new(p),
             SimContext::DonutConstrained(f) => Box::new(BoxPotential { feasible: f }),
             SimContext::Maze(m) => Box::new(m.potential()?),
+            SimContext::Avoiding(a) => Box::new(a.potential()?),
         })
     }
 }

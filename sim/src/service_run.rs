@@ -24,6 +24,9 @@ pub struct SimService {
     pub name: String,
     /// Planner model file the denoiser workers serve (.safetensors, or a GMM .toml/.json).
     pub model: PathBuf,
+    /// Serve the model through `jm2d-sim denoiser-worker --inpaint-avoiding` instead of
+    /// `jm2d-service denoiser-worker` (Avoiding's planner is inpainted).
+    pub inpaint_avoiding: bool,
     pub denoisers: usize,
     pub evaluators: usize,
     pub sampler: Jm2dConfig,
@@ -39,12 +42,22 @@ impl SimService {
             sampler: self.sampler.clone(),
             denoiser: PoolConfig {
                 workers: self.denoisers,
-                command: vec![
-                    "{exe}".into(),
-                    "denoiser-worker".into(),
-                    "--model".into(),
-                    path_arg(&self.model),
-                ],
+                command: if self.inpaint_avoiding {
+                    vec![
+                        path_arg(&sim),
+                        "denoiser-worker".into(),
+                        "--inpaint-avoiding".into(),
+                        "--model".into(),
+                        path_arg(&self.model),
+                    ]
+                } else {
+                    vec![
+                        "{exe}".into(),
+                        "denoiser-worker".into(),
+                        "--model".into(),
+                        path_arg(&self.model),
+                    ]
+                },
             },
             evaluator: PoolConfig {
                 workers: self.evaluators,

@@ -11,7 +11,7 @@ use anyhow::{Context, bail};
 use clap::{Args, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use jm2d_avoiding::env::{self, OBSTACLES};
-use jm2d_avoiding::eval::{EpisodeResult, Summary, run_episode, summarize};
+use jm2d_avoiding::eval::{EpisodeResult, Summary, run_episode, run_episode_with, summarize};
 use jm2d_avoiding::expert::{Demo, demonstrations};
 use jm2d_avoiding::geometry::Constraint;
 use jm2d_avoiding::kde::{demo_windows, kde_denoiser};
@@ -22,7 +22,8 @@ use jm2d_avoiding::scenario::{BUILTIN, Scenario};
 use jm2d_network::MlpDenoiser;
 use jm2d_network::train::{Dataset, TrainConfig, train_with_report};
 use jm2d_shared::rng::derive_seed;
-use jm2d_shared::{CleanEstimator, Denoiser, NoiseSchedule};
+use jm2d_shared::{CleanEstimator, Denoiser, Jm2dConfig, NoiseSchedule};
+use jm2d_sim::avoiding_service::{AvoidingContext, ServicePlanner};
 use plotters::prelude::*;
 use rand::SeedableRng;
 use rayon::prelude::*;
@@ -152,6 +153,16 @@ struct EvalArgs {
     /// Directory for the PNG of the trajectories.
     #[arg(long, default_value = "out/avoiding")]
     out_dir: PathBuf,
+    /// Run JM2D through the IPC service (started here: `jm2d-sim denoiser-worker
+    /// --inpaint-avoiding` and `jm2d-sim evaluator` workers); the other methods stay in-process.
+    #[arg(long)]
+    via_service: bool,
+    /// Denoiser workers of the service started by `--via-service`.
+    #[arg(long, default_value_t = 1)]
+    denoisers: usize,
+    /// Potential evaluators of the service started by `--via-service`.
+    #[arg(long, default_value_t = 1)]
+    evaluators: usize,
 }
 
 pub fn run(args: AvoidingArgs) -> anyhow::Result<()> {
@@ -304,6 +315,10 @@ struct LoadedPlanner {
     den: Box<dyn Denoiser>,
     codec: PlanCodec,
     label: String,
+    /// The plan normalisation's raw limits (trained model only).
+    norm: Option<(Vec<f32>, Vec<f32>)>,
+    /// `--via-service`: the service JM2D plans come from (kept alive here; dropping it stops it).
+    service: Option<jm2d_client::ServiceProcess>,
 }
 
 fn load_planner(a: &EvalArgs) -> anyhow::Result<LoadedPlanner> {
@@ -318,13 +333,30 @@ fn load_planner(a: &EvalArgs) -> anyhow::Result<LoadedPlanner> {
                     model.x_dim()
                 );
             }
-            let norm = &model.normalization().x;
+            let norm = model.normalization().x.clone();
             let codec = PlanCodec::from_min_max(&norm.min, &norm.max);
             let den = Inpainting::new(model, COND_COORDS.to_vec())?;
+            let service = if a.via_service {
+                Some(
+                    jm2d_sim::service_run::SimService {
+                        name: jm2d_sim::service_run::unique_name("avoiding"),
+                        model: a.model.clone(),
+                        inpaint_avoiding: true,
+                        denoisers: a.denoisers,
+                        evaluators: a.evaluators,
+                        sampler: Jm2dConfig::default(),
+                    }
+                    .start()?,
+                )
+            } else {
+                None
+            };
             Ok(LoadedPlanner {
                 den: Box::new(den),
                 codec,
                 label: a.model.display().to_string(),
+                norm: Some((norm.min, norm.max)),
+                service,
             })
         }
         PlannerKind::Kde => {
@@ -337,10 +369,13 @@ fn load_planner(a: &EvalArgs) -> anyhow::Result<LoadedPlanner> {
             let rows = demo_windows(&demos, 2);
             let (den, codec) =
                 kde_denoiser(&rows, 0.04, &COND_COORDS, NoiseSchedule::cosine(100)?)?;
+            anyhow::ensure!(!a.via_service, "--via-service needs --planner model");
             Ok(LoadedPlanner {
                 den: Box::new(Inpainting::new(den, COND_COORDS.to_vec())?),
                 codec,
                 label: format!("kde({} windows, std 0.04)", rows.len() / X_DIM),
+                norm: None,
+                service: None,
             })
         }
     }
@@ -430,21 +465,47 @@ fn run_grid(
     let done = std::sync::atomic::AtomicUsize::new(0);
     let total = tasks.len();
     let started = Instant::now();
+    let service_name = planner.service.as_ref().map(|s| s.name().to_string());
     let results: Vec<EpisodeResult> = tasks
         .par_iter()
         .map(|&(v, s, seed, e)| {
             let (_, method, settings) = &variants[v];
             // The same episode seed for every variant and scenario: paired comparisons.
             let ep_seed = derive_seed(derive_seed(base_seed, seed as u64), e as u64);
-            let r = run_episode(
-                planner.den.as_ref(),
-                &planner.codec,
-                &scenarios[s],
-                *method,
-                settings,
-                replan_every,
-                ep_seed,
-            );
+            let r = match (&service_name, &planner.norm, method) {
+                // JM2D through the service: same seeds, so the same plans as in-process.
+                (Some(name), Some((lo, hi)), Method::Jm2d) => {
+                    let ctx = AvoidingContext {
+                        scenario: scenarios[s].clone(),
+                        codec_min: lo.clone(),
+                        codec_max: hi.clone(),
+                        lambda: settings.lambda,
+                    };
+                    ServicePlanner::new(
+                        name,
+                        &ctx,
+                        settings.jm2d.clone(),
+                        std::time::Duration::from_secs(300),
+                    )
+                    .and_then(|mut sp| {
+                        run_episode_with(
+                            &mut |st, sd| sp.plan(st, sd),
+                            &scenarios[s],
+                            replan_every,
+                            ep_seed,
+                        )
+                    })
+                }
+                _ => run_episode(
+                    planner.den.as_ref(),
+                    &planner.codec,
+                    &scenarios[s],
+                    *method,
+                    settings,
+                    replan_every,
+                    ep_seed,
+                ),
+            };
             bar.inc(1);
             // The bar is hidden when stderr is not a terminal (background runs): log progress.
             let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;

@@ -80,6 +80,7 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
     let service = SimService {
         name: unique_name("demo"),
         model: a.model.clone(),
+        inpaint_avoiding: false,
         denoisers: a.denoisers,
         evaluators: a.evaluators,
         sampler: config.clone(),

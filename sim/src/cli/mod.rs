@@ -3,6 +3,7 @@
 pub mod avoiding;
 pub mod bench;
 pub mod demo;
+pub mod denoiser;
 pub mod donut;
 pub mod evaluator;
 pub mod maze;

@@ -9,8 +9,8 @@ use jm2d_shared::{Denoiser, RepairKind, SampleError};
 use serde::Serialize;
 use thiserror::Error;
 
-use crate::env::{EnvError, Episode, OutOfBounds, Termination};
-use crate::methods::{Method, MethodSettings, plan};
+use crate::env::{EnvError, Episode, OutOfBounds, State, Termination};
+use crate::methods::{Method, MethodPlan, MethodSettings, plan};
 use crate::modes::{Mode, mode_of};
 use crate::plan::{H, PlanCodec, actions};
 use crate::scenario::Scenario;
@@ -23,6 +23,9 @@ pub enum EvalError {
     Env(#[from] EnvError),
     #[error("`replan_every` = {0} must be in [1, {H}]")]
     ReplanEvery(usize),
+    /// A plan source outside this crate (e.g. the sampler service) failed.
+    #[error("plan source: {0}")]
+    Source(String),
 }
 
 /// The outcome of one episode.
@@ -56,21 +59,29 @@ pub fn run_episode<D: Denoiser + ?Sized>(
     replan_every: usize,
     seed: u64,
 ) -> Result<EpisodeResult, EvalError> {
+    let mut planner = |state: &State, plan_seed: u64| -> Result<MethodPlan, EvalError> {
+        Ok(plan(
+            method, den, codec, scenario, settings, state, plan_seed,
+        )?)
+    };
+    run_episode_with(&mut planner, scenario, replan_every, seed)
+}
+
+/// Runs one episode under `scenario` with plans from `planner(state, seed)` (raw units): the seam
+/// through which a plan source other than the in-process methods (e.g. the service) plugs in.
+pub fn run_episode_with(
+    planner: &mut dyn FnMut(&State, u64) -> Result<MethodPlan, EvalError>,
+    scenario: &Scenario,
+    replan_every: usize,
+    seed: u64,
+) -> Result<EpisodeResult, EvalError> {
     if replan_every == 0 || replan_every > H {
         return Err(EvalError::ReplanEvery(replan_every));
     }
     let mut ep = Episode::new(scenario, OutOfBounds::ClipAndCount);
     let (mut plans, mut repaired, mut failed, mut proj_fail) = (0, 0, 0, 0);
     while !ep.done() {
-        let p = plan(
-            method,
-            den,
-            codec,
-            scenario,
-            settings,
-            &ep.state,
-            derive_seed(seed, ep.step as u64),
-        )?;
+        let p = planner(&ep.state, derive_seed(seed, ep.step as u64))?;
         plans += 1;
         match p.repair {
             RepairKind::None => {}

@@ -85,7 +85,7 @@ impl Circle {
 }
 
 /// One test-time constraint.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub enum Constraint {
     HalfPlane(HalfPlane),
     Circle(Circle),

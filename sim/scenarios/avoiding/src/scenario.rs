@@ -57,8 +57,8 @@ struct ScenarioFile {
     circle: Vec<Circle>,
 }
 
-/// A test-time constraint set.
-#[derive(Debug, Clone, PartialEq)]
+/// A test-time constraint set (serialisable, so it can travel in a service request's context).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Scenario {
     pub name: String,
     pub description: String,
