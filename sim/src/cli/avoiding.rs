@@ -509,7 +509,7 @@ fn run_grid(
             bar.inc(1);
             // The bar is hidden when stderr is not a terminal (background runs): log progress.
             let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
-            if n % (total / 20).max(1) == 0 {
+            if n.is_multiple_of((total / 20).max(1)) {
                 tracing::info!(
                     done = n,
                     total,
