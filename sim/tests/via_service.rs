@@ -7,6 +7,8 @@ fn sim(args: &[&str]) -> serde_json::Value {
     let out = Command::new(env!("CARGO_BIN_EXE_jm2d-sim"))
         .args(args)
         .env("RUST_LOG", "error")
+        // The service binary of this package (jm2d-service itself is not built for these tests).
+        .env("JM2D_SERVICE_BIN", env!("CARGO_BIN_EXE_jm2d-sim-service"))
         .current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/.."))
         .output()
         .expect("run jm2d-sim");
