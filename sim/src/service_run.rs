@@ -65,10 +65,13 @@ impl SimService {
             },
             ..ServiceConfig::default()
         };
-        Ok(ServiceProcess::spawn(
+        // The service logs at info by default; keep the sim's output readable unless asked.
+        let log = std::env::var("JM2D_LOG").unwrap_or_else(|_| "error".into());
+        Ok(ServiceProcess::spawn_with_env(
             &service,
             &config,
             Duration::from_secs(60),
+            &[("JM2D_LOG", &log)],
         )?)
     }
 }

@@ -7,7 +7,7 @@ pub use config::{Jm2dConfig, MAX_CANDIDATES, MAX_PARTICLES, MAX_STEPS};
 pub use reduce::{Reduced, weighted_estimates};
 
 use serde::{Deserialize, Serialize};
-use tracing::{debug, info_span, warn};
+use tracing::{debug, info_span};
 
 use crate::backend::{StepBackend, StepInput};
 use crate::chain::ChainSpec;
@@ -467,8 +467,10 @@ impl<B: StepBackend> Jm2dSampler<B> {
                     log_weight[b] = log_w[(b * n + j) * nk + l];
                     repair[b] = RepairKind::BestPair;
                 } else {
+                    // Reported in `Plan::repair`; at debug level because callers such as a safety
+                    // filter expect it routinely (an intervention), and it would flood the logs.
                     repair[b] = RepairKind::Failed;
-                    warn!(
+                    debug!(
                         particle = b,
                         "no feasible pair found: returning an infeasible sample"
                     );
