@@ -79,6 +79,26 @@ impl<'a, D: Denoiser + ?Sized, P: Potential + ?Sized> InProcessBackend<'a, D, P>
     }
 }
 
+/// Splits `buf` (particles × n rows of `width` values) into blocks of `block` rows, particle-major,
+/// the last block of each particle possibly shorter. A zero-width buffer (x in MBD) gives empty
+/// slices, so it still pairs block for block with its twin.
+fn particle_blocks<T>(
+    buf: &mut [T],
+    particles: usize,
+    n: usize,
+    block: usize,
+    width: usize,
+) -> Vec<&mut [T]> {
+    if width == 0 {
+        return (0..particles * n.div_ceil(block))
+            .map(|_| Default::default())
+            .collect();
+    }
+    buf.chunks_mut(n * width)
+        .flat_map(|p| p.chunks_mut(block * width))
+        .collect()
+}
+
 /// Fails on NaN log-weights: a potential bug must not turn into silently skewed weights.
 pub fn check_no_nan(log_w: &[f64], offset: usize) -> Result<(), PotentialError> {
     match log_w.iter().position(|v| v.is_nan()) {
@@ -114,32 +134,15 @@ impl<D: Denoiser + ?Sized, P: Potential + ?Sized> StepBackend for InProcessBacke
         let block = self.chain_block;
         let denoiser = self.denoiser;
         let potential = self.potential;
-        // Zero-width x (MBD): chunking by 0 is not allowed, so give every particle an empty slice.
-        let mut empty: Vec<&mut [f32]> = Vec::new();
-        let x_parts: Vec<&mut [f32]> = if xd == 0 {
-            (0..input.particles).for_each(|_| empty.push(&mut []));
-            empty
-        } else {
-            x_hat.chunks_mut(n * xd).collect()
-        };
-        let tasks: Vec<(usize, usize, &mut [f32], &mut [f64])> = x_parts
-            .into_iter()
-            .zip(log_w.chunks_mut(n * nk))
-            .enumerate()
-            .flat_map(|(b, (xp, lp))| {
-                let xs: Vec<&mut [f32]> = if xd == 0 {
-                    (0..n.div_ceil(block))
-                        .map(|_| -> &mut [f32] { &mut [] })
-                        .collect()
-                } else {
-                    xp.chunks_mut(block * xd).collect()
-                };
-                xs.into_iter()
-                    .zip(lp.chunks_mut(block * nk))
-                    .enumerate()
-                    .map(move |(c, (xb, lb))| (b, c * block, xb, lb))
-            })
-            .collect();
+        // One task per (particle, block of chains); blocks never straddle particles.
+        let per_particle = n.div_ceil(block);
+        let tasks: Vec<(usize, usize, &mut [f32], &mut [f64])> =
+            particle_blocks(x_hat, input.particles, n, block, xd)
+                .into_iter()
+                .zip(particle_blocks(log_w, input.particles, n, block, nk))
+                .enumerate()
+                .map(|(t, (xb, lb))| (t / per_particle, (t % per_particle) * block, xb, lb))
+                .collect();
         tasks.into_par_iter().try_for_each_init(
             ChainScratch::default,
             |scratch, (b, begin, xb, lb)| {

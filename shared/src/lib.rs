@@ -25,7 +25,6 @@ pub mod gmm;
 pub mod potential;
 pub mod reverse;
 pub mod rng;
-pub mod rows;
 pub mod sampler;
 pub mod schedule;
 

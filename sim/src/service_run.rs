@@ -24,16 +24,16 @@ pub struct SimService {
     pub name: String,
     /// Planner model file the denoiser workers serve (.safetensors, or a GMM .toml/.json).
     pub model: PathBuf,
-    /// Serve the model through `jm2d-sim denoiser-worker --inpaint-avoiding` instead of
-    /// `jm2d-service denoiser-worker` (Avoiding's planner is inpainted).
-    pub inpaint_avoiding: bool,
+    /// Extra flags of `jm2d-sim denoiser-worker`, e.g. `--inpaint-avoiding` (see `--help`).
+    pub denoiser_flags: Vec<String>,
     pub denoisers: usize,
     pub evaluators: usize,
     pub sampler: Jm2dConfig,
 }
 
 impl SimService {
-    /// Spawns `jm2d-service serve` with `jm2d-sim evaluator` workers; dropping the handle stops it.
+    /// Spawns `jm2d-service serve` with `jm2d-sim denoiser-worker` and `jm2d-sim evaluator`
+    /// workers; dropping the handle stops it.
     pub fn start(&self) -> Result<ServiceProcess, StartError> {
         let service = locate_binary("jm2d-service").ok_or(StartError::Binary("jm2d-service"))?;
         let sim = std::env::current_exe().map_err(|_| StartError::Binary("jm2d-sim"))?;
@@ -42,22 +42,12 @@ impl SimService {
             sampler: self.sampler.clone(),
             denoiser: PoolConfig {
                 workers: self.denoisers,
-                command: if self.inpaint_avoiding {
-                    vec![
-                        path_arg(&sim),
-                        "denoiser-worker".into(),
-                        "--inpaint-avoiding".into(),
-                        "--model".into(),
-                        path_arg(&self.model),
-                    ]
-                } else {
-                    vec![
-                        "{exe}".into(),
-                        "denoiser-worker".into(),
-                        "--model".into(),
-                        path_arg(&self.model),
-                    ]
-                },
+                // The sim's own worker: the service's model loader plus the sim's wrappers.
+                command: [path_arg(&sim), "denoiser-worker".into()]
+                    .into_iter()
+                    .chain(self.denoiser_flags.iter().cloned())
+                    .chain(["--model".into(), path_arg(&self.model)])
+                    .collect(),
             },
             evaluator: PoolConfig {
                 workers: self.evaluators,

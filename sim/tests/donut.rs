@@ -70,7 +70,8 @@ fn every_joint_method_runs_on_the_shipped_scenario_and_jm2d_is_most_compatible()
         }
         compat.push(r.compatible);
     }
-    // Deterministic (fixed seed); measured at this size: sequential 0.22, gibbs 0.28, jm2d 0.59.
+    // Deterministic (fixed seed); measured at this size (cargo test -p jm2d-sim --test donut):
+    // sequential 0.219, gibbs 0.188, jm2d 0.406.
     assert!(
         compat[2] > compat[0],
         "jm2d {} vs sequential {}",

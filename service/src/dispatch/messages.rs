@@ -21,6 +21,21 @@ pub enum JobFailure {
     Deadline,
 }
 
+impl JobFailure {
+    /// The failure a worker's reply reports, if any (`who` names the worker in the message).
+    pub fn from_reply(h: &jm2d_client::ipc::ReplyHeader, who: &dyn Fn() -> String) -> Option<Self> {
+        match h.status() {
+            jm2d_client::ipc::ReplyStatus::Ok => None,
+            jm2d_client::ipc::ReplyStatus::Rejected => {
+                Some(Self::Rejected(format!("{}: {}", who(), h.message())))
+            }
+            jm2d_client::ipc::ReplyStatus::Failed => {
+                Some(Self::Failed(format!("{}: {}", who(), h.message())))
+            }
+        }
+    }
+}
+
 /// One outer step of one request: all its chain blocks and pair blocks.
 #[derive(Debug)]
 pub struct StepWork {

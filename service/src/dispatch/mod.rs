@@ -24,8 +24,8 @@ use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 use jm2d_client::ServiceConfig;
 use jm2d_client::ipc::{
-    ChainJobHeader, IpcError, Names, PairJobHeader, PlanServer, ReplyStatus, chain_service,
-    event_create, ipc_err, pair_service, plan_service, worker_event_id,
+    ChainJobHeader, IpcError, Names, PairJobHeader, PlanServer, chain_service, event_create,
+    ipc_err, pair_service, plan_service, worker_event_id,
 };
 use jm2d_client::proto::{
     ClientMessage, InFlightStatus, PlanOrder, ServiceReply, StatusReport, decode, encode,
@@ -758,30 +758,18 @@ impl Dispatcher {
                 );
                 continue;
             }
-            let who = format!("denoiser {i}");
+            // Named only when a message needs it: no allocation per successful reply.
+            let who = || format!("denoiser {i}");
             if task.kind == TaskKind::Info {
-                self.set_info(&h, &who);
+                self.set_info(&h, &who());
                 continue;
             }
             let TaskKind::Chains { b, begin, count } = task.kind else {
                 continue;
             };
-            match h.status() {
-                ReplyStatus::Ok => {}
-                ReplyStatus::Rejected => {
-                    self.fail(
-                        task.work,
-                        JobFailure::Rejected(format!("{who}: {}", h.message())),
-                    );
-                    continue;
-                }
-                ReplyStatus::Failed => {
-                    self.fail(
-                        task.work,
-                        JobFailure::Failed(format!("{who}: {}", h.message())),
-                    );
-                    continue;
-                }
+            if let Some(failure) = JobFailure::from_reply(&h, &who) {
+                self.fail(task.work, failure);
+                continue;
             }
             let Some(Work {
                 body: WorkBody::Step(s),
@@ -794,7 +782,8 @@ impl Dispatcher {
             let rows = resp.payload();
             if rows.len() != count * xd {
                 let m = format!(
-                    "{who}: reply has {} values, expected {}",
+                    "{}: reply has {} values, expected {}",
+                    who(),
                     rows.len(),
                     count * xd
                 );
@@ -838,23 +827,10 @@ impl Dispatcher {
                 );
                 continue;
             }
-            let who = format!("evaluator {i}");
-            match h.status() {
-                ReplyStatus::Ok => {}
-                ReplyStatus::Rejected => {
-                    self.fail(
-                        task.work,
-                        JobFailure::Rejected(format!("{who}: {}", h.message())),
-                    );
-                    continue;
-                }
-                ReplyStatus::Failed => {
-                    self.fail(
-                        task.work,
-                        JobFailure::Failed(format!("{who}: {}", h.message())),
-                    );
-                    continue;
-                }
+            let who = || format!("evaluator {i}");
+            if let Some(failure) = JobFailure::from_reply(&h, &who) {
+                self.fail(task.work, failure);
+                continue;
             }
             let Some(work) = self.works.get_mut(&task.work) else {
                 continue;
@@ -873,7 +849,8 @@ impl Dispatcher {
             };
             if vals.len() != expected {
                 let m = format!(
-                    "{who}: reply has {} values, expected {expected}",
+                    "{}: reply has {} values, expected {expected}",
+                    who(),
                     vals.len()
                 );
                 self.fail(task.work, JobFailure::Failed(m));

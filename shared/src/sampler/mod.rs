@@ -94,6 +94,8 @@ impl Plan {
 /// Per-step candidate buffers of one request.
 #[derive(Debug)]
 struct StepBuffers {
+    /// Particles B the buffers are sized for.
+    particles: usize,
     /// B × N × x_dim
     x_hat: Vec<f32>,
     /// B × N_K × k_dim
@@ -105,6 +107,7 @@ struct StepBuffers {
 impl StepBuffers {
     fn new(c: &Jm2dConfig, bsz: usize, xd: usize, kd: usize) -> Self {
         Self {
+            particles: bsz,
             x_hat: vec![0.0; bsz * c.n_chains * xd],
             k_hat: vec![0.0; bsz * c.n_k * kd],
             log_w: vec![0.0; bsz * c.n_chains * c.n_k],
@@ -247,7 +250,7 @@ impl<B: StepBackend> Jm2dSampler<B> {
     ) -> Result<Vec<Reduced>, SampleError> {
         let (xd, kd) = (self.backend.x_dim(), self.backend.k_dim());
         let (n, nk) = (self.config.n_chains, self.config.n_k);
-        let bsz = x.len().checked_div(xd).unwrap_or(k.len() / kd.max(1));
+        let bsz = bufs.particles;
         self.draw_k_candidates(seed, i, k, &mut bufs.k_hat);
         let input = StepInput {
             seed,
@@ -446,19 +449,24 @@ impl<B: StepBackend> Jm2dSampler<B> {
                 if log_weight[b].is_finite() {
                     continue;
                 }
-                // Best feasible k̂0 for the plan we have: one model-based step, x kept.
+                // Best feasible k̂0 for the plan we have: one model-based step, x kept. With no
+                // model-based variable this is the final check again, so it is skipped.
                 let ks = &k_hat[b * nk * kd..(b + 1) * nk * kd];
-                let mut row = vec![0.0f64; nk];
-                self.backend
-                    .evaluate(&x[b * xd..(b + 1) * xd], 1, ks, nk, &mut row)?;
-                let best = row
-                    .iter()
-                    .enumerate()
-                    .filter(|(_, v)| v.is_finite())
-                    .max_by(|a, b| a.1.total_cmp(b.1));
+                let mut best = None;
+                if kd > 0 {
+                    let mut row = vec![0.0f64; nk];
+                    self.backend
+                        .evaluate(&x[b * xd..(b + 1) * xd], 1, ks, nk, &mut row)?;
+                    best = row
+                        .iter()
+                        .copied()
+                        .enumerate()
+                        .filter(|(_, v)| v.is_finite())
+                        .max_by(|a, b| a.1.total_cmp(&b.1));
+                }
                 if let Some((l, v)) = best {
                     k[b * kd..(b + 1) * kd].copy_from_slice(&ks[l * kd..(l + 1) * kd]);
-                    log_weight[b] = *v;
+                    log_weight[b] = v;
                     repair[b] = RepairKind::BestK;
                 } else if let Some((j, l)) = best_pairs[b] {
                     x[b * xd..(b + 1) * xd]

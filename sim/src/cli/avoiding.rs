@@ -341,7 +341,7 @@ fn load_planner(a: &EvalArgs) -> anyhow::Result<LoadedPlanner> {
                     jm2d_sim::service_run::SimService {
                         name: jm2d_sim::service_run::unique_name("avoiding"),
                         model: a.model.clone(),
-                        inpaint_avoiding: true,
+                        denoiser_flags: vec!["--inpaint-avoiding".into()],
                         denoisers: a.denoisers,
                         evaluators: a.evaluators,
                         sampler: Jm2dConfig::default(),

@@ -80,7 +80,7 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
     let service = SimService {
         name: unique_name("demo"),
         model: a.model.clone(),
-        inpaint_avoiding: false,
+        denoiser_flags: vec![],
         denoisers: a.denoisers,
         evaluators: a.evaluators,
         sampler: config.clone(),

@@ -349,7 +349,7 @@ fn via_service(
         let service = SimService {
             name: unique_name(&format!("donut-{name}")),
             model: model_path,
-            inpaint_avoiding: false,
+            denoiser_flags: vec![],
             denoisers: args.denoisers,
             evaluators: args.evaluators,
             sampler: cfg.clone(),

@@ -69,7 +69,7 @@ impl Potential for PathPotential {
 }
 
 /// A joint method of Fig. 3.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum JointMethod {
     Sequential,

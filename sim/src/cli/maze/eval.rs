@@ -274,7 +274,7 @@ fn setup(a: &CommonArgs, default_episodes: usize) -> anyhow::Result<Setup> {
         let s = SimService {
             name: unique_name("maze-eval"),
             model: a.model.clone(),
-            inpaint_avoiding: false,
+            denoiser_flags: vec![],
             denoisers: a.denoisers,
             evaluators: a.evaluators,
             sampler: r.config.clone(),
