@@ -16,6 +16,15 @@ pub enum ArchError {
     },
     #[error("architecture `{field}` = {value} must be even")]
     Odd { field: &'static str, value: usize },
+    #[error("architecture `{field}` = {value} must be odd")]
+    Even { field: &'static str, value: usize },
+    #[error("architecture `{field}` = {value} must be a multiple of {of} ({why})")]
+    NotMultiple {
+        field: &'static str,
+        value: usize,
+        of: usize,
+        why: &'static str,
+    },
 }
 
 /// Min-max normalisation statistics that cannot be used.

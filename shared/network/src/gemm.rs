@@ -45,3 +45,41 @@ pub fn linear(
         rm(w, out, inp).transpose(),
     );
 }
+
+/// dW (out × in) = dYᵀ (out × rows) · X (rows × in): the weight gradient of [`linear`].
+pub fn weight_grad(dw: &mut [f32], dy: &[f32], x: &[f32], rows: usize, inp: usize, out: usize) {
+    gemm(
+        rm_mut(dw, out, inp),
+        false,
+        rm(dy, rows, out).transpose(),
+        rm(x, rows, inp),
+    );
+}
+
+/// dX (rows × in) = (or +=) dY (rows × out) · W (out × in): the input gradient of [`linear`].
+pub fn input_grad(
+    dx: &mut [f32],
+    accumulate: bool,
+    dy: &[f32],
+    rows: usize,
+    w: &[f32],
+    inp: usize,
+    out: usize,
+) {
+    gemm(
+        rm_mut(dx, rows, inp),
+        accumulate,
+        rm(dy, rows, out),
+        rm(w, out, inp),
+    );
+}
+
+/// out (cols) = Σ over rows of g (rows × cols): a bias gradient.
+pub fn col_sum(g: &[f32], cols: usize, out: &mut [f32]) {
+    out.iter_mut().for_each(|o| *o = 0.0);
+    for row in g.chunks_exact(cols) {
+        for (o, v) in out.iter_mut().zip(row) {
+            *o += *v;
+        }
+    }
+}

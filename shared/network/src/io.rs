@@ -64,13 +64,16 @@ impl ScheduleMeta {
     }
 }
 
-fn meta<'a>(m: &'a HashMap<String, String>, key: &'static str) -> Result<&'a str, LoadError> {
+pub(crate) fn meta<'a>(
+    m: &'a HashMap<String, String>,
+    key: &'static str,
+) -> Result<&'a str, LoadError> {
     m.get(key)
         .map(String::as_str)
         .ok_or(LoadError::MissingMetadata { key })
 }
 
-fn parse<T: serde::de::DeserializeOwned>(
+pub(crate) fn parse<T: serde::de::DeserializeOwned>(
     m: &HashMap<String, String>,
     key: &'static str,
 ) -> Result<T, LoadError> {
@@ -81,7 +84,11 @@ fn parse<T: serde::de::DeserializeOwned>(
 }
 
 /// Reads a tensor as f32 (F32 as is, F64 rounded), checking its shape.
-fn read_tensor(st: &SafeTensors<'_>, name: &str, shape: &[usize]) -> Result<Vec<f32>, LoadError> {
+pub(crate) fn read_tensor(
+    st: &SafeTensors<'_>,
+    name: &str,
+    shape: &[usize],
+) -> Result<Vec<f32>, LoadError> {
     let view = st.tensor(name).map_err(|_| LoadError::MissingTensor {
         name: name.to_string(),
     })?;
@@ -122,36 +129,137 @@ fn read_tensor(st: &SafeTensors<'_>, name: &str, shape: &[usize]) -> Result<Vec<
     Ok(values)
 }
 
-impl MlpDenoiser {
-    /// Parses a model from the bytes of a safetensors file.
-    pub fn from_bytes(bytes: &[u8]) -> Result<Self, LoadError> {
+/// A parsed safetensors model file: its metadata and tensors (shared by every architecture).
+pub(crate) struct ModelFile<'a> {
+    pub metadata: HashMap<String, String>,
+    pub tensors: SafeTensors<'a>,
+}
+
+impl<'a> ModelFile<'a> {
+    pub fn parse(bytes: &'a [u8]) -> Result<Self, LoadError> {
         let (_, header) =
             SafeTensors::read_metadata(bytes).map_err(|e| LoadError::Format(e.to_string()))?;
-        let st = SafeTensors::deserialize(bytes).map_err(|e| LoadError::Format(e.to_string()))?;
-        let empty = HashMap::new();
-        let m = header.metadata().as_ref().unwrap_or(&empty);
-        let format = meta(m, "format")?;
-        if format != FORMAT_NAME {
+        let tensors =
+            SafeTensors::deserialize(bytes).map_err(|e| LoadError::Format(e.to_string()))?;
+        Ok(Self {
+            metadata: header.metadata().clone().unwrap_or_default(),
+            tensors,
+        })
+    }
+
+    /// The metadata key `format`.
+    pub fn format(&self) -> Result<&str, LoadError> {
+        meta(&self.metadata, "format")
+    }
+
+    pub fn expect_format(&self, name: &str, version: &str) -> Result<(), LoadError> {
+        let format = self.format()?;
+        if format != name {
             return Err(LoadError::BadMetadata {
                 key: "format",
-                reason: format!("expected \"{FORMAT_NAME}\", got \"{format}\""),
+                reason: format!("expected \"{name}\", got \"{format}\""),
             });
         }
-        let version = meta(m, "format_version")?;
-        if version != FORMAT_VERSION {
+        let got = meta(&self.metadata, "format_version")?;
+        if got != version {
             return Err(LoadError::BadMetadata {
                 key: "format_version",
-                reason: format!("this build reads version {FORMAT_VERSION}, got \"{version}\""),
+                reason: format!("this build reads version {version}, got \"{got}\""),
             });
         }
-        let arch: Architecture = parse(m, "architecture")?;
-        arch.validate()?;
-        let schedule = parse::<ScheduleMeta>(m, "schedule")?
+        Ok(())
+    }
+
+    pub fn schedule(&self) -> Result<NoiseSchedule, LoadError> {
+        parse::<ScheduleMeta>(&self.metadata, "schedule")?
             .build()
             .map_err(|reason| LoadError::BadMetadata {
                 key: "schedule",
                 reason,
-            })?;
+            })
+    }
+
+    /// Fails on the first tensor (in name order) that is not in `expected`.
+    pub fn reject_unexpected(&self, expected: &[String]) -> Result<(), LoadError> {
+        let mut present = self.tensors.names();
+        present.sort();
+        match present.iter().find(|n| !expected.iter().any(|e| e == *n)) {
+            Some(extra) => Err(LoadError::UnexpectedTensor {
+                name: extra.to_string(),
+            }),
+            None => Ok(()),
+        }
+    }
+}
+
+/// Safetensors bytes of a model: `tensors` as (name, shape, values) in F32, and the metadata
+/// keys every format shares (`format`, `format_version`, `architecture`, `schedule`,
+/// `normalization`, optional `training`).
+pub(crate) fn serialize_model(
+    format: &str,
+    version: &str,
+    arch: &impl Serialize,
+    schedule: &NoiseSchedule,
+    norm: &Normalization,
+    training: Option<&serde_json::Value>,
+    tensors: &[(String, Vec<usize>, Vec<f32>)],
+) -> Result<Vec<u8>, SaveError> {
+    let fmt = |e: &dyn std::fmt::Display| SaveError::Format(e.to_string());
+    let mut md = HashMap::new();
+    md.insert("format".to_string(), format.to_string());
+    md.insert("format_version".to_string(), version.to_string());
+    md.insert(
+        "architecture".to_string(),
+        serde_json::to_string(arch).map_err(|e| fmt(&e))?,
+    );
+    md.insert(
+        "schedule".to_string(),
+        serde_json::to_string(&ScheduleMeta::from_schedule(schedule)).map_err(|e| fmt(&e))?,
+    );
+    md.insert(
+        "normalization".to_string(),
+        serde_json::to_string(norm).map_err(|e| fmt(&e))?,
+    );
+    if let Some(t) = training {
+        md.insert("training".to_string(), t.to_string());
+    }
+    let bytes: Vec<Vec<u8>> = tensors
+        .iter()
+        .map(|(_, _, v)| v.iter().flat_map(|x| x.to_le_bytes()).collect())
+        .collect();
+    let mut views = Vec::with_capacity(tensors.len());
+    for ((name, shape, _), data) in tensors.iter().zip(&bytes) {
+        let v = TensorView::new(Dtype::F32, shape.clone(), data).map_err(|e| fmt(&e))?;
+        views.push((name.clone(), v));
+    }
+    safetensors::serialize(views, Some(md)).map_err(|e| fmt(&e))
+}
+
+/// Reads a whole model file into memory.
+pub(crate) fn read_file(path: &Path) -> Result<Vec<u8>, LoadError> {
+    std::fs::read(path).map_err(|source| LoadError::Io {
+        path: path.to_path_buf(),
+        source,
+    })
+}
+
+/// Writes model bytes to `path`.
+pub(crate) fn write_file(path: &Path, bytes: &[u8]) -> Result<(), SaveError> {
+    std::fs::write(path, bytes).map_err(|source| SaveError::Io {
+        path: path.to_path_buf(),
+        source,
+    })
+}
+
+impl MlpDenoiser {
+    /// Parses a model from the bytes of a safetensors file.
+    pub fn from_bytes(bytes: &[u8]) -> Result<Self, LoadError> {
+        let file = ModelFile::parse(bytes)?;
+        file.expect_format(FORMAT_NAME, FORMAT_VERSION)?;
+        let (m, st) = (&file.metadata, &file.tensors);
+        let arch: Architecture = parse(m, "architecture")?;
+        arch.validate()?;
+        let schedule = file.schedule()?;
         let norm: Normalization = parse(m, "normalization")?;
         norm.validate(arch.x_dim, arch.cond_dim)?;
 
@@ -161,8 +269,8 @@ impl MlpDenoiser {
         let mut layers = Vec::with_capacity(names.len());
         for (prefix, (inp, out)) in names.iter().zip(&shapes) {
             let (wn, bn) = (format!("{prefix}.weight"), format!("{prefix}.bias"));
-            let weight = read_tensor(&st, &wn, &[*out, *inp])?;
-            let bias = read_tensor(&st, &bn, &[*out])?;
+            let weight = read_tensor(st, &wn, &[*out, *inp])?;
+            let bias = read_tensor(st, &bn, &[*out])?;
             layers.push(Linear {
                 inp: *inp,
                 out: *out,
@@ -172,76 +280,46 @@ impl MlpDenoiser {
             expected.push(wn);
             expected.push(bn);
         }
-        let mut present = st.names();
-        present.sort();
-        if let Some(extra) = present.iter().find(|n| !expected.iter().any(|e| e == *n)) {
-            return Err(LoadError::UnexpectedTensor {
-                name: extra.to_string(),
-            });
-        }
+        file.reject_unexpected(&expected)?;
         Self::new(arch, Weights { layers }, norm, schedule)
     }
 
     /// Loads a model file (format in `shared/network/FORMAT.md`), checking the metadata, every
     /// tensor's presence, dtype, shape and finiteness.
     pub fn load(path: &Path) -> Result<Self, LoadError> {
-        let bytes = std::fs::read(path).map_err(|source| LoadError::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        Self::from_bytes(&bytes)
+        Self::from_bytes(&read_file(path)?)
     }
 
     /// The model as safetensors bytes; `training` (if any) is stored verbatim under the metadata
     /// key `training` (free-form JSON describing how the model was made).
     pub fn to_bytes(&self, training: Option<&serde_json::Value>) -> Result<Vec<u8>, SaveError> {
-        let fmt = |e: &dyn std::fmt::Display| SaveError::Format(e.to_string());
         let arch = self.architecture();
-        let mut md = HashMap::new();
-        md.insert("format".to_string(), FORMAT_NAME.to_string());
-        md.insert("format_version".to_string(), FORMAT_VERSION.to_string());
-        md.insert(
-            "architecture".to_string(),
-            serde_json::to_string(arch).map_err(|e| fmt(&e))?,
-        );
-        md.insert(
-            "schedule".to_string(),
-            serde_json::to_string(&ScheduleMeta::from_schedule(
-                jm2d_shared::Denoiser::train_schedule(self),
-            ))
-            .map_err(|e| fmt(&e))?,
-        );
-        md.insert(
-            "normalization".to_string(),
-            serde_json::to_string(self.normalization()).map_err(|e| fmt(&e))?,
-        );
-        if let Some(t) = training {
-            md.insert("training".to_string(), t.to_string());
-        }
-        let mut bufs: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
+        let mut bufs: Vec<(String, Vec<usize>, Vec<f32>)> = Vec::new();
         for (prefix, layer) in Weights::names(arch).iter().zip(&self.weights().layers) {
-            let le = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
             bufs.push((
                 format!("{prefix}.weight"),
                 vec![layer.out, layer.inp],
-                le(&layer.weight),
+                layer.weight.clone(),
             ));
-            bufs.push((format!("{prefix}.bias"), vec![layer.out], le(&layer.bias)));
+            bufs.push((
+                format!("{prefix}.bias"),
+                vec![layer.out],
+                layer.bias.clone(),
+            ));
         }
-        let mut views = Vec::with_capacity(bufs.len());
-        for (name, shape, data) in &bufs {
-            let v = TensorView::new(Dtype::F32, shape.clone(), data).map_err(|e| fmt(&e))?;
-            views.push((name.clone(), v));
-        }
-        safetensors::serialize(views, Some(md)).map_err(|e| fmt(&e))
+        serialize_model(
+            FORMAT_NAME,
+            FORMAT_VERSION,
+            arch,
+            jm2d_shared::Denoiser::train_schedule(self),
+            self.normalization(),
+            training,
+            &bufs,
+        )
     }
 
     /// Writes the model file (see [`MlpDenoiser::to_bytes`]).
     pub fn save(&self, path: &Path, training: Option<&serde_json::Value>) -> Result<(), SaveError> {
-        let bytes = self.to_bytes(training)?;
-        std::fs::write(path, bytes).map_err(|source| SaveError::Io {
-            path: path.to_path_buf(),
-            source,
-        })
+        write_file(path, &self.to_bytes(training)?)
     }
 }

@@ -51,12 +51,16 @@ pub mod io;
 pub mod model;
 pub mod models;
 pub mod norm;
+pub mod planner;
 pub mod simd;
 pub mod train;
+pub mod unet;
 pub mod weights;
 
 pub use arch::{Activation, Architecture};
 pub use error::{ArchError, LoadError, NormError, SaveError};
 pub use model::MlpDenoiser;
 pub use norm::{MinMax, Normalization};
+pub use planner::{PlannerNet, load_denoiser};
+pub use unet::{UnetArchitecture, UnetDenoiser};
 pub use weights::{Linear, Weights};

@@ -11,6 +11,7 @@ use crate::embed::sinusoidal;
 use crate::error::{LoadError, NormError};
 use crate::gemm::{gemm, rm, rm_mut};
 use crate::norm::Normalization;
+use crate::planner::check_rows;
 use crate::simd::{add_bias, bias_act, bias_act_split};
 use crate::weights::Weights;
 
@@ -267,18 +268,6 @@ impl MlpDenoiser {
             Ok(mut pool) => pool.push(ws),
             Err(poisoned) => poisoned.into_inner().push(ws),
         }
-    }
-}
-
-fn check_rows(field: &'static str, v: &[f32], width: usize) -> Result<(), NormError> {
-    if width == 0 && v.is_empty() || width > 0 && v.len().is_multiple_of(width) {
-        Ok(())
-    } else {
-        Err(NormError::Rows {
-            field,
-            width,
-            got: v.len(),
-        })
     }
 }
 

@@ -354,6 +354,25 @@ dispatch!(
     mul_act_grad => k_mul_act_grad(pre: &[f32], grad: &mut [f32], act: Activation)
 );
 
+#[inline(always)]
+fn k_affine_mish(x: &[f32], a: &[f32], s: &[f32], pre: &mut [f32], out: &mut [f32]) {
+    let c = a.len();
+    let rows = x.chunks_exact(c).zip(pre.chunks_exact_mut(c));
+    for ((x, p), o) in rows.zip(out.chunks_exact_mut(c)) {
+        for ((((x, p), o), a), s) in x.iter().zip(p.iter_mut()).zip(o.iter_mut()).zip(a).zip(s) {
+            let v = *a * *x + *s;
+            *p = v;
+            *o = mish(v);
+        }
+    }
+}
+
+dispatch!(
+    /// `pre[r, c] = a[c]·x[r, c] + s[c]; out[r, c] = Mish(pre[r, c])` (GroupNorm's normalise +
+    /// affine folded into per-channel a, s, then the activation, in one pass).
+    affine_mish => k_affine_mish(x: &[f32], a: &[f32], s: &[f32], pre: &mut [f32], out: &mut [f32])
+);
+
 /// Clears the upper halves of the vector registers (`vzeroupper`) if the CPU has AVX: call after
 /// faer kernels so that SSE-encoded code that follows pays no AVX→SSE transition.
 #[inline]

@@ -3,7 +3,7 @@
 //! timestep, so the input is the full concatenation z = [x | cond | temb(τ_r)].
 
 use crate::arch::Architecture;
-use crate::gemm::{gemm, linear, rm, rm_mut};
+use crate::gemm::{col_sum, gemm, linear, rm, rm_mut, weight_grad};
 use crate::simd::{add_bias, bias_act_split, mul_act_grad, residual_bias_act};
 use crate::weights::Weights;
 
@@ -114,26 +114,6 @@ pub fn forward(arch: &Architecture, w: &Weights, tape: &mut Tape, rows: usize) {
     let last = &tape.act[arch.blocks];
     linear(&mut tape.y, false, last, rows, &out.weight, hd, xd);
     add_bias(&mut tape.y[..rows * xd], &out.bias);
-}
-
-/// col_sum(g) (rows × cols) into `out` (cols).
-fn col_sum(g: &[f32], cols: usize, out: &mut [f32]) {
-    out.iter_mut().for_each(|o| *o = 0.0);
-    for row in g.chunks_exact(cols) {
-        for (o, v) in out.iter_mut().zip(row) {
-            *o += *v;
-        }
-    }
-}
-
-/// dW (out × in) = dYᵀ (out × rows) · X (rows × in).
-fn weight_grad(dw: &mut [f32], dy: &[f32], x: &[f32], rows: usize, inp: usize, out: usize) {
-    gemm(
-        rm_mut(dw, out, inp),
-        false,
-        rm(dy, rows, out).transpose(),
-        rm(x, rows, inp),
-    );
 }
 
 /// Backprop of the last [`forward`] with output gradient `dy` (rows × x_dim) into `grads`

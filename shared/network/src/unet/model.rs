@@ -1,0 +1,208 @@
+//! [`UnetDenoiser`]: the U-Net behind the engine's [`Denoiser`] seam, with pooled tapes.
+
+use std::sync::Mutex;
+
+use jm2d_shared::denoiser::check_shapes;
+use jm2d_shared::{DenoiseError, Denoiser, NoiseLevel, NoiseSchedule};
+
+use crate::error::LoadError;
+use crate::norm::Normalization;
+
+use super::arch::UnetArchitecture;
+use super::layout::Layout;
+use super::net::{Tape, Timesteps, forward};
+
+/// Activation rows (samples × horizon) per forward block on the serving path: large enough for
+/// GEMM-shaped convolutions at the first level, small enough that a block's tape stays a few MB.
+pub const BLOCK_STEP_ROWS: usize = 2048;
+
+/// The temporal U-Net ε_θ(x_τ, τ, cond) (see [`UnetArchitecture`]).
+///
+/// Like [`crate::MlpDenoiser`], [`Denoiser::predict_eps`] works in normalised units (statistics
+/// in the model). Safe to call concurrently: each call takes a tape from a pool.
+pub struct UnetDenoiser {
+    arch: UnetArchitecture,
+    layout: Layout,
+    params: Vec<f32>,
+    norm: Normalization,
+    schedule: NoiseSchedule,
+    pool: Mutex<Vec<Tape>>,
+}
+
+impl std::fmt::Debug for UnetDenoiser {
+    // Not derived: the parameters would print millions of floats.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("UnetDenoiser")
+            .field("arch", &self.arch)
+            .field("parameters", &self.params.len())
+            .field("train_steps", &self.schedule.train_steps())
+            .finish_non_exhaustive()
+    }
+}
+
+impl Clone for UnetDenoiser {
+    fn clone(&self) -> Self {
+        Self {
+            arch: self.arch.clone(),
+            layout: self.layout.clone(),
+            params: self.params.clone(),
+            norm: self.norm.clone(),
+            schedule: self.schedule.clone(),
+            pool: Mutex::new(Vec::new()),
+        }
+    }
+}
+
+impl UnetDenoiser {
+    /// Assembles a model from its flat parameters (the [`Layout`] order), checking their count,
+    /// finiteness and the normalisation.
+    pub fn new(
+        arch: UnetArchitecture,
+        params: Vec<f32>,
+        norm: Normalization,
+        schedule: NoiseSchedule,
+    ) -> Result<Self, LoadError> {
+        arch.validate()?;
+        norm.validate(arch.x_dim(), arch.cond_dim)?;
+        let layout = Layout::new(&arch);
+        if params.len() != layout.total {
+            return Err(LoadError::Shape {
+                name: "(all parameters)".into(),
+                expected: vec![layout.total],
+                got: vec![params.len()],
+            });
+        }
+        for slot in &layout.tensors {
+            if let Some(i) = params[slot.range()].iter().position(|v| !v.is_finite()) {
+                return Err(LoadError::NonFinite {
+                    name: slot.name.clone(),
+                    index: i,
+                });
+            }
+        }
+        Ok(Self {
+            arch,
+            layout,
+            params,
+            norm,
+            schedule,
+            pool: Mutex::new(Vec::new()),
+        })
+    }
+
+    pub fn architecture(&self) -> &UnetArchitecture {
+        &self.arch
+    }
+
+    pub fn layout(&self) -> &Layout {
+        &self.layout
+    }
+
+    /// The flat parameters in [`Layout`] order.
+    pub fn params(&self) -> &[f32] {
+        &self.params
+    }
+
+    pub fn normalization(&self) -> &Normalization {
+        &self.norm
+    }
+
+    /// Samples per serving block.
+    pub fn block_samples(&self) -> usize {
+        (BLOCK_STEP_ROWS / self.arch.horizon).max(1)
+    }
+
+    /// Multiply-add FLOPs (2 per MAC) of one sample on the serving path: every convolution (the
+    /// transposed ones counted with their structural zeros, as the GEMM runs them) and, per
+    /// sample, the FiLM layers when a condition makes them per-sample.
+    pub fn flops_per_row(&self) -> f64 {
+        let conv: f64 = self
+            .layout
+            .convs()
+            .iter()
+            .map(|c| 2.0 * (c.t_out * c.cols() * c.out) as f64)
+            .sum();
+        let film: f64 = if self.arch.cond_dim > 0 {
+            self.layout
+                .films()
+                .iter()
+                .map(|l| 2.0 * (l.inp * l.out) as f64)
+                .sum()
+        } else {
+            0.0
+        };
+        conv + film
+    }
+
+    fn take_tape(&self) -> Tape {
+        let popped = match self.pool.lock() {
+            Ok(mut pool) => pool.pop(),
+            // A panic elsewhere while holding the lock leaves only buffers behind: safe to reuse.
+            Err(poisoned) => poisoned.into_inner().pop(),
+        };
+        popped.unwrap_or_else(|| Tape::new(&self.arch, &self.layout, self.block_samples()))
+    }
+
+    fn return_tape(&self, tape: Tape) {
+        match self.pool.lock() {
+            Ok(mut pool) => pool.push(tape),
+            Err(poisoned) => poisoned.into_inner().push(tape),
+        }
+    }
+}
+
+impl Denoiser for UnetDenoiser {
+    fn x_dim(&self) -> usize {
+        self.arch.x_dim()
+    }
+
+    fn cond_dim(&self) -> usize {
+        self.arch.cond_dim
+    }
+
+    fn train_schedule(&self) -> &NoiseSchedule {
+        &self.schedule
+    }
+
+    /// ε̂ for normalised `x` (rows × x_dim) and `cond` (rows × cond_dim) at `level.timestep`.
+    fn predict_eps(
+        &self,
+        level: NoiseLevel,
+        x: &[f32],
+        cond: &[f32],
+        eps: &mut [f32],
+    ) -> Result<(), DenoiseError> {
+        let rows = check_shapes(self, x, cond, eps)?;
+        if level.timestep >= self.schedule.train_steps() {
+            return Err(DenoiseError::Timestep {
+                timestep: level.timestep,
+                train_steps: self.schedule.train_steps(),
+            });
+        }
+        if rows == 0 {
+            return Ok(());
+        }
+        let (xd, cd) = (self.arch.x_dim(), self.arch.cond_dim);
+        let mut tape = self.take_tape();
+        let block = tape.capacity();
+        let mut start = 0;
+        while start < rows {
+            let end = (start + block).min(rows);
+            let n = end - start;
+            forward(
+                &self.arch,
+                &self.layout,
+                &self.params,
+                &mut tape,
+                n,
+                &x[start * xd..end * xd],
+                &cond[start * cd..end * cd],
+                Timesteps::Shared(level.timestep),
+            );
+            eps[start * xd..end * xd].copy_from_slice(&tape.output()[..n * xd]);
+            start = end;
+        }
+        self.return_tape(tape);
+        Ok(())
+    }
+}
