@@ -12,6 +12,10 @@ use crate::io::ScheduleMeta;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TrainConfig {
+    /// Which network to train.
+    pub arch: NetKind,
+    /// The U-Net's shape (read when `arch = "unet"`).
+    pub unet: UnetShape,
     /// Hidden width of the MLP.
     pub hidden: usize,
     /// Number of residual blocks.
@@ -61,9 +65,48 @@ pub struct TrainConfig {
     pub progress: bool,
 }
 
+/// The trainable architectures.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum NetKind {
+    /// The residual MLP (`hidden`, `blocks`, `activation`).
+    #[default]
+    Mlp,
+    /// The temporal U-Net (`unet`; Mish throughout).
+    Unet,
+}
+
+/// Shape of the U-Net (see [`crate::UnetArchitecture`]); the time embedding width is the
+/// config's `time_embed_dim`, the channels per step are x_dim / `horizon`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct UnetShape {
+    /// Plan steps per row (0: unset, an error for `arch = "unet"`).
+    pub horizon: usize,
+    pub down_dims: Vec<usize>,
+    pub kernel_size: usize,
+    pub n_groups: usize,
+    /// FiLM with scale and bias (true) or bias only.
+    pub film_scale: bool,
+}
+
+impl Default for UnetShape {
+    fn default() -> Self {
+        Self {
+            horizon: 0,
+            down_dims: vec![32, 64, 128],
+            kernel_size: 5,
+            n_groups: 8,
+            film_scale: true,
+        }
+    }
+}
+
 impl Default for TrainConfig {
     fn default() -> Self {
         Self {
+            arch: NetKind::Mlp,
+            unet: UnetShape::default(),
             hidden: 256,
             blocks: 3,
             time_embed_dim: 32,
@@ -109,6 +152,11 @@ pub enum TrainError {
     Diverged { step: usize },
     #[error("assembling the trained model: {0}")]
     Build(#[from] LoadError),
+    #[error("training checkpoint {path}: {reason}")]
+    Checkpoint {
+        path: std::path::PathBuf,
+        reason: String,
+    },
 }
 
 impl TrainConfig {

@@ -12,11 +12,14 @@
 //! clean x₀), predict ε̂ = ε_θ(x_τ, τ, cond), and minimise mean (ε̂ − ε)² over the non-inpainted
 //! coordinates.
 
+pub mod checkpoint;
 pub mod config;
 pub mod data;
 pub mod net;
+pub mod nets;
 pub mod optim;
 
+use std::path::PathBuf;
 use std::time::Instant;
 
 use indicatif::{ProgressBar, ProgressStyle};
@@ -26,44 +29,102 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
-pub use config::{TrainConfig, TrainError};
+pub use config::{NetKind, TrainConfig, TrainError, UnetShape};
 pub use data::Dataset;
 
 use crate::arch::Architecture;
-use crate::embed::sinusoidal;
 use crate::model::MlpDenoiser;
 use crate::norm::{MinMax, Normalization};
-use crate::weights::Weights;
-use net::Tape;
+use crate::planner::PlannerNet;
+use crate::unet::UnetArchitecture;
+use nets::{MlpNet, ParamSlices, TrainNet, UnetNet};
 use optim::{AdamW, learning_rate};
 
 /// What happened during a run, besides the model.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct TrainReport {
-    /// Optimiser steps taken.
+    /// Optimiser steps taken (including those of earlier sessions of a resumed run).
     pub steps_run: usize,
     /// Mean training loss over the last min(100, steps_run) steps.
     pub final_train_loss: f64,
     /// (step, EMA validation loss) at every evaluation.
     pub val_history: Vec<(usize, f64)>,
-    /// Best EMA validation loss (the returned weights), if validation was on.
+    /// Best EMA validation loss, if validation was on.
     pub best_val_loss: Option<f64>,
+    /// (step, score) of every closed-loop selection check ([`Selector`]).
+    pub selection_history: Vec<(usize, f64)>,
+    /// Best selection score (the returned weights when a selector ran).
+    pub best_score: Option<f64>,
     /// Whether early stopping ended the run.
     pub stopped_early: bool,
-    /// Optimiser steps per second of wall time (including batch assembly and evaluations).
+    /// Set when [`RunOptions::stop_after`] ended this session before `steps`: the checkpoint
+    /// holds the run, and the returned model is the EMA so far.
+    pub paused_at: Option<usize>,
+    /// The step a resumed session started from.
+    pub resumed_from: Option<usize>,
+    /// Optimiser steps per second of wall time in this session (including batch assembly,
+    /// evaluations and checks).
     pub steps_per_s: f64,
+    /// Training FLOPs per second (3 × forward FLOPs × batch × steps/s).
+    pub gflops_per_s: f64,
     /// Rows of training / validation data.
     pub train_rows: usize,
     pub val_rows: usize,
 }
 
-/// Trains a model on `data` (raw units; the min-max statistics are fitted here and stored in the
-/// model). Stable entry point for every scenario's planner.
+/// A closed-loop check that picks the returned weights: every `every` steps (and at the end)
+/// the EMA model is scored (higher is better, e.g. a success rate over rollouts); the best
+/// score's weights are returned (the earliest on ties).
+pub struct Selector<'a> {
+    pub every: usize,
+    pub score: Box<dyn FnMut(&PlannerNet) -> f64 + 'a>,
+}
+
+impl std::fmt::Debug for Selector<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Selector")
+            .field("every", &self.every)
+            .finish_non_exhaustive()
+    }
+}
+
+/// How a run is carried out (not part of the model: nothing here changes what is learned,
+/// except that a [`Selector`] chooses among the EMA snapshots).
+#[derive(Debug, Default)]
+pub struct RunOptions<'a> {
+    /// Checkpoint file (written every `checkpoint_every` steps and when the session ends).
+    pub checkpoint: Option<PathBuf>,
+    /// Steps between checkpoints (0: only at the end of the session).
+    pub checkpoint_every: usize,
+    /// Continue from `checkpoint` if the file exists (it must come from the same configuration).
+    pub resume: bool,
+    /// End this session once this many steps in total have run (a run spread over sessions).
+    pub stop_after: Option<usize>,
+    pub selector: Option<Selector<'a>>,
+}
+
+/// Trains an MLP on `data` (raw units; the min-max statistics are fitted here and stored in the
+/// model). Stable entry point for every scenario's MLP planner.
 pub fn train(config: &TrainConfig, data: &Dataset) -> Result<MlpDenoiser, TrainError> {
     train_with_report(config, data).map(|(m, _)| m)
 }
 
-/// The architecture [`train`] builds for `config` and `data`.
+/// [`train`], also returning what happened. `config.arch` must be `mlp` (see [`train_planner`]).
+pub fn train_with_report(
+    config: &TrainConfig,
+    data: &Dataset,
+) -> Result<(MlpDenoiser, TrainReport), TrainError> {
+    match train_planner(config, data, RunOptions::default())? {
+        (PlannerNet::Mlp(m), r) => Ok((m, r)),
+        (PlannerNet::Unet(_), _) => Err(TrainError::Config {
+            field: "arch",
+            value: "unet".into(),
+            reason: "train_with_report returns an MLP; use train_planner".into(),
+        }),
+    }
+}
+
+/// The MLP architecture [`train`] builds for `config` and `data`.
 pub fn architecture(config: &TrainConfig, data: &Dataset) -> Architecture {
     Architecture {
         x_dim: data.x_dim(),
@@ -75,45 +136,47 @@ pub fn architecture(config: &TrainConfig, data: &Dataset) -> Architecture {
     }
 }
 
-/// One noised batch (inputs z = [x_τ | cond | temb(τ)] and targets ε) in normalised units.
-struct BatchBuilder<'a> {
-    arch: &'a Architecture,
-    x: &'a [f32],
-    cond: &'a [f32],
-    sqrt_ab: Vec<f32>,
-    sqrt_1mab: Vec<f32>,
-    /// temb(τ) for every τ, T × time_embed_dim.
-    temb: Vec<f32>,
-    inpaint: &'a [usize],
-}
-
-impl BatchBuilder<'_> {
-    /// Writes row `r` of z and target for data row `i`, timestep `t` and noise drawn from `rng`.
-    fn row(&self, z: &mut [f32], target: &mut [f32], i: usize, t: usize, rng: &mut ChaCha8Rng) {
-        let a = self.arch;
-        let (xd, cd, ed) = (a.x_dim, a.cond_dim, a.time_embed_dim);
-        let x0 = &self.x[i * xd..(i + 1) * xd];
-        for d in 0..xd {
-            let e: f32 = rng.sample(StandardNormal);
-            target[d] = e;
-            z[d] = self.sqrt_ab[t] * x0[d] + self.sqrt_1mab[t] * e;
-        }
-        for &d in self.inpaint {
-            z[d] = x0[d];
-        }
-        z[xd..xd + cd].copy_from_slice(&self.cond[i * cd..(i + 1) * cd]);
-        z[xd + cd..xd + cd + ed].copy_from_slice(&self.temb[t * ed..(t + 1) * ed]);
-    }
-}
-
-/// [`train`], also returning what happened.
-pub fn train_with_report(
+/// The U-Net architecture `config.unet` gives for `data` (plan rows of `horizon` steps).
+pub fn unet_architecture(
     config: &TrainConfig,
     data: &Dataset,
-) -> Result<(MlpDenoiser, TrainReport), TrainError> {
-    config.validate(data.x_dim())?;
-    let arch = architecture(config, data);
+) -> Result<UnetArchitecture, TrainError> {
+    let u = &config.unet;
+    let bad = |reason: String| TrainError::Config {
+        field: "unet.horizon",
+        value: u.horizon.to_string(),
+        reason,
+    };
+    if u.horizon == 0 {
+        return Err(bad(
+            "must be set for arch = \"unet\" (x_dim = horizon × values per step)".into(),
+        ));
+    }
+    if !data.x_dim().is_multiple_of(u.horizon) {
+        return Err(bad(format!("must divide x_dim = {}", data.x_dim())));
+    }
+    let arch = UnetArchitecture {
+        horizon: u.horizon,
+        transition_dim: data.x_dim() / u.horizon,
+        cond_dim: data.cond_dim(),
+        down_dims: u.down_dims.clone(),
+        kernel_size: u.kernel_size,
+        n_groups: u.n_groups,
+        time_embed_dim: config.time_embed_dim,
+        film_scale: u.film_scale,
+    };
     arch.validate()?;
+    Ok(arch)
+}
+
+/// Trains the architecture `config.arch` names, with checkpoints, resume and closed-loop
+/// selection as `opts` asks.
+pub fn train_planner(
+    config: &TrainConfig,
+    data: &Dataset,
+    opts: RunOptions<'_>,
+) -> Result<(PlannerNet, TrainReport), TrainError> {
+    config.validate(data.x_dim())?;
     let schedule: NoiseSchedule = config
         .schedule
         .build()
@@ -122,8 +185,160 @@ pub fn train_with_report(
             value: format!("{:?}", config.schedule),
             reason,
         })?;
+    match config.arch {
+        NetKind::Mlp => {
+            let arch = architecture(config, data);
+            arch.validate()?;
+            run(
+                &MlpNet::new(arch, schedule.train_steps()),
+                config,
+                data,
+                schedule,
+                opts,
+            )
+        }
+        NetKind::Unet => {
+            let arch = unet_architecture(config, data)?;
+            run(&UnetNet::new(arch), config, data, schedule, opts)
+        }
+    }
+}
+
+/// Noised batches in normalised units: x_τ = √ᾱ_τ x₀ + √(1−ᾱ_τ) ε with inpainted coordinates
+/// clean, target ε.
+struct BatchBuilder<'a> {
+    x_dim: usize,
+    cond_dim: usize,
+    x: &'a [f32],
+    cond: &'a [f32],
+    sqrt_ab: &'a [f32],
+    sqrt_1mab: &'a [f32],
+    inpaint: &'a [usize],
+}
+
+impl BatchBuilder<'_> {
+    /// Writes x_τ, cond and target rows for data row `i` at timestep `t`, noise from `rng`.
+    fn row(
+        &self,
+        xt: &mut [f32],
+        cond: &mut [f32],
+        target: &mut [f32],
+        i: usize,
+        t: usize,
+        rng: &mut ChaCha8Rng,
+    ) {
+        let (xd, cd) = (self.x_dim, self.cond_dim);
+        let x0 = &self.x[i * xd..(i + 1) * xd];
+        for d in 0..xd {
+            let e: f32 = rng.sample(StandardNormal);
+            target[d] = e;
+            xt[d] = self.sqrt_ab[t] * x0[d] + self.sqrt_1mab[t] * e;
+        }
+        for &d in self.inpaint {
+            xt[d] = x0[d];
+        }
+        cond.copy_from_slice(&self.cond[i * cd..(i + 1) * cd]);
+    }
+}
+
+/// Mean of (ŷ − y)² over rows × free coordinates; dL/dŷ into `dy` when given.
+pub fn masked_mse(y: &[f32], target: &[f32], free: &[bool], dy: Option<&mut [f32]>) -> f64 {
+    let xd = free.len();
+    let rows = y.len() / xd.max(1);
+    let count = (rows * free.iter().filter(|f| **f).count()).max(1) as f64;
+    let mut sum = 0.0f64;
+    for (i, (p, t)) in y.iter().zip(target).enumerate() {
+        if free[i % xd] {
+            let d = (*p - *t) as f64;
+            sum += d * d;
+        }
+    }
+    if let Some(dy) = dy {
+        let s = (2.0 / count) as f32;
+        for (i, ((g, p), t)) in dy.iter_mut().zip(y).zip(target).enumerate() {
+            *g = if free[i % xd] { s * (*p - *t) } else { 0.0 };
+        }
+    }
+    sum / count
+}
+
+/// Everything that evolves during a run (checkpointed).
+struct Run<P: ParamSlices> {
+    params: P,
+    ema: P,
+    best_val: P,
+    best_score: P,
+    opt: AdamW<P>,
+    since_best: usize,
+    recent: std::collections::VecDeque<f64>,
+    report: TrainReport,
+}
+
+impl<P: ParamSlices> Run<P> {
+    fn tensors(&self) -> checkpoint::Tensors {
+        checkpoint::Tensors {
+            params: self.params.flat(),
+            ema: self.ema.flat(),
+            best_val: self.best_val.flat(),
+            best_score: self.best_score.flat(),
+            adam_m: self.opt.m.flat(),
+            adam_v: self.opt.v.flat(),
+        }
+    }
+
+    fn restore(
+        &mut self,
+        path: &std::path::Path,
+        t: &checkpoint::Tensors,
+    ) -> Result<(), TrainError> {
+        let ok = self.params.set_flat(&t.params)
+            && self.ema.set_flat(&t.ema)
+            && self.best_val.set_flat(&t.best_val)
+            && self.best_score.set_flat(&t.best_score)
+            && self.opt.m.set_flat(&t.adam_m)
+            && self.opt.v.set_flat(&t.adam_v);
+        if ok {
+            Ok(())
+        } else {
+            Err(TrainError::Checkpoint {
+                path: path.to_path_buf(),
+                reason: "its tensors do not fit this architecture".into(),
+            })
+        }
+    }
+
+    fn save(
+        &self,
+        path: &std::path::Path,
+        config: &TrainConfig,
+        step: usize,
+        rng: &ChaCha8Rng,
+    ) -> Result<(), TrainError> {
+        let state = checkpoint::RunState {
+            step,
+            adam_t: self.opt.t,
+            rng_word_pos: rng.get_word_pos().to_string(),
+            since_best: self.since_best,
+            // JSON has no NaN: the loss so far stands in for the not-yet-final one.
+            report: TrainReport {
+                final_train_loss: self.recent.iter().sum::<f64>() / self.recent.len().max(1) as f64,
+                ..self.report.clone()
+            },
+            recent: self.recent.iter().copied().collect(),
+        };
+        checkpoint::save(path, config, &state, &self.tensors())
+    }
+}
+
+fn run<N: TrainNet>(
+    net: &N,
+    config: &TrainConfig,
+    data: &Dataset,
+    schedule: NoiseSchedule,
+    mut opts: RunOptions<'_>,
+) -> Result<(PlannerNet, TrainReport), TrainError> {
     let t_max = schedule.train_steps();
-    let (xd, cd) = (arch.x_dim, arch.cond_dim);
+    let (xd, cd) = (data.x_dim(), data.cond_dim());
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
 
     // Split, then fit the statistics on the training rows only.
@@ -165,11 +380,6 @@ pub fn train_with_report(
     ] {
         mm.normalize(v);
     }
-
-    let mut temb = vec![0.0f32; t_max * arch.time_embed_dim];
-    for (t, row) in temb.chunks_exact_mut(arch.time_embed_dim).enumerate() {
-        sinusoidal(t, row);
-    }
     let sqrt_ab: Vec<f32> = (0..t_max)
         .map(|t| schedule.alpha_bar(t).sqrt() as f32)
         .collect();
@@ -181,52 +391,101 @@ pub fn train_with_report(
         free[d] = false;
     }
     let builder = |x, cond| BatchBuilder {
-        arch: &arch,
+        x_dim: xd,
+        cond_dim: cd,
         x,
         cond,
-        sqrt_ab: sqrt_ab.clone(),
-        sqrt_1mab: sqrt_1mab.clone(),
-        temb: temb.clone(),
+        sqrt_ab: &sqrt_ab,
+        sqrt_1mab: &sqrt_1mab,
         inpaint: &config.inpaint,
     };
     let train_b = builder(&xt, &ct);
     let val_b = builder(&xv, &cv);
 
-    let mut params = Weights::init(&arch, &mut rng);
-    let mut ema = params.clone();
-    let mut best = ema.clone();
-    let mut grads = Weights::zeros(&arch);
-    let mut opt = AdamW::new(&params, config);
+    let params = net.init(&mut rng);
     let bs = config.batch_size;
-    let mut tape = Tape::new(&arch, bs);
+    let n_train = train_idx.len();
+    let mut run = Run {
+        ema: params.clone(),
+        best_val: params.clone(),
+        best_score: params.clone(),
+        opt: AdamW::new(&params, config),
+        params,
+        since_best: 0,
+        recent: std::collections::VecDeque::new(),
+        report: TrainReport {
+            steps_run: 0,
+            final_train_loss: f64::NAN,
+            val_history: Vec::new(),
+            best_val_loss: None,
+            selection_history: Vec::new(),
+            best_score: None,
+            stopped_early: false,
+            paused_at: None,
+            resumed_from: None,
+            steps_per_s: 0.0,
+            gflops_per_s: 0.0,
+            train_rows: n_train,
+            val_rows: n_val,
+        },
+    };
+    let mut grads = run.params.zeros_like();
+    let mut tape = net.tape(bs);
+    let (mut bx, mut bc) = (vec![0.0f32; bs * xd], vec![0.0f32; bs * cd]);
     let mut target = vec![0.0f32; bs * xd];
     let mut dy = vec![0.0f32; bs * xd];
-    let (ind, n_train) = (arch.in_dim(), train_idx.len());
+    let mut taus = vec![0usize; bs];
+
+    let mut start_step = 0;
+    if let (true, Some(path)) = (opts.resume, &opts.checkpoint) {
+        if path.is_file() {
+            let (state, t) = checkpoint::load(path, config)?;
+            run.restore(path, &t)?;
+            run.opt.t = state.adam_t;
+            run.since_best = state.since_best;
+            run.recent = state.recent.into_iter().collect();
+            run.report = state.report;
+            let pos: u128 = state
+                .rng_word_pos
+                .parse()
+                .map_err(|_| TrainError::Checkpoint {
+                    path: path.clone(),
+                    reason: "bad rng_word_pos".into(),
+                })?;
+            rng.set_word_pos(pos);
+            start_step = state.step;
+            run.report.resumed_from = Some(start_step);
+            run.report.paused_at = None;
+            tracing::info!(step = start_step, path = %path.display(), "resuming training");
+        }
+    }
 
     // Fixed validation noise: one (τ, ε) per validation row, drawn once, so that evaluations
     // compare like with like.
     let mut val_rng = ChaCha8Rng::seed_from_u64(jm2d_shared::rng::derive_seed(config.seed, 1));
     let val_t: Vec<usize> = (0..n_val).map(|_| val_rng.random_range(0..t_max)).collect();
-    let mut val_tape = Tape::new(&arch, bs.min(n_val.max(1)));
-    let val_loss = |w: &Weights, val_tape: &mut Tape| -> f64 {
+    let val_cap = bs.min(n_val.max(1));
+    let mut val_tape = net.tape(val_cap);
+    let val_loss = |w: &N::Params, val_tape: &mut N::Tape| -> f64 {
         let mut vr = val_rng.clone();
-        let cap = val_tape.capacity();
         let (mut total, mut start) = (0.0, 0);
-        let mut vt = vec![0.0f32; cap * xd];
+        let mut vx = vec![0.0f32; val_cap * xd];
+        let mut vc = vec![0.0f32; val_cap * cd];
+        let mut vt = vec![0.0f32; val_cap * xd];
         while start < n_val {
-            let rows = cap.min(n_val - start);
+            let rows = val_cap.min(n_val - start);
             for r in 0..rows {
-                let z = &mut val_tape.input_mut()[r * ind..(r + 1) * ind];
                 val_b.row(
-                    z,
+                    &mut vx[r * xd..(r + 1) * xd],
+                    &mut vc[r * cd..(r + 1) * cd],
                     &mut vt[r * xd..(r + 1) * xd],
                     start + r,
                     val_t[start + r],
                     &mut vr,
                 );
             }
-            net::forward(&arch, w, val_tape, rows);
-            total += net::mse(&arch, val_tape, rows, &vt, &free, None) * rows as f64;
+            let y = net.forward(w, val_tape, rows, &vx, &vc, &val_t[start..start + rows]);
+            total += masked_mse(y, &vt[..rows * xd], &free, None) * rows as f64;
             start += rows;
         }
         total / n_val.max(1) as f64
@@ -240,81 +499,151 @@ pub fn train_with_report(
             )
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
         );
+        b.set_position(start_step as u64);
         b
     } else {
         ProgressBar::hidden()
     };
     let started = Instant::now();
-    let mut recent: std::collections::VecDeque<f64> = std::collections::VecDeque::new();
-    let mut report = TrainReport {
-        steps_run: 0,
-        final_train_loss: f64::NAN,
-        val_history: Vec::new(),
-        best_val_loss: None,
-        stopped_early: false,
-        steps_per_s: 0.0,
-        train_rows: n_train,
-        val_rows: n_val,
-    };
-    let mut since_best = 0usize;
-    for step in 0..config.steps {
+    let mut steps_this_session = 0usize;
+    let mut step = start_step;
+    while step < config.steps {
+        if opts.stop_after.is_some_and(|s| step >= s) {
+            run.report.paused_at = Some(step);
+            break;
+        }
         for r in 0..bs {
             let i = rng.random_range(0..n_train);
             let t = rng.random_range(0..t_max);
-            let z = &mut tape.input_mut()[r * ind..(r + 1) * ind];
-            train_b.row(z, &mut target[r * xd..(r + 1) * xd], i, t, &mut rng);
+            taus[r] = t;
+            train_b.row(
+                &mut bx[r * xd..(r + 1) * xd],
+                &mut bc[r * cd..(r + 1) * cd],
+                &mut target[r * xd..(r + 1) * xd],
+                i,
+                t,
+                &mut rng,
+            );
         }
-        net::forward(&arch, &params, &mut tape, bs);
-        let loss = net::mse(&arch, &tape, bs, &target, &free, Some(&mut dy));
+        let y = net.forward(&run.params, &mut tape, bs, &bx, &bc, &taus);
+        let loss = masked_mse(y, &target, &free, Some(&mut dy));
         if !loss.is_finite() {
             bar.abandon();
             return Err(TrainError::Diverged { step });
         }
-        net::backward(&arch, &params, &mut tape, bs, &dy, &mut grads);
+        net.backward(&run.params, &mut tape, bs, &dy, &mut grads);
         let lr = learning_rate(config, step);
-        opt.step(&mut params, &grads, &mut ema, lr, config.ema_decay, step);
-        report.steps_run = step + 1;
-        recent.push_back(loss);
-        if recent.len() > 100 {
-            recent.pop_front();
+        run.opt.step(
+            &mut run.params,
+            &grads,
+            &mut run.ema,
+            lr,
+            config.ema_decay,
+            step,
+        );
+        step += 1;
+        steps_this_session += 1;
+        run.report.steps_run = step;
+        run.recent.push_back(loss);
+        if run.recent.len() > 100 {
+            run.recent.pop_front();
         }
-        let last = step + 1 == config.steps;
-        if n_val > 0 && ((step + 1) % config.eval_every == 0 || last) {
-            let v = val_loss(&ema, &mut val_tape);
-            report.val_history.push((step + 1, v));
-            tracing::info!(
-                step = step + 1,
-                train_loss = loss,
-                val_loss = v,
-                "evaluation"
-            );
-            if report.best_val_loss.is_none_or(|b| v < b) {
-                report.best_val_loss = Some(v);
-                best.clone_from(&ema);
-                since_best = 0;
+        let last = step == config.steps;
+        if n_val > 0 && (step % config.eval_every == 0 || last) {
+            let v = val_loss(&run.ema, &mut val_tape);
+            run.report.val_history.push((step, v));
+            tracing::info!(step, train_loss = loss, val_loss = v, "evaluation");
+            if run.report.best_val_loss.is_none_or(|b| v < b) {
+                run.report.best_val_loss = Some(v);
+                run.best_val.clone_from(&run.ema);
+                run.since_best = 0;
             } else {
-                since_best += 1;
-                if config.patience > 0 && since_best >= config.patience {
-                    report.stopped_early = true;
+                run.since_best += 1;
+                if config.patience > 0 && run.since_best >= config.patience {
+                    run.report.stopped_early = true;
+                    last_selection(net, &mut run, &mut opts, &norm, &schedule, step)?;
                     break;
                 }
             }
         }
+        if opts
+            .selector
+            .as_ref()
+            .is_some_and(|s| step % s.every.max(1) == 0 || last)
+        {
+            last_selection(net, &mut run, &mut opts, &norm, &schedule, step)?;
+        }
+        if let Some(path) = &opts.checkpoint {
+            if opts.checkpoint_every > 0 && step % opts.checkpoint_every == 0 && !last {
+                run.save(path, config, step, &rng)?;
+            }
+        }
         if step % 20 == 0 || last {
-            let mean = recent.iter().sum::<f64>() / recent.len() as f64;
-            let val = report
+            let mean = run.recent.iter().sum::<f64>() / run.recent.len() as f64;
+            let val = run
+                .report
                 .val_history
                 .last()
                 .map(|(_, v)| format!(" val {v:.4}"))
                 .unwrap_or_default();
-            bar.set_message(format!("loss {mean:.4}{val}"));
-            bar.set_position(step as u64 + 1);
+            let sel = run
+                .report
+                .selection_history
+                .last()
+                .map(|(_, v)| format!(" score {v:.3}"))
+                .unwrap_or_default();
+            bar.set_message(format!("loss {mean:.4}{val}{sel}"));
+            bar.set_position(step as u64);
         }
     }
     bar.finish();
-    report.final_train_loss = recent.iter().sum::<f64>() / recent.len().max(1) as f64;
-    report.steps_per_s = report.steps_run as f64 / started.elapsed().as_secs_f64();
-    let weights = if n_val > 0 { best } else { ema };
-    let model = MlpDenoiser::new(arch, weights, norm, schedule)?;
-    Ok((model, report))
+    if let Some(path) = &opts.checkpoint {
+        run.save(path, config, step, &rng)?;
+    }
+    let r = &mut run.report;
+    r.final_train_loss = run.recent.iter().sum::<f64>() / run.recent.len().max(1) as f64;
+    r.steps_per_s = steps_this_session as f64 / started.elapsed().as_secs_f64().max(1e-9);
+    r.gflops_per_s = r.steps_per_s * 3.0 * net.forward_flops_per_row() * bs as f64 / 1e9;
+    let report = run.report.clone();
+    let weights = if report.paused_at.is_some() {
+        run.ema
+    } else if report.best_score.is_some() {
+        run.best_score
+    } else if n_val > 0 {
+        run.best_val
+    } else {
+        run.ema
+    };
+    Ok((net.model(weights, norm, schedule)?, report))
+}
+
+/// Scores the current EMA with the selector (if any) and keeps it when it is the best so far.
+fn last_selection<N: TrainNet>(
+    net: &N,
+    run: &mut Run<N::Params>,
+    opts: &mut RunOptions<'_>,
+    norm: &Normalization,
+    schedule: &NoiseSchedule,
+    step: usize,
+) -> Result<(), TrainError> {
+    let Some(sel) = opts.selector.as_mut() else {
+        return Ok(());
+    };
+    if run
+        .report
+        .selection_history
+        .last()
+        .is_some_and(|(s, _)| *s == step)
+    {
+        return Ok(());
+    }
+    let model = net.model(run.ema.clone(), norm.clone(), schedule.clone())?;
+    let score = (sel.score)(&model);
+    tracing::info!(step, score, "closed-loop selection check");
+    run.report.selection_history.push((step, score));
+    if run.report.best_score.is_none_or(|b| score > b) {
+        run.report.best_score = Some(score);
+        run.best_score.clone_from(&run.ema);
+    }
+    Ok(())
 }

@@ -189,21 +189,6 @@ pub fn mse(
     free: &[bool],
     dy: Option<&mut [f32]>,
 ) -> f64 {
-    let xd = arch.x_dim;
-    let count = (rows * free.iter().filter(|f| **f).count()).max(1) as f64;
-    let mut sum = 0.0f64;
-    let y = &tape.y[..rows * xd];
-    for (i, (p, t)) in y.iter().zip(&target[..rows * xd]).enumerate() {
-        if free[i % xd] {
-            let d = (*p - *t) as f64;
-            sum += d * d;
-        }
-    }
-    if let Some(dy) = dy {
-        let s = (2.0 / count) as f32;
-        for (i, ((g, p), t)) in dy.iter_mut().zip(y).zip(target).enumerate() {
-            *g = if free[i % xd] { s * (*p - *t) } else { 0.0 };
-        }
-    }
-    sum / count
+    let n = rows * arch.x_dim;
+    super::masked_mse(&tape.y[..n], &target[..n], free, dy.map(|d| &mut d[..n]))
 }

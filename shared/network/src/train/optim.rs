@@ -3,7 +3,7 @@
 
 use crate::simd::{AdamCoeffs, adamw_ema};
 use crate::train::config::TrainConfig;
-use crate::weights::Weights;
+use crate::train::nets::ParamSlices;
 
 /// Learning rate at step `s` (0-based): linear warm-up to `lr` over `warmup_steps`, then cosine
 /// decay to `min_lr` at the last step.
@@ -18,29 +18,21 @@ pub fn learning_rate(c: &TrainConfig, s: usize) -> f64 {
 
 /// AdamW state: first and second moments per parameter.
 #[derive(Debug)]
-pub struct AdamW {
-    m: Weights,
-    v: Weights,
-    t: i32,
+pub struct AdamW<P: ParamSlices> {
+    pub(crate) m: P,
+    pub(crate) v: P,
+    pub(crate) t: i32,
     beta1: f64,
     beta2: f64,
     eps: f64,
     weight_decay: f64,
 }
 
-impl AdamW {
-    pub fn new(like: &Weights, c: &TrainConfig) -> Self {
-        let zero = |w: &Weights| {
-            let mut z = w.clone();
-            for l in &mut z.layers {
-                l.weight.iter_mut().for_each(|v| *v = 0.0);
-                l.bias.iter_mut().for_each(|v| *v = 0.0);
-            }
-            z
-        };
+impl<P: ParamSlices> AdamW<P> {
+    pub fn new(like: &P, c: &TrainConfig) -> Self {
         Self {
-            m: zero(like),
-            v: zero(like),
+            m: like.zeros_like(),
+            v: like.zeros_like(),
             t: 0,
             beta1: c.beta1,
             beta2: c.beta2,
@@ -50,14 +42,14 @@ impl AdamW {
     }
 
     /// One update of `params` with gradient `grads` at learning rate `lr`:
-    /// p ← p·(1 − lr·λ) − lr·m̂/(√v̂ + ε) (λ on weight matrices only), then the EMA update
-    /// ema ← d·ema + (1 − d)·p with d = min(`ema_cap`, (1 + s)/(10 + s)) at step `s`, fused in one
-    /// vectorised pass.
+    /// p ← p·(1 − lr·λ) − lr·m̂/(√v̂ + ε) (λ on weight matrices and kernels only), then the EMA
+    /// update ema ← d·ema + (1 − d)·p with d = min(`ema_cap`, (1 + s)/(10 + s)) at step `s`,
+    /// fused in one vectorised pass.
     pub fn step(
         &mut self,
-        params: &mut Weights,
-        grads: &Weights,
-        ema: &mut Weights,
+        params: &mut P,
+        grads: &P,
+        ema: &mut P,
         lr: f64,
         ema_cap: f64,
         s: usize,
@@ -74,29 +66,17 @@ impl AdamW {
             ema: ema_decay(ema_cap, s),
         };
         let no_decay = AdamCoeffs { decay: 1.0, ..base };
-        let layers = params
-            .layers
-            .iter_mut()
-            .zip(&grads.layers)
-            .zip(self.m.layers.iter_mut().zip(self.v.layers.iter_mut()))
-            .zip(ema.layers.iter_mut());
-        for (((p, g), (m, v)), e) in layers {
-            adamw_ema(
-                &mut p.weight,
-                &g.weight,
-                &mut m.weight,
-                &mut v.weight,
-                &mut e.weight,
-                &base,
-            );
-            adamw_ema(
-                &mut p.bias,
-                &g.bias,
-                &mut m.bias,
-                &mut v.bias,
-                &mut e.bias,
-                &no_decay,
-            );
+        let decays: Vec<bool> = grads.slices().iter().map(|(_, d)| *d).collect();
+        let g = grads.slices();
+        let tensors = params
+            .slices_mut()
+            .into_iter()
+            .zip(g)
+            .zip(self.m.slices_mut().into_iter().zip(self.v.slices_mut()))
+            .zip(ema.slices_mut())
+            .zip(decays);
+        for ((((p, (g, _)), (m, v)), e), decays) in tensors {
+            adamw_ema(p, g, m, v, e, if decays { &base } else { &no_decay });
         }
     }
 }
@@ -109,7 +89,7 @@ pub fn ema_decay(cap: f64, s: usize) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::weights::Linear;
+    use crate::weights::{Linear, Weights};
 
     #[test]
     fn adamw_first_step_moves_by_lr_and_ema_follows() {

@@ -1,0 +1,171 @@
+//! Training the U-Net: resume is bit-identical to an uninterrupted run, the trainer's forward is
+//! the served forward, closed-loop selection returns the best-scoring snapshot, and it learns.
+
+use jm2d_network::PlannerNet;
+use jm2d_network::train::nets::{TrainNet, UnetNet};
+use jm2d_network::train::{
+    Dataset, NetKind, RunOptions, Selector, TrainConfig, TrainError, UnetShape, train_planner,
+    unet_architecture,
+};
+use jm2d_shared::{Denoiser, NoiseLevel};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::cell::RefCell;
+
+/// Two modes of 8-step, 2-channel plans: a ramp up or a ramp down, with small noise.
+fn two_mode_data(n: usize) -> Dataset {
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let mut x = Vec::with_capacity(n * 16);
+    for i in 0..n {
+        let sign = if i % 2 == 0 { 1.0 } else { -1.0 };
+        for t in 0..8 {
+            let v = sign * (t as f32 / 7.0);
+            x.push(v + rng.random_range(-0.02..0.02));
+            x.push(-v + rng.random_range(-0.02..0.02));
+        }
+    }
+    Dataset::new(x, 16, Vec::new(), 0).expect("valid data")
+}
+
+fn config(steps: usize) -> TrainConfig {
+    TrainConfig {
+        arch: NetKind::Unet,
+        unet: UnetShape {
+            horizon: 8,
+            down_dims: vec![8, 16],
+            kernel_size: 3,
+            n_groups: 4,
+            film_scale: true,
+        },
+        time_embed_dim: 8,
+        steps,
+        batch_size: 32,
+        lr: 2e-3,
+        warmup_steps: 10,
+        eval_every: 25,
+        val_fraction: 0.1,
+        progress: false,
+        ..TrainConfig::default()
+    }
+}
+
+fn params(m: &PlannerNet) -> Vec<f32> {
+    match m {
+        PlannerNet::Unet(u) => u.params().to_vec(),
+        PlannerNet::Mlp(_) => panic!("expected a U-Net"),
+    }
+}
+
+#[test]
+fn resumed_run_is_bit_identical_to_an_uninterrupted_one() {
+    let data = two_mode_data(200);
+    let c = config(60);
+    let (straight, r0) = train_planner(&c, &data, RunOptions::default()).expect("trains");
+    let dir = std::env::temp_dir().join(format!("jm2d-resume-{}", std::process::id()));
+    let ckpt = dir.join("run.ckpt");
+    let _ = std::fs::remove_file(&ckpt);
+    let opts = |stop| RunOptions {
+        checkpoint: Some(ckpt.clone()),
+        checkpoint_every: 7,
+        resume: true,
+        stop_after: stop,
+        selector: None,
+    };
+    let (_, paused) = train_planner(&c, &data, opts(Some(33))).expect("first session");
+    assert_eq!(paused.paused_at, Some(33));
+    assert_eq!(paused.steps_run, 33);
+    let (resumed, r1) = train_planner(&c, &data, opts(None)).expect("second session");
+    assert_eq!(r1.resumed_from, Some(33));
+    assert_eq!(r1.steps_run, 60);
+    assert_eq!(r1.val_history, r0.val_history, "same validation losses");
+    assert_eq!(params(&resumed), params(&straight), "bit-identical weights");
+    // A checkpoint of another configuration is refused, naming the file.
+    let other = TrainConfig { lr: 1e-3, ..c };
+    match train_planner(&other, &data, opts(None)) {
+        Err(TrainError::Checkpoint { path, reason }) => {
+            assert_eq!(path, ckpt);
+            assert!(
+                reason.contains("different training configuration"),
+                "{reason}"
+            );
+        }
+        other => panic!(
+            "expected a checkpoint error, got {:?}",
+            other.map(|(_, r)| r)
+        ),
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn trainer_forward_is_the_served_forward() {
+    let data = two_mode_data(64);
+    let c = config(20);
+    let (model, _) = train_planner(&c, &data, RunOptions::default()).expect("trains");
+    let arch = unet_architecture(&c, &data).expect("arch");
+    let net = UnetNet::new(arch);
+    let p = jm2d_network::train::nets::FlatParams {
+        data: params(&model),
+        tensors: std::sync::Arc::new(
+            net.layout
+                .tensors
+                .iter()
+                .map(|t| (t.kind.len(), t.kind.decays()))
+                .collect(),
+        ),
+    };
+    let rows = 5;
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let x: Vec<f32> = (0..rows * 16)
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect();
+    let mut tape = net.tape(rows);
+    let trained = net.forward(&p, &mut tape, rows, &x, &[], &[42; 5]).to_vec();
+    let mut served = vec![0.0f32; x.len()];
+    let level = NoiseLevel {
+        timestep: 42,
+        alpha_bar: 0.5,
+    };
+    model
+        .predict_eps(level, &x, &[], &mut served)
+        .expect("forward");
+    for (a, b) in trained.iter().zip(&served) {
+        assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "{a} vs {b}");
+    }
+}
+
+#[test]
+fn selector_returns_the_best_scoring_snapshot_and_the_net_learns() {
+    let data = two_mode_data(400);
+    let c = config(300);
+    let seen: RefCell<Vec<Vec<f32>>> = RefCell::new(Vec::new());
+    // Scores rise then fall: the second check (step 200) must win.
+    let scores = [0.2, 0.9, 0.4];
+    let selector = Selector {
+        every: 100,
+        score: Box::new(|m: &PlannerNet| {
+            let mut s = seen.borrow_mut();
+            s.push(params(m));
+            scores[s.len() - 1]
+        }),
+    };
+    let opts = RunOptions {
+        selector: Some(selector),
+        ..RunOptions::default()
+    };
+    let (model, report) = train_planner(&c, &data, opts).expect("trains");
+    assert_eq!(
+        report.selection_history,
+        vec![(100, 0.2), (200, 0.9), (300, 0.4)]
+    );
+    assert_eq!(report.best_score, Some(0.9));
+    assert_eq!(
+        params(&model),
+        seen.borrow()[1],
+        "the step-200 EMA is returned"
+    );
+    // It learns: the EMA validation loss falls well below the untrained one (≈ 1).
+    let first = report.val_history[0].1;
+    let best = report.best_val_loss.expect("validation ran");
+    assert!(best < 0.5 * first.max(0.5), "val loss {first} → {best}");
+}
