@@ -2,7 +2,7 @@
 //!
 //! - `.toml` / `.json`: a [`GmmModelFile`], the exact denoiser of a Gaussian mixture
 //!   ([`jm2d_shared::gmm::GmmDenoiser`]) with its training schedule (tests, the Donut toy);
-//! - `.safetensors`: the planner's ε-network ([`jm2d_network::MlpDenoiser::load`], format in
+//! - `.safetensors`: the planner's ε-network, MLP or U-Net ([`jm2d_network::load_denoiser`], format in
 //!   `shared/network/FORMAT.md`).
 
 use std::path::Path;
@@ -85,7 +85,7 @@ pub fn load_denoiser(path: &Path) -> Result<Box<dyn Denoiser>, ModelError> {
             message: e.to_string(),
         })?,
         "safetensors" => {
-            let m = jm2d_network::MlpDenoiser::load(path).map_err(|e| ModelError::Network {
+            let m = jm2d_network::load_denoiser(path).map_err(|e| ModelError::Network {
                 path: p.clone(),
                 message: e.to_string(),
             })?;

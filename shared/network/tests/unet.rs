@@ -254,7 +254,10 @@ fn random_rows(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
 #[test]
 fn forward_matches_pytorch_semantics_reference() {
     for (cond_dim, film_scale, levels) in [(2, true, 3), (0, false, 2), (0, true, 1)] {
-        let arch = small_arch(cond_dim, film_scale, levels);
+        let mut arch = small_arch(cond_dim, film_scale, levels);
+        if levels == 1 {
+            arch.kernel_size = 1; // every convolution 1×1: the no-im2col path
+        }
         let m = model(&arch, 7);
         let t = torch_tensors(&m);
         let reference = Ref { t: &t, arch: &arch };
@@ -315,8 +318,11 @@ fn weighted_loss(
 
 #[test]
 fn gradients_of_every_tensor_match_finite_differences() {
-    for (cond_dim, film_scale, levels) in [(2, true, 3), (0, false, 2)] {
-        let arch = small_arch(cond_dim, film_scale, levels);
+    for (cond_dim, film_scale, levels) in [(2, true, 3), (0, false, 2), (1, true, 1)] {
+        let mut arch = small_arch(cond_dim, film_scale, levels);
+        if levels == 1 {
+            arch.kernel_size = 1;
+        }
         let lay = Layout::new(&arch);
         let p = random_params(&lay, 3);
         let mut rng = ChaCha8Rng::seed_from_u64(4);
@@ -362,7 +368,7 @@ fn gradients_of_every_tensor_match_finite_differences() {
                 checked += 1;
             }
         }
-        assert!(checked > 4 * 40, "checked {checked} entries");
+        assert!(checked > 4 * 20, "checked {checked} entries");
     }
 }
 

@@ -7,4 +7,5 @@ pub mod denoiser;
 pub mod donut;
 pub mod evaluator;
 pub mod maze;
+pub mod net_flags;
 pub mod train;

@@ -104,9 +104,24 @@ pub struct Conv {
     pub t_out: usize,
     /// t_out × taps source steps (−1 = padding).
     pub src: Vec<i32>,
+    /// Per output step, the runs of taps that read consecutive valid input steps, as
+    /// (first tap, first source step, taps in the run): im2col copies each run at once and never
+    /// writes the padding taps (their columns stay at the zero the buffer was allocated with).
+    pub runs: Vec<Vec<(usize, usize, usize)>>,
 }
 
 impl Conv {
+    /// A 1×1 convolution: its im2col is the input itself, so it runs on the input directly.
+    pub fn is_pointwise(&self) -> bool {
+        self.taps == 1
+            && self.t_in == self.t_out
+            && self
+                .runs
+                .iter()
+                .enumerate()
+                .all(|(t, r)| r[..] == [(0, t, 1)])
+    }
+
     /// Width of an im2col row: taps × input channels.
     pub fn cols(&self) -> usize {
         self.taps * self.inp
@@ -258,6 +273,22 @@ impl Builder {
 
     fn conv(&mut self, prefix: &str, inp: usize, out: usize, g: Geometry, t_in: usize) -> Conv {
         let (taps, t_out, src) = gather_table(g, t_in);
+        let runs = src
+            .chunks_exact(taps)
+            .map(|row| {
+                let mut v: Vec<(usize, usize, usize)> = Vec::new();
+                for (q, &s) in row.iter().enumerate() {
+                    if s < 0 {
+                        continue;
+                    }
+                    match v.last_mut() {
+                        Some((q0, s0, n)) if *q0 + *n == q && *s0 + *n == s as usize => *n += 1,
+                        _ => v.push((q, s as usize, 1)),
+                    }
+                }
+                v
+            })
+            .collect();
         let (kind, fan_in) = match g {
             Geometry::Up => (
                 TensorKind::ConvTransposeWeight { inp, out, k: taps },
@@ -279,6 +310,7 @@ impl Builder {
             t_in,
             t_out,
             src,
+            runs,
         }
     }
 

@@ -14,7 +14,7 @@ use super::net::{Tape, Timesteps, forward};
 
 /// Activation rows (samples × horizon) per forward block on the serving path: large enough for
 /// GEMM-shaped convolutions at the first level, small enough that a block's tape stays a few MB.
-pub const BLOCK_STEP_ROWS: usize = 2048;
+pub const BLOCK_STEP_ROWS: usize = 512;
 
 /// The temporal U-Net ε_θ(x_τ, τ, cond) (see [`UnetArchitecture`]).
 ///

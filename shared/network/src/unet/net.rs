@@ -32,10 +32,25 @@ struct ConvTape {
     y: Vec<f32>,
 }
 
+/// The columns a convolution's backward reads: its im2col buffer, or for a 1×1 convolution
+/// (which skips im2col) its input.
+fn cols_of<'a>(c: &Conv, cols: &'a [f32], x: &'a [f32]) -> &'a [f32] {
+    if c.is_pointwise() { x } else { cols }
+}
+
+/// An im2col buffer for `c` (empty for a 1×1 convolution, which reads its input directly).
+fn cols_buf(c: &Conv, cap: usize) -> Vec<f32> {
+    if c.is_pointwise() {
+        Vec::new()
+    } else {
+        buf(cap * c.t_out * c.cols())
+    }
+}
+
 impl ConvTape {
     fn new(c: &Conv, cap: usize) -> Self {
         Self {
-            cols: buf(cap * c.t_out * c.cols()),
+            cols: cols_buf(c, cap),
             y: buf(cap * c.t_out * c.out),
         }
     }
@@ -59,7 +74,7 @@ impl BlockTape {
     fn new(b: &ConvBlock, cap: usize, groups: usize) -> Self {
         let n = cap * b.conv.t_out * b.conv.out;
         Self {
-            cols: buf(cap * b.conv.t_out * b.conv.cols()),
+            cols: cols_buf(&b.conv, cap),
             c: buf(n),
             mean: buf(cap * groups),
             rstd: buf(cap * groups),
@@ -93,12 +108,14 @@ impl BlockTape {
         );
     }
 
-    /// From `dout` (w.r.t. the Mish output) to the block input's gradient `dx` (if wanted).
+    /// From `dout` (w.r.t. the Mish output) to the block input's gradient `dx` (if wanted);
+    /// `x` is the block's input.
     #[allow(clippy::too_many_arguments)]
     fn backward(
         &self,
         b: &ConvBlock,
         p: &[f32],
+        x: &[f32],
         samples: usize,
         groups: usize,
         dout: &[f32],
@@ -123,7 +140,7 @@ impl BlockTape {
         conv_backward(
             &b.conv,
             p,
-            &self.cols,
+            cols_of(&b.conv, &self.cols, x),
             &s.dc,
             samples,
             grads,
@@ -203,7 +220,7 @@ impl CrbTape {
         }
     }
 
-    /// From `dout` (w.r.t. the block's output) to `dx` (w.r.t. its input, overwritten) if
+    /// From `dout` (w.r.t. the block's output) to `dx` (w.r.t. its input `x`, overwritten) if
     /// wanted; adds the FiLM input gradient into `dgmish`.
     #[allow(clippy::too_many_arguments)]
     fn backward(
@@ -211,6 +228,7 @@ impl CrbTape {
         c: &Crb,
         arch: &UnetArchitecture,
         p: &[f32],
+        x: &[f32],
         samples: usize,
         gmish: &[f32],
         dout: &[f32],
@@ -226,7 +244,7 @@ impl CrbTape {
             (Some(rc), Some(rt)) => conv_backward(
                 rc,
                 p,
-                &rt.cols,
+                cols_of(rc, &rt.cols, x),
                 dout,
                 samples,
                 grads,
@@ -244,6 +262,7 @@ impl CrbTape {
         self.b1.backward(
             &c.block1,
             p,
+            &self.f,
             samples,
             g,
             dout,
@@ -277,6 +296,7 @@ impl CrbTape {
         self.b0.backward(
             &c.block0,
             p,
+            x,
             samples,
             g,
             &dh,
@@ -351,6 +371,9 @@ pub struct Tape {
     up: Vec<UpTape>,
     fin: BlockTape,
     fin_conv: ConvTape,
+    /// The network input of the last forward (samples × x_dim): the first block's input, which
+    /// its backward reads.
+    input: Vec<f32>,
     coef: Vec<f32>,
     scratch: Scratch,
 }
@@ -402,7 +425,8 @@ impl Tape {
                 .collect(),
             fin: BlockTape::new(&lay.final_block, cap, g),
             fin_conv: ConvTape::new(&lay.final_conv, cap),
-            coef: buf(2 * 2 * max_c.max(1)),
+            input: buf(cap * arch.x_dim()),
+            coef: buf(3 * 2 * max_c.max(1)),
             scratch: Scratch::default(),
         }
     }
@@ -496,6 +520,7 @@ pub fn forward(
         row[e..].copy_from_slice(&cond[r * cd..(r + 1) * cd]);
     }
     mish_into(&tape.gfeat[..film_rows * gd], &mut tape.gmish);
+    tape.input[..samples * arch.x_dim()].copy_from_slice(&x[..samples * arch.x_dim()]);
     tape.samples = samples;
     tape.film_rows = film_rows;
     tape.enc_rows = enc_rows;
@@ -599,16 +624,21 @@ pub fn backward(
     conv_backward(
         &lay.final_conv,
         p,
-        &tape.fin_conv.cols,
+        cols_of(&lay.final_conv, &tape.fin_conv.cols, &tape.fin.out),
         dy,
         samples,
         grads,
         &mut s.dcols,
         Some((&mut next, false)),
     );
+    let top: &[f32] = match tape.up.last() {
+        Some(u) => &u.up.y,
+        None => tape.mid[1].out(),
+    };
     tape.fin.backward(
         &lay.final_block,
         p,
+        top,
         samples,
         g,
         &next,
@@ -634,6 +664,7 @@ pub fn backward(
             &l.b,
             arch,
             p,
+            t.a.out(),
             samples,
             gm,
             &next,
@@ -646,6 +677,7 @@ pub fn backward(
             &l.a,
             arch,
             p,
+            &t.cat,
             samples,
             gm,
             &cur,
@@ -664,10 +696,12 @@ pub fn backward(
     }
     s.gcat = gcat;
     let (m0, m1) = (&tape.mid[0], &tape.mid[1]);
+    let last = tape.down.len() - 1;
     m1.backward(
         &lay.mid[1],
         arch,
         p,
+        m0.out(),
         samples,
         gm,
         &cur,
@@ -680,6 +714,7 @@ pub fn backward(
         &lay.mid[0],
         arch,
         p,
+        tape.down[last].out(),
         samples,
         gm,
         &next,
@@ -715,6 +750,7 @@ pub fn backward(
             &l.b,
             arch,
             p,
+            t.a.out(),
             samples,
             gm,
             &cur,
@@ -724,8 +760,13 @@ pub fn backward(
             &mut s,
         );
         let dx = if i > 0 { Some(&mut cur[..]) } else { None };
+        let input: &[f32] = if i > 0 {
+            tape.down[i - 1].out()
+        } else {
+            &tape.input
+        };
         t.a.backward(
-            &l.a, arch, p, samples, gm, &next, dx, grads, &mut dgm, &mut s,
+            &l.a, arch, p, input, samples, gm, &next, dx, grads, &mut dgm, &mut s,
         );
     }
 

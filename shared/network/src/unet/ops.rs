@@ -14,18 +14,23 @@ use super::layout::{Conv, Lin, Norm};
 /// PyTorch's GroupNorm ε.
 pub const GN_EPS: f32 = 1e-5;
 
-/// Gathers the taps of every output step: `cols` ((b·t_out) × taps·in) from `x` ((b·t_in) × in).
+/// Gathers the taps of every output step: `cols` ((b·t_out) × taps·in) from `x` ((b·t_in) × in),
+/// one copy per run of consecutive taps ([`Conv::runs`]). Padding taps are **not written**:
+/// `cols` must be a buffer used by this convolution only and allocated zeroed, so those columns
+/// hold 0 from the start (why: at the short horizons of these plans most output steps touch
+/// the padding, and re-zeroing it cost more than the copies).
 pub fn im2col(conv: &Conv, x: &[f32], samples: usize, cols: &mut [f32]) {
     let (ci, taps) = (conv.inp, conv.taps);
+    let w = taps * ci;
     for s in 0..samples {
         let xs = &x[s * conv.t_in * ci..(s + 1) * conv.t_in * ci];
-        let cs = &mut cols[s * conv.t_out * taps * ci..(s + 1) * conv.t_out * taps * ci];
-        for (dst, &src) in cs.chunks_exact_mut(ci).zip(&conv.src) {
-            if src < 0 {
-                dst.iter_mut().for_each(|v| *v = 0.0);
-            } else {
-                let i = src as usize * ci;
-                dst.copy_from_slice(&xs[i..i + ci]);
+        let cs = &mut cols[s * conv.t_out * w..(s + 1) * conv.t_out * w];
+        for (row, runs) in cs.chunks_exact_mut(w).zip(&conv.runs) {
+            for &(q, src, n) in runs {
+                copy_short(
+                    &mut row[q * ci..(q + n) * ci],
+                    &xs[src * ci..(src + n) * ci],
+                );
             }
         }
     }
@@ -53,7 +58,8 @@ pub fn col2im(conv: &Conv, dcols: &[f32], samples: usize, dx: &mut [f32], accumu
     }
 }
 
-/// `y = im2col(x) · Wmᵀ + b`; keeps `cols` for the backward pass.
+/// `y = im2col(x) · Wmᵀ + b`; keeps `cols` for the backward pass (a 1×1 convolution reads `x`
+/// directly and leaves `cols` untouched: its backward takes `x` as the columns).
 pub fn conv_forward(
     conv: &Conv,
     p: &[f32],
@@ -63,7 +69,12 @@ pub fn conv_forward(
     y: &mut [f32],
 ) {
     let rows = samples * conv.t_out;
-    im2col(conv, x, samples, cols);
+    let cols: &[f32] = if conv.is_pointwise() {
+        x
+    } else {
+        im2col(conv, x, samples, cols);
+        cols
+    };
     let y = &mut y[..rows * conv.out];
     linear(
         y,
@@ -77,8 +88,18 @@ pub fn conv_forward(
     add_bias(y, &p[conv.b..conv.b + conv.out]);
 }
 
+/// `dst = src` for short slices: an inlined loop (a `memmove` call per run of a few dozen values
+/// cost more than the copy).
+#[inline(always)]
+fn copy_short(dst: &mut [f32], src: &[f32]) {
+    for (d, s) in dst.iter_mut().zip(src) {
+        *d = *s;
+    }
+}
+
 /// Backward of [`conv_forward`]: parameter gradients into `grads` (overwritten), and the input
-/// gradient into `dx` (added when `accumulate`) if given; `dcols` is scratch.
+/// gradient into `dx` (added when `accumulate`) if given; `cols` is the forward's im2col (the
+/// input itself for a 1×1 convolution), `dcols` scratch.
 #[allow(clippy::too_many_arguments)]
 pub fn conv_backward(
     conv: &Conv,
@@ -166,7 +187,9 @@ pub fn lin_backward(
 }
 
 /// Per-sample GroupNorm statistics of `x` (samples × t × c): mean and 1/√(var + ε) per
-/// (sample, group), two-pass in f64.
+/// (sample, group), two-pass (mean, then squared deviations) so that a large mean does not
+/// cancel the variance. Both passes run along the contiguous channel rows (vectorised); `acc`
+/// is scratch of c.
 pub fn group_stats(
     x: &[f32],
     samples: usize,
@@ -175,35 +198,46 @@ pub fn group_stats(
     groups: usize,
     mean: &mut [f32],
     rstd: &mut [f32],
+    acc: &mut [f32],
 ) {
     let cg = c / groups;
-    let n = (t * cg) as f64;
+    let n = (t * cg) as f32;
+    let acc = &mut acc[..c];
     for s in 0..samples {
         let xs = &x[s * t * c..(s + 1) * t * c];
-        for g in 0..groups {
-            let mut sum = 0.0f64;
-            for row in xs.chunks_exact(c) {
-                sum += row[g * cg..(g + 1) * cg]
-                    .iter()
-                    .map(|v| *v as f64)
-                    .sum::<f64>();
+        acc.iter_mut().for_each(|v| *v = 0.0);
+        for row in xs.chunks_exact(c) {
+            for (a, v) in acc.iter_mut().zip(row) {
+                *a += *v;
             }
-            let mu = sum / n;
-            let mut sq = 0.0f64;
-            for row in xs.chunks_exact(c) {
-                sq += row[g * cg..(g + 1) * cg]
-                    .iter()
-                    .map(|v| (*v as f64 - mu).powi(2))
-                    .sum::<f64>();
+        }
+        let mu = &mut mean[s * groups..(s + 1) * groups];
+        for (g, m) in mu.iter_mut().enumerate() {
+            *m = acc[g * cg..(g + 1) * cg].iter().sum::<f32>() / n;
+        }
+        acc.iter_mut().for_each(|v| *v = 0.0);
+        for row in xs.chunks_exact(c) {
+            for (g, (ar, xr)) in acc
+                .chunks_exact_mut(cg)
+                .zip(row.chunks_exact(cg))
+                .enumerate()
+            {
+                let m = mu[g];
+                for (a, v) in ar.iter_mut().zip(xr) {
+                    let d = *v - m;
+                    *a += d * d;
+                }
             }
-            mean[s * groups + g] = mu as f32;
-            rstd[s * groups + g] = (1.0 / (sq / n + GN_EPS as f64).sqrt()) as f32;
+        }
+        for (g, r) in rstd[s * groups..(s + 1) * groups].iter_mut().enumerate() {
+            let var = acc[g * cg..(g + 1) * cg].iter().sum::<f32>() / n;
+            *r = 1.0 / (var + GN_EPS).sqrt();
         }
     }
 }
 
 /// GroupNorm → affine → Mish: `pre = γ·(x − μ)·rstd + β`, `out = Mish(pre)`; statistics into
-/// `mean`/`rstd` (samples × groups). `coef` is scratch of 2·c.
+/// `mean`/`rstd` (samples × groups). `coef` is scratch of 3·c.
 #[allow(clippy::too_many_arguments)]
 pub fn gn_mish_forward(
     norm: &Norm,
@@ -220,9 +254,10 @@ pub fn gn_mish_forward(
 ) {
     let c = norm.c;
     let cg = c / groups;
-    group_stats(x, samples, t, c, groups, mean, rstd);
+    let (a, rest) = coef[..3 * c].split_at_mut(c);
+    let (sh, acc) = rest.split_at_mut(c);
+    group_stats(x, samples, t, c, groups, mean, rstd, acc);
     let (gamma, beta) = (&p[norm.g..norm.g + c], &p[norm.b..norm.b + c]);
-    let (a, sh) = coef[..2 * c].split_at_mut(c);
     for s in 0..samples {
         for ch in 0..c {
             let g = s * groups + ch / cg;

@@ -5,7 +5,7 @@ use std::path::Path;
 use anyhow::Context;
 use jm2d_maze::filter::X_DIM;
 use jm2d_maze::{ActionScale, Affine, FilterConfig, Maze, SafetyFilter, Walls};
-use jm2d_network::MlpDenoiser;
+use jm2d_network::{PlannerNet, load_denoiser};
 
 /// The default shipped planner.
 pub const DEFAULT_MODEL: &str = "models/maze.safetensors";
@@ -13,19 +13,19 @@ pub const DEFAULT_MODEL: &str = "models/maze.safetensors";
 /// A loaded planner with its normalisations as the maze crate uses them.
 #[derive(Debug)]
 pub struct LoadedPlanner {
-    pub model: MlpDenoiser,
+    pub model: PlannerNet,
     pub cond: Affine,
     pub actions: ActionScale,
 }
 
 impl LoadedPlanner {
     pub fn load(path: &Path) -> anyhow::Result<Self> {
-        let model = MlpDenoiser::load(path)
+        let model = load_denoiser(path)
             .with_context(|| format!("loading the maze planner {}", path.display()))?;
         Self::from_model(model)
     }
 
-    pub fn from_model(model: MlpDenoiser) -> anyhow::Result<Self> {
+    pub fn from_model(model: PlannerNet) -> anyhow::Result<Self> {
         let n = model.normalization();
         let cond = Affine::from_min_max(&n.cond.min, &n.cond.max)?;
         let actions = ActionScale::new(Affine::from_min_max(&n.x.min, &n.x.max)?)?;

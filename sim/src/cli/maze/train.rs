@@ -94,7 +94,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
         size as f64 / 1e6
     );
     if a.eval_episodes > 0 {
-        let planner = LoadedPlanner::from_model(model)?;
+        let planner = LoadedPlanner::from_model(jm2d_network::PlannerNet::Mlp(model))?;
         let maze = Maze::load(&a.maze)?;
         let filter = planner.filter(&maze, 0.0, FilterConfig::default())?;
         let pm = PlannerModel::new(&planner.model, &planner.cond)?;
