@@ -8,15 +8,16 @@ use anyhow::Context;
 use clap::Args;
 use jm2d_maze::demos::COND_DIM;
 use jm2d_maze::experiment::run_seeds;
-use jm2d_maze::filter::X_DIM;
+use jm2d_maze::filter::{HORIZON, X_DIM};
 use jm2d_maze::methods::{InProcessSource, Method, PlannerModel};
 use jm2d_maze::{FilterConfig, Maze};
 use jm2d_network::io::ScheduleMeta;
-use jm2d_network::train::{Dataset, TrainConfig, train_with_report};
+use jm2d_network::train::{Dataset, RunOptions, TrainConfig, train_planner};
 use jm2d_shared::Jm2dConfig;
 use serde_json::json;
 
 use super::model::LoadedPlanner;
+use crate::cli::net_flags::{ArchFlag, UnetFlags};
 
 /// Options of planner training (ε-prediction, squaredcos_cap_v2 with T = 100).
 #[derive(Debug, Args)]
@@ -33,6 +34,15 @@ pub struct TrainArgs {
     /// Batch size.
     #[arg(long, default_value_t = 256)]
     pub batch: usize,
+    /// Network architecture (`mlp`: `--hidden`, `--blocks`; `unet`: the U-Net flags, horizon
+    /// 32 actions).
+    #[arg(long, value_enum, default_value_t = ArchFlag::Mlp)]
+    pub arch: ArchFlag,
+    #[command(flatten)]
+    pub unet: UnetFlags,
+    /// Training checkpoint (resumed when it exists; see `train avoiding --checkpoint`).
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
     /// Hidden width of the residual MLP.
     #[arg(long, default_value_t = 256)]
     pub hidden: usize,
@@ -60,7 +70,8 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
     let t0 = Instant::now();
     let (maze_name, demos) = jm2d_maze::dataset::load(&a.data)?;
     let data = Dataset::new(demos.x, X_DIM, demos.cond, COND_DIM)?;
-    let config = TrainConfig {
+    let mut config = TrainConfig {
+        arch: a.arch.into(),
         hidden: a.hidden,
         blocks: a.blocks,
         schedule: ScheduleMeta::Cosine { train_steps: 100 },
@@ -70,11 +81,20 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
         seed: a.seed,
         ..TrainConfig::default()
     };
-    let (model, report) = train_with_report(&config, &data)?;
+    if a.arch == ArchFlag::Unet {
+        a.unet.apply(&mut config, HORIZON);
+    }
+    let opts = RunOptions {
+        checkpoint: a.checkpoint.clone(),
+        checkpoint_every: 2000,
+        resume: a.checkpoint.is_some(),
+        ..RunOptions::default()
+    };
+    let (model, report) = train_planner(&config, &data, opts)?;
     let train_s = t0.elapsed().as_secs_f64();
     let meta = json!({
         "scenario": "maze", "maze": maze_name, "dataset": a.data.display().to_string(),
-        "rows": data.len(), "steps": a.steps, "batch": a.batch, "hidden": a.hidden, "blocks": a.blocks,
+        "rows": data.len(), "config": config,
         "lr": a.lr, "seed": a.seed, "final_train_loss": report.final_train_loss,
         "best_val_loss": report.best_val_loss, "train_s": train_s,
     });
@@ -84,7 +104,8 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
     model.save(&a.out, Some(&meta))?;
     let size = std::fs::metadata(&a.out).map(|m| m.len()).unwrap_or(0);
     println!(
-        "trained on {} rows ({maze_name}) for {} steps in {train_s:.0} s ({:.0} steps/s): train loss {:.4}, best val loss {:?}; saved {} ({:.2} MB)",
+        "trained a {} on {} rows ({maze_name}) for {} steps in {train_s:.0} s ({:.0} steps/s): train loss {:.4}, best val loss {:?}; saved {} ({:.2} MB)",
+        model.arch_name(),
         data.len(),
         report.steps_run,
         report.steps_per_s,
@@ -94,7 +115,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
         size as f64 / 1e6
     );
     if a.eval_episodes > 0 {
-        let planner = LoadedPlanner::from_model(jm2d_network::PlannerNet::Mlp(model))?;
+        let planner = LoadedPlanner::from_model(model)?;
         let maze = Maze::load(&a.maze)?;
         let filter = planner.filter(&maze, 0.0, FilterConfig::default())?;
         let pm = PlannerModel::new(&planner.model, &planner.cond)?;
