@@ -120,3 +120,81 @@ fn python_export_matches_rust_forward() {
         "unconditional",
     );
 }
+
+/// A ConditionalUnet1D state dict saved as `.npz` (what a PyTorch user exports; here taken from
+/// a Rust model's file) goes through `python/export_unet.py` and loads back to the same network.
+#[test]
+fn unet_state_dict_exports_through_the_script() {
+    use jm2d_network::unet::{Layout, UnetArchitecture, UnetDenoiser};
+    use jm2d_network::{Normalization, PlannerNet};
+    use rand::SeedableRng;
+
+    let arch = UnetArchitecture {
+        horizon: 8,
+        transition_dim: 3,
+        cond_dim: 2,
+        down_dims: vec![8, 16],
+        kernel_size: 3,
+        n_groups: 4,
+        time_embed_dim: 8,
+        film_scale: true,
+    };
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+    let params = Layout::new(&arch).init(&mut rng);
+    let m = UnetDenoiser::new(
+        arch.clone(),
+        params,
+        Normalization::identity(arch.x_dim(), 2),
+        jm2d_shared::NoiseSchedule::cosine(100).expect("T"),
+    )
+    .expect("model");
+    let dir = std::env::temp_dir().join(format!("jm2d-export-unet-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    let src = dir.join("rust.safetensors");
+    m.save(&src, None).expect("save");
+    std::fs::write(
+        dir.join("arch.json"),
+        serde_json::to_string(&arch).expect("json"),
+    )
+    .expect("write");
+    let python = std::env::var("PYTHON").unwrap_or_else(|_| "python3".to_string());
+    // The state dict as a PyTorch user would np.savez it.
+    let to_npz = format!(
+        "import numpy as np; from safetensors.numpy import load_file; np.savez('{}', **load_file('{}'))",
+        dir.join("sd.npz").display(),
+        src.display()
+    );
+    let run = |args: Vec<String>| {
+        let out = Command::new(&python)
+            .args(&args)
+            .output()
+            .unwrap_or_else(|e| {
+                panic!("cannot run `{python}` ({e}): needs python3 with numpy and safetensors")
+            });
+        assert!(
+            out.status.success(),
+            "{args:?} failed:\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    };
+    run(vec!["-c".into(), to_npz]);
+    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("python/export_unet.py");
+    let out = dir.join("exported.safetensors");
+    run(vec![
+        script.display().to_string(),
+        "--state-dict".into(),
+        dir.join("sd.npz").display().to_string(),
+        "--arch".into(),
+        dir.join("arch.json").display().to_string(),
+        "--identity-norm".into(),
+        "--out".into(),
+        out.display().to_string(),
+    ]);
+    let back = jm2d_network::load_denoiser(&out).expect("exported file loads");
+    let PlannerNet::Unet(u) = back else {
+        panic!("exported file loaded as an MLP")
+    };
+    assert_eq!(u.params(), m.params());
+    assert_eq!(u.architecture(), &arch);
+    let _ = std::fs::remove_dir_all(&dir);
+}
