@@ -12,6 +12,8 @@ use crate::norm::Normalization;
 use crate::unet::UnetDenoiser;
 
 /// A trained planner ε-network of either architecture.
+// One value per loaded model (never stored in bulk), so the variants' size difference is moot.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone)]
 pub enum PlannerNet {
     Mlp(MlpDenoiser),

@@ -1,6 +1,8 @@
 //! The temporal U-Net: against an independent f64 reference written from PyTorch's module
 //! semantics ([C, T] layout, PyTorch weight layouts), finite-difference gradients of every
 //! tensor, serving ≡ training forward, and the model file.
+// The reference is written index by index, as the PyTorch definitions read.
+#![allow(clippy::needless_range_loop, clippy::too_many_arguments)]
 
 use jm2d_network::embed::sinusoidal;
 use jm2d_network::unet::layout::{Layout, TensorKind};

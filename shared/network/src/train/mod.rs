@@ -437,27 +437,27 @@ fn run<N: TrainNet>(
     let mut taus = vec![0usize; bs];
 
     let mut start_step = 0;
-    if let (true, Some(path)) = (opts.resume, &opts.checkpoint) {
-        if path.is_file() {
-            let (state, t) = checkpoint::load(path, config)?;
-            run.restore(path, &t)?;
-            run.opt.t = state.adam_t;
-            run.since_best = state.since_best;
-            run.recent = state.recent.into_iter().collect();
-            run.report = state.report;
-            let pos: u128 = state
-                .rng_word_pos
-                .parse()
-                .map_err(|_| TrainError::Checkpoint {
-                    path: path.clone(),
-                    reason: "bad rng_word_pos".into(),
-                })?;
-            rng.set_word_pos(pos);
-            start_step = state.step;
-            run.report.resumed_from = Some(start_step);
-            run.report.paused_at = None;
-            tracing::info!(step = start_step, path = %path.display(), "resuming training");
-        }
+    if let (true, Some(path)) = (opts.resume, &opts.checkpoint)
+        && path.is_file()
+    {
+        let (state, t) = checkpoint::load(path, config)?;
+        run.restore(path, &t)?;
+        run.opt.t = state.adam_t;
+        run.since_best = state.since_best;
+        run.recent = state.recent.into_iter().collect();
+        run.report = state.report;
+        let pos: u128 = state
+            .rng_word_pos
+            .parse()
+            .map_err(|_| TrainError::Checkpoint {
+                path: path.clone(),
+                reason: "bad rng_word_pos".into(),
+            })?;
+        rng.set_word_pos(pos);
+        start_step = state.step;
+        run.report.resumed_from = Some(start_step);
+        run.report.paused_at = None;
+        tracing::info!(step = start_step, path = %path.display(), "resuming training");
     }
 
     // Fixed validation noise: one (τ, ε) per validation row, drawn once, so that evaluations
@@ -573,10 +573,12 @@ fn run<N: TrainNet>(
         {
             last_selection(net, &mut run, &mut opts, &norm, &schedule, step)?;
         }
-        if let Some(path) = &opts.checkpoint {
-            if opts.checkpoint_every > 0 && step % opts.checkpoint_every == 0 && !last {
-                run.save(path, config, step, &rng)?;
-            }
+        if let Some(path) = &opts.checkpoint
+            && opts.checkpoint_every > 0
+            && step % opts.checkpoint_every == 0
+            && !last
+        {
+            run.save(path, config, step, &rng)?;
         }
         if step % 20 == 0 || last {
             let mean = run.recent.iter().sum::<f64>() / run.recent.len() as f64;

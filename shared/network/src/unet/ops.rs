@@ -190,6 +190,7 @@ pub fn lin_backward(
 /// (sample, group), two-pass (mean, then squared deviations) so that a large mean does not
 /// cancel the variance. Both passes run along the contiguous channel rows (vectorised); `acc`
 /// is scratch of c.
+#[allow(clippy::too_many_arguments)]
 pub fn group_stats(
     x: &[f32],
     samples: usize,
@@ -394,10 +395,10 @@ pub fn film_backward(
                     dhr[ch] = dfr[ch] * e[ch];
                 }
             } else {
-                for ch in 0..c {
-                    de[ch] += dfr[ch];
-                    dhr[ch] = dfr[ch];
+                for (d, g) in de.iter_mut().zip(dfr) {
+                    *d += *g;
                 }
+                dhr.copy_from_slice(dfr);
             }
         }
     }
