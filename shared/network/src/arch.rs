@@ -49,6 +49,25 @@ pub const MAX_WIDTH: usize = 1 << 16;
 /// Largest number of residual blocks accepted.
 pub const MAX_BLOCKS: usize = 1024;
 
+/// `value` must lie in [min, max]; the error names `field` and both limits.
+pub(crate) fn check_range(
+    field: &'static str,
+    value: usize,
+    min: usize,
+    max: usize,
+) -> Result<(), ArchError> {
+    if value < min || value > max {
+        Err(ArchError::OutOfRange {
+            field,
+            value,
+            min,
+            max,
+        })
+    } else {
+        Ok(())
+    }
+}
+
 impl Architecture {
     /// Width of the concatenated input [x | cond | temb].
     pub fn in_dim(&self) -> usize {
@@ -57,18 +76,7 @@ impl Architecture {
 
     /// Checks every width against its limit.
     pub fn validate(&self) -> Result<(), ArchError> {
-        let check = |field: &'static str, value: usize, min: usize, max: usize| {
-            if value < min || value > max {
-                Err(ArchError::OutOfRange {
-                    field,
-                    value,
-                    min,
-                    max,
-                })
-            } else {
-                Ok(())
-            }
-        };
+        let check = check_range;
         check("x_dim", self.x_dim, 1, MAX_WIDTH)?;
         check("cond_dim", self.cond_dim, 0, MAX_WIDTH)?;
         check("hidden", self.hidden, 1, MAX_WIDTH)?;

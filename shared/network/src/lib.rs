@@ -52,6 +52,7 @@ pub mod model;
 pub mod models;
 pub mod norm;
 pub mod planner;
+mod pool;
 pub mod simd;
 pub mod train;
 pub mod unet;

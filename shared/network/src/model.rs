@@ -1,9 +1,7 @@
 //! [`MlpDenoiser`]: the serving forward pass (faer matmuls over row blocks, fused activations,
 //! pooled workspaces) behind the engine's [`Denoiser`] seam.
 
-use std::sync::Mutex;
-
-use jm2d_shared::denoiser::check_shapes;
+use crate::pool::{ScratchPool, check_call};
 use jm2d_shared::{DenoiseError, Denoiser, NoiseLevel, NoiseSchedule};
 
 use crate::arch::Architecture;
@@ -57,9 +55,8 @@ pub struct MlpDenoiser {
     weights: Weights,
     norm: Normalization,
     schedule: NoiseSchedule,
-    /// Free workspaces; a call pops one (or allocates the first time it runs concurrently with
-    /// all existing ones) and pushes it back, so steady-state calls do not allocate.
-    pool: Mutex<Vec<Workspace>>,
+    /// Free workspaces (steady-state calls do not allocate).
+    pool: ScratchPool<Workspace>,
 }
 
 impl std::fmt::Debug for MlpDenoiser {
@@ -80,7 +77,7 @@ impl Clone for MlpDenoiser {
             weights: self.weights.clone(),
             norm: self.norm.clone(),
             schedule: self.schedule.clone(),
-            pool: Mutex::new(Vec::new()),
+            pool: ScratchPool::default(),
         }
     }
 }
@@ -138,7 +135,7 @@ impl MlpDenoiser {
             weights,
             norm,
             schedule,
-            pool: Mutex::new(Vec::new()),
+            pool: ScratchPool::default(),
         })
     }
 
@@ -254,20 +251,11 @@ impl MlpDenoiser {
     }
 
     fn take_workspace(&self) -> Workspace {
-        let popped = match self.pool.lock() {
-            Ok(mut pool) => pool.pop(),
-            // A panic elsewhere while holding the lock leaves only a Vec of buffers behind: safe
-            // to keep using.
-            Err(poisoned) => poisoned.into_inner().pop(),
-        };
-        popped.unwrap_or_else(|| Workspace::new(&self.arch))
+        self.pool.take(|| Workspace::new(&self.arch))
     }
 
     fn return_workspace(&self, ws: Workspace) {
-        match self.pool.lock() {
-            Ok(mut pool) => pool.push(ws),
-            Err(poisoned) => poisoned.into_inner().push(ws),
-        }
+        self.pool.give(ws);
     }
 }
 
@@ -293,13 +281,7 @@ impl Denoiser for MlpDenoiser {
         cond: &[f32],
         eps: &mut [f32],
     ) -> Result<(), DenoiseError> {
-        let rows = check_shapes(self, x, cond, eps)?;
-        if level.timestep >= self.schedule.train_steps() {
-            return Err(DenoiseError::Timestep {
-                timestep: level.timestep,
-                train_steps: self.schedule.train_steps(),
-            });
-        }
+        let rows = check_call(self, level, x, cond, eps)?;
         if rows == 0 {
             return Ok(());
         }

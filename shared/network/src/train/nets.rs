@@ -313,19 +313,7 @@ impl TrainNet for UnetNet {
     }
 
     fn forward_flops_per_row(&self) -> f64 {
-        let conv: f64 = self
-            .layout
-            .convs()
-            .iter()
-            .map(|c| 2.0 * (c.t_out * c.cols() * c.out) as f64)
-            .sum();
-        let film: f64 = self
-            .layout
-            .films()
-            .iter()
-            .map(|l| 2.0 * (l.inp * l.out) as f64)
-            .sum();
         let e = self.arch.time_embed_dim as f64;
-        conv + film + 2.0 * 8.0 * e * e
+        self.layout.conv_flops() + self.layout.film_flops() + 2.0 * 8.0 * e * e
     }
 }

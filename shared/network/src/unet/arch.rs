@@ -2,7 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::arch::MAX_WIDTH;
+use crate::arch::{MAX_WIDTH, check_range};
 use crate::error::ArchError;
 
 /// Diffusion Policy's `ConditionalUnet1D` (Chi et al. 2023), on plans of `horizon` steps with
@@ -65,18 +65,7 @@ impl UnetArchitecture {
 
     /// Checks every field against its limit.
     pub fn validate(&self) -> Result<(), ArchError> {
-        let check = |field: &'static str, value: usize, min: usize, max: usize| {
-            if value < min || value > max {
-                Err(ArchError::OutOfRange {
-                    field,
-                    value,
-                    min,
-                    max,
-                })
-            } else {
-                Ok(())
-            }
-        };
+        let check = check_range;
         check("down_dims (levels)", self.down_dims.len(), 1, MAX_LEVELS)?;
         check("transition_dim", self.transition_dim, 1, MAX_WIDTH)?;
         check("cond_dim", self.cond_dim, 0, MAX_WIDTH)?;

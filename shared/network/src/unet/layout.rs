@@ -552,6 +552,23 @@ impl Layout {
         v
     }
 
+    /// Multiply-add FLOPs (2 per MAC) of one sample's convolutions as the GEMMs run them
+    /// (transposed ones with their structural zeros).
+    pub fn conv_flops(&self) -> f64 {
+        self.convs()
+            .iter()
+            .map(|c| 2.0 * (c.t_out * c.cols() * c.out) as f64)
+            .sum()
+    }
+
+    /// Multiply-add FLOPs of one sample's FiLM layers.
+    pub fn film_flops(&self) -> f64 {
+        self.films()
+            .iter()
+            .map(|l| 2.0 * (l.inp * l.out) as f64)
+            .sum()
+    }
+
     /// Every FiLM layer, in forward order.
     pub fn films(&self) -> Vec<&Lin> {
         let mut v = Vec::new();

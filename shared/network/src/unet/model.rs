@@ -1,8 +1,6 @@
 //! [`UnetDenoiser`]: the U-Net behind the engine's [`Denoiser`] seam, with pooled tapes.
 
-use std::sync::Mutex;
-
-use jm2d_shared::denoiser::check_shapes;
+use crate::pool::{ScratchPool, check_call};
 use jm2d_shared::{DenoiseError, Denoiser, NoiseLevel, NoiseSchedule};
 
 use crate::error::LoadError;
@@ -26,7 +24,7 @@ pub struct UnetDenoiser {
     params: Vec<f32>,
     norm: Normalization,
     schedule: NoiseSchedule,
-    pool: Mutex<Vec<Tape>>,
+    pool: ScratchPool<Tape>,
 }
 
 impl std::fmt::Debug for UnetDenoiser {
@@ -48,7 +46,7 @@ impl Clone for UnetDenoiser {
             params: self.params.clone(),
             norm: self.norm.clone(),
             schedule: self.schedule.clone(),
-            pool: Mutex::new(Vec::new()),
+            pool: ScratchPool::default(),
         }
     }
 }
@@ -86,7 +84,7 @@ impl UnetDenoiser {
             params,
             norm,
             schedule,
-            pool: Mutex::new(Vec::new()),
+            pool: ScratchPool::default(),
         })
     }
 
@@ -116,38 +114,21 @@ impl UnetDenoiser {
     /// transposed ones counted with their structural zeros, as the GEMM runs them) and, per
     /// sample, the FiLM layers when a condition makes them per-sample.
     pub fn flops_per_row(&self) -> f64 {
-        let conv: f64 = self
-            .layout
-            .convs()
-            .iter()
-            .map(|c| 2.0 * (c.t_out * c.cols() * c.out) as f64)
-            .sum();
-        let film: f64 = if self.arch.cond_dim > 0 {
-            self.layout
-                .films()
-                .iter()
-                .map(|l| 2.0 * (l.inp * l.out) as f64)
-                .sum()
+        let film = if self.arch.cond_dim > 0 {
+            self.layout.film_flops()
         } else {
             0.0
         };
-        conv + film
+        self.layout.conv_flops() + film
     }
 
     fn take_tape(&self) -> Tape {
-        let popped = match self.pool.lock() {
-            Ok(mut pool) => pool.pop(),
-            // A panic elsewhere while holding the lock leaves only buffers behind: safe to reuse.
-            Err(poisoned) => poisoned.into_inner().pop(),
-        };
-        popped.unwrap_or_else(|| Tape::new(&self.arch, &self.layout, self.block_samples()))
+        self.pool
+            .take(|| Tape::new(&self.arch, &self.layout, self.block_samples()))
     }
 
     fn return_tape(&self, tape: Tape) {
-        match self.pool.lock() {
-            Ok(mut pool) => pool.push(tape),
-            Err(poisoned) => poisoned.into_inner().push(tape),
-        }
+        self.pool.give(tape);
     }
 }
 
@@ -172,13 +153,7 @@ impl Denoiser for UnetDenoiser {
         cond: &[f32],
         eps: &mut [f32],
     ) -> Result<(), DenoiseError> {
-        let rows = check_shapes(self, x, cond, eps)?;
-        if level.timestep >= self.schedule.train_steps() {
-            return Err(DenoiseError::Timestep {
-                timestep: level.timestep,
-                train_steps: self.schedule.train_steps(),
-            });
-        }
+        let rows = check_call(self, level, x, cond, eps)?;
         if rows == 0 {
             return Ok(());
         }
