@@ -367,6 +367,22 @@ fn k_affine_mish(x: &[f32], a: &[f32], s: &[f32], pre: &mut [f32], out: &mut [f3
     }
 }
 
+#[inline(always)]
+fn k_affine_mish_out(x: &[f32], a: &[f32], s: &[f32], out: &mut [f32]) {
+    let c = a.len();
+    for (x, o) in x.chunks_exact(c).zip(out.chunks_exact_mut(c)) {
+        for (((x, o), a), s) in x.iter().zip(o.iter_mut()).zip(a).zip(s) {
+            *o = mish(*a * *x + *s);
+        }
+    }
+}
+
+dispatch!(
+    /// [`affine_mish`] without keeping the pre-activation (the serving path, which never runs
+    /// a backward pass): the same arithmetic, one output stream fewer.
+    affine_mish_out => k_affine_mish_out(x: &[f32], a: &[f32], s: &[f32], out: &mut [f32])
+);
+
 dispatch!(
     /// `pre[r, c] = a[c]·x[r, c] + s[c]; out[r, c] = Mish(pre[r, c])` (GroupNorm's normalise +
     /// affine folded into per-channel a, s, then the activation, in one pass).

@@ -91,6 +91,7 @@ impl BlockTape {
         samples: usize,
         groups: usize,
         coef: &mut [f32],
+        keep: bool,
     ) {
         conv_forward(&b.conv, p, x, samples, &mut self.cols, &mut self.c);
         gn_mish_forward(
@@ -102,7 +103,7 @@ impl BlockTape {
             groups,
             &mut self.mean,
             &mut self.rstd,
-            &mut self.pre,
+            keep.then_some(&mut self.pre[..]),
             &mut self.out,
             coef,
         );
@@ -150,6 +151,16 @@ impl BlockTape {
     }
 }
 
+/// What every residual block of a forward call reads besides its input: Mish(g) (film rows ×
+/// global_dim; one row shared by all samples when `film_rows` = 1), and whether to keep the
+/// activations only a backward pass needs.
+#[derive(Debug, Clone, Copy)]
+struct GlobalFeature<'a> {
+    gmish: &'a [f32],
+    film_rows: usize,
+    keep: bool,
+}
+
 /// Activations of one conditional residual block.
 #[derive(Debug, Default)]
 struct CrbTape {
@@ -186,13 +197,12 @@ impl CrbTape {
         p: &[f32],
         x: &[f32],
         samples: usize,
-        gmish: &[f32],
-        film_rows: usize,
+        gf: &GlobalFeature<'_>,
         coef: &mut [f32],
     ) {
-        let g = arch.n_groups;
-        self.b0.forward(&c.block0, p, x, samples, g, coef);
-        lin_forward(&c.film, p, gmish, film_rows, &mut self.emb);
+        let (g, film_rows) = (arch.n_groups, gf.film_rows);
+        self.b0.forward(&c.block0, p, x, samples, g, coef, gf.keep);
+        lin_forward(&c.film, p, gf.gmish, film_rows, &mut self.emb);
         film_forward(
             &self.b0.out,
             &self.emb,
@@ -203,7 +213,8 @@ impl CrbTape {
             film_rows == 1,
             &mut self.f,
         );
-        self.b1.forward(&c.block1, p, &self.f, samples, g, coef);
+        self.b1
+            .forward(&c.block1, p, &self.f, samples, g, coef, gf.keep);
         let n = samples * c.t * c.out;
         match (&c.residual, &mut self.res) {
             (Some(rc), Some(rt)) => {
@@ -525,14 +536,20 @@ pub fn forward(
     tape.film_rows = film_rows;
     tape.enc_rows = enc_rows;
 
-    let gm = &tape.gmish;
+    // Only a training forward (per-sample timesteps) is ever followed by a backward pass.
+    let keep = matches!(ts, Timesteps::PerSample(_));
+    let gf = GlobalFeature {
+        gmish: &tape.gmish,
+        film_rows,
+        keep,
+    };
     let coef = &mut tape.coef;
     for i in 0..lay.down.len() {
         let (prev, rest) = tape.down.split_at_mut(i);
         let input: &[f32] = if i == 0 { x } else { prev[i - 1].out() };
         let (l, t) = (&lay.down[i], &mut rest[0]);
-        t.a.forward(&l.a, arch, p, input, samples, gm, film_rows, coef);
-        t.b.forward(&l.b, arch, p, t.a.out(), samples, gm, film_rows, coef);
+        t.a.forward(&l.a, arch, p, input, samples, &gf, coef);
+        t.b.forward(&l.b, arch, p, t.a.out(), samples, &gf, coef);
         if let (Some(dc), Some(dt)) = (&l.down, &mut t.down) {
             conv_forward(dc, p, t.b.out(), samples, &mut dt.cols, &mut dt.y);
         }
@@ -545,20 +562,10 @@ pub fn forward(
         p,
         tape.down[last].out(),
         samples,
-        gm,
-        film_rows,
+        &gf,
         coef,
     );
-    m1[0].forward(
-        &lay.mid[1],
-        arch,
-        p,
-        m0[0].out(),
-        samples,
-        gm,
-        film_rows,
-        coef,
-    );
+    m1[0].forward(&lay.mid[1], arch, p, m0[0].out(), samples, &gf, coef);
     for j in 0..lay.up.len() {
         let (prev, rest) = tape.up.split_at_mut(j);
         let path: &[f32] = if j == 0 {
@@ -575,8 +582,8 @@ pub fn forward(
             dst[..l.path].copy_from_slice(&path[r * l.path..(r + 1) * l.path]);
             dst[l.path..].copy_from_slice(&skip[r * l.skip..(r + 1) * l.skip]);
         }
-        t.a.forward(&l.a, arch, p, &t.cat, samples, gm, film_rows, coef);
-        t.b.forward(&l.b, arch, p, t.a.out(), samples, gm, film_rows, coef);
+        t.a.forward(&l.a, arch, p, &t.cat, samples, &gf, coef);
+        t.b.forward(&l.b, arch, p, t.a.out(), samples, &gf, coef);
         conv_forward(&l.up, p, t.b.out(), samples, &mut t.up.cols, &mut t.up.y);
     }
     let top: &[f32] = match tape.up.last() {
@@ -584,7 +591,7 @@ pub fn forward(
         None => m1[0].out(),
     };
     tape.fin
-        .forward(&lay.final_block, p, top, samples, arch.n_groups, coef);
+        .forward(&lay.final_block, p, top, samples, arch.n_groups, coef, keep);
     conv_forward(
         &lay.final_conv,
         p,

@@ -7,7 +7,7 @@
 //! - GroupNorm + Mish in one pass over per-channel coefficients; FiLM as a broadcast over steps.
 
 use crate::gemm::{col_sum, input_grad, linear, weight_grad};
-use crate::simd::{add_bias, affine_mish, mish, mish_grad};
+use crate::simd::{add_bias, affine_mish, affine_mish_out, mish, mish_grad};
 
 use super::layout::{Conv, Lin, Norm};
 
@@ -237,7 +237,8 @@ pub fn group_stats(
     }
 }
 
-/// GroupNorm → affine → Mish: `pre = γ·(x − μ)·rstd + β`, `out = Mish(pre)`; statistics into
+/// GroupNorm → affine → Mish: `pre = γ·(x − μ)·rstd + β` (kept when `pre` is given, for the
+/// backward pass), `out = Mish(pre)`; statistics into
 /// `mean`/`rstd` (samples × groups). `coef` is scratch of 3·c.
 #[allow(clippy::too_many_arguments)]
 pub fn gn_mish_forward(
@@ -249,7 +250,7 @@ pub fn gn_mish_forward(
     groups: usize,
     mean: &mut [f32],
     rstd: &mut [f32],
-    pre: &mut [f32],
+    mut pre: Option<&mut [f32]>,
     out: &mut [f32],
     coef: &mut [f32],
 ) {
@@ -266,7 +267,10 @@ pub fn gn_mish_forward(
             sh[ch] = beta[ch] - mean[g] * a[ch];
         }
         let r = s * t * c..(s + 1) * t * c;
-        affine_mish(&x[r.clone()], a, sh, &mut pre[r.clone()], &mut out[r]);
+        match pre.as_deref_mut() {
+            Some(pre) => affine_mish(&x[r.clone()], a, sh, &mut pre[r.clone()], &mut out[r]),
+            None => affine_mish_out(&x[r.clone()], a, sh, &mut out[r]),
+        }
     }
 }
 
