@@ -10,6 +10,7 @@ use crate::chain::{ChainJob, ChainScratch, ChainSpec, run_chain_job};
 use crate::denoiser::Denoiser;
 use crate::error::{PotentialError, SampleError};
 use crate::potential::Potential;
+use crate::rows::{rows, rows_mut};
 use crate::schedule::NoiseSchedule;
 
 /// The inputs of one outer step.
@@ -28,8 +29,11 @@ pub struct StepInput<'a> {
     pub x_noisy: &'a [f32],
     /// The request's condition, cond_dim (the same for every particle).
     pub cond: &'a [f32],
-    /// Model-based candidates k̂0, B × N_K × k_dim.
+    /// Model-based candidates k̂0: B × N_K × k_dim, shared by a particle's N plan candidates, or
+    /// with `k_per_x` B × N × N_K × k_dim, row (b, j, l) paired with plan candidate j only.
     pub k_hat: &'a [f32],
+    /// Whether each plan candidate has its own N_K model-based candidates (see `k_hat`).
+    pub k_per_x: bool,
 }
 
 /// Produces clean candidates and pair log-weights for the sampler.
@@ -48,7 +52,12 @@ pub trait StepBackend {
         x_hat: &mut [f32],
         log_w: &mut [f64],
     ) -> Result<(), SampleError>;
-    /// ℓ for `nx` × `nk` pairs (final feasibility check and repair).
+    /// Whether [`StepInput::k_per_x`] layouts are supported (the sampler refuses the setting
+    /// otherwise, rather than have a backend pair the wrong rows).
+    fn supports_k_per_x(&self) -> bool {
+        false
+    }
+    /// ℓ for `nx` × `nk` pairs (final feasibility check, k refinement and repair).
     fn evaluate(
         &mut self,
         xs: &[f32],
@@ -121,6 +130,10 @@ impl<D: Denoiser + ?Sized, P: Potential + ?Sized> StepBackend for InProcessBacke
         self.denoiser.train_schedule()
     }
 
+    fn supports_k_per_x(&self) -> bool {
+        true
+    }
+
     fn candidates(
         &mut self,
         spec: &ChainSpec,
@@ -156,8 +169,20 @@ impl<D: Denoiser + ?Sized, P: Potential + ?Sized> StepBackend for InProcessBacke
                 };
                 let x_start = &input.x_noisy[b * xd..(b + 1) * xd];
                 run_chain_job(denoiser, spec, &job, x_start, input.cond, xb, scratch)?;
-                let ks = &input.k_hat[b * nk * kd..(b + 1) * nk * kd];
-                potential.log_weights(xb, count, ks, nk, lb)?;
+                if input.k_per_x {
+                    // Chain j meets only its own N_K rows of k̂0.
+                    let first = (b * n + begin) * nk;
+                    let ks = &input.k_hat[first * kd..(first + count * nk) * kd];
+                    for ((x, k), l) in rows(xb, xd, count)
+                        .zip(rows(ks, nk * kd, count))
+                        .zip(rows_mut(lb, nk, count))
+                    {
+                        potential.log_weights(x, 1, k, nk, l)?;
+                    }
+                } else {
+                    let ks = &input.k_hat[b * nk * kd..(b + 1) * nk * kd];
+                    potential.log_weights(xb, count, ks, nk, lb)?;
+                }
                 check_no_nan(lb, (b * n + begin) * nk)?;
                 Ok::<(), SampleError>(())
             },

@@ -9,11 +9,12 @@
 //! - [`schedule`]: cumulative noise schedules ᾱ (cosine / linear-β) and I-step subsequences.
 //! - [`reverse`]: one DDPM/DDIM step, σ from η, the Tweedie clean estimate.
 //! - [`rng`]: counter-based random streams keyed by (seed, outer step, particle, lane).
+//! - [`rows`]: row views of the flat row-major buffers (zero widths included).
 //! - [`denoiser`]: the [`Denoiser`] seam (batched ε-prediction); [`gmm`]: an exact one for GMM data.
 //! - [`potential`]: the [`Potential`] seam (log-weights of (x̂0, k̂0) pairs, log p0(k) included).
 //! - [`chain`]: clean-candidate estimators (full chain, u-step + Tweedie, Tweedie, noisy).
 //! - [`backend`]: the [`StepBackend`] seam the sampler is generic over, and its rayon version.
-//! - [`sampler`]: the JM2D joint sampler with repair and per-step diagnostics.
+//! - [`sampler`]: the JM2D joint sampler (Alg. 1), the final k refinement, repair, diagnostics.
 //! - [`baselines`]: plain planner sampling, conditional generation, MBD, sequential, Gibbs, projection.
 
 pub mod backend;
@@ -25,6 +26,7 @@ pub mod gmm;
 pub mod potential;
 pub mod reverse;
 pub mod rng;
+pub mod rows;
 pub mod sampler;
 pub mod schedule;
 

@@ -1,6 +1,7 @@
 //! The model-based seam: the interaction potential V(x, k) and the prior p0(k).
 
 use crate::error::PotentialError;
+use crate::rows::{rows, rows_mut};
 
 /// log-weights of (x̂0, k̂0) pairs: ℓ(x, k) = log V(x, k) + log p0(k), with −∞ for infeasible pairs
 /// (V = 0 or k outside the support of p0).
@@ -47,6 +48,28 @@ pub fn check_pair_shapes(
     expect("xs", nx * p.x_dim(), xs.len())?;
     expect("ks", nk * p.k_dim(), ks.len())?;
     expect("out", nx * nk, out.len())
+}
+
+/// Fills `out[j·nk + l]` = `f(x_j, k_l)` for the row views x_j of `xs` (nx × x_dim) and k_l of `ks`
+/// (nk × k_dim), after checking the shapes against `p`: a potential written with it reads as its
+/// formula. `f` returns ℓ = log V + log p0(k), −∞ for an infeasible pair, never NaN.
+pub fn pairwise<P: Potential + ?Sized>(
+    p: &P,
+    xs: &[f32],
+    nx: usize,
+    ks: &[f32],
+    nk: usize,
+    out: &mut [f64],
+    f: impl Fn(&[f32], &[f32]) -> f64,
+) -> Result<(), PotentialError> {
+    check_pair_shapes(p, xs, ks, out, nx, nk)?;
+    let (xd, kd) = (p.x_dim(), p.k_dim());
+    for (x, out_row) in rows(xs, xd, nx).zip(rows_mut(out, nk, nx)) {
+        for (k, o) in rows(ks, kd, nk).zip(out_row.iter_mut()) {
+            *o = f(x, k);
+        }
+    }
+    Ok(())
 }
 
 /// A potential with the plan fixed: k ↦ ℓ(x*, k). Used for k | x (sequential, Gibbs, repair).
@@ -139,8 +162,58 @@ impl Potential for Uninformative {
         nk: usize,
         out: &mut [f64],
     ) -> Result<(), PotentialError> {
-        check_pair_shapes(self, xs, ks, out, nx, nk)?;
-        out.iter_mut().for_each(|o| *o = 0.0);
-        Ok(())
+        pairwise(self, xs, nx, ks, nk, out, |_, _| 0.0)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// ℓ(x, k) = x₀·k₀ + x₁ − k₁ on 2-D x and k, written with `pairwise`.
+    struct Bilinear;
+
+    impl Potential for Bilinear {
+        fn x_dim(&self) -> usize {
+            2
+        }
+        fn k_dim(&self) -> usize {
+            2
+        }
+        fn log_weights(
+            &self,
+            xs: &[f32],
+            nx: usize,
+            ks: &[f32],
+            nk: usize,
+            out: &mut [f64],
+        ) -> Result<(), PotentialError> {
+            pairwise(self, xs, nx, ks, nk, out, |x, k| {
+                (x[0] * k[0] + x[1] - k[1]) as f64
+            })
+        }
+    }
+
+    #[test]
+    fn pairwise_is_row_major_over_pairs_and_checks_shapes() {
+        let xs = [1.0f32, 2.0, 3.0, 4.0];
+        let ks = [10.0f32, 1.0, 20.0, 2.0, 30.0, 3.0];
+        let mut out = [0.0; 6];
+        Bilinear.log_weights(&xs, 2, &ks, 3, &mut out).expect("shapes");
+        assert_eq!(out, [11.0, 20.0, 29.0, 33.0, 62.0, 91.0]);
+        let e = Bilinear.log_weights(&xs, 2, &ks[..4], 3, &mut out);
+        assert_eq!(
+            e,
+            Err(PotentialError::Shape {
+                field: "ks",
+                expected: 6,
+                got: 4
+            })
+        );
+        // Zero-width k (conditional generation): every pair of a row gets the row's value.
+        let u = Uninformative { x_dim: 2, k_dim: 0 };
+        let mut out = [1.0; 2];
+        u.log_weights(&xs, 2, &[], 1, &mut out).expect("shapes");
+        assert_eq!(out, [0.0, 0.0]);
     }
 }

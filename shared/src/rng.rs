@@ -22,6 +22,8 @@ pub enum Lane {
     Init,
     /// The initial model-based variable k_I (its own lane, so MBD alone and JM2D start alike).
     InitK,
+    /// Round m of the final refinement of k ([`crate::sampler::KRefine`]).
+    KRefine(u32),
     /// Free use by baselines (e.g. Gibbs rounds), distinguished by the payload.
     Baseline(u32),
 }
@@ -35,6 +37,7 @@ impl Lane {
             Lane::Init => (1 << 40) + 2,
             Lane::InitK => (1 << 40) + 3,
             Lane::Baseline(r) => (2 << 40) + r as u64,
+            Lane::KRefine(m) => (3 << 40) + m as u64,
         }
     }
 }

@@ -168,6 +168,37 @@ impl SamplingSchedule {
         train.strided(steps)
     }
 
+    /// A schedule on the levels of `x` (I levels walked over a planner trained with `x_train_steps`
+    /// steps) read off the fixed training schedule `table` (L levels) by noise level: level i ≥ 1,
+    /// at planner timestep t_i, gets table level ⌊t_i·L/T⌋ (the released code's
+    /// `data_timestep // (T / L)` for T a multiple of L); level 0 stays clean (ᾱ = 1). The same
+    /// noise level of x therefore always meets the same ᾱ, whatever I is.
+    pub fn by_noise_level(
+        table: &NoiseSchedule,
+        x: &SamplingSchedule,
+        x_train_steps: usize,
+    ) -> Result<Self, ConfigError> {
+        check_nonzero("train_steps", x_train_steps)?;
+        let l = table.train_steps();
+        let mut timesteps = vec![0usize; x.steps() + 1];
+        let mut alphas = vec![1.0; x.steps() + 1];
+        for i in 1..=x.steps() {
+            let t = x.timestep(i);
+            if t >= x_train_steps {
+                return Err(ConfigError::OutOfRange {
+                    field: "timestep",
+                    value: t as f64,
+                    min: 0.0,
+                    max: (x_train_steps - 1) as f64,
+                });
+            }
+            let tk = t * l / x_train_steps;
+            timesteps[i] = tk;
+            alphas[i] = table.alpha_bar(tk);
+        }
+        Self::from_levels(timesteps, alphas)
+    }
+
     /// Number of noisy levels I.
     pub fn steps(&self) -> usize {
         self.alphas.len() - 1
@@ -229,6 +260,37 @@ mod tests {
                 max: 10.0
             }
         );
+    }
+
+    #[test]
+    fn noise_level_indexing_does_not_depend_on_the_number_of_levels() {
+        // A 100-step planner walked with I = 25, 50 and 100 levels: wherever two of them sit on the
+        // same planner timestep they must read the same ᾱk (the k schedule follows the noise
+        // level, not the level index). Closed form at t = 99: ᾱk = Π_{s ≤ 99} (1 − β_s).
+        let planner = NoiseSchedule::cosine(100).expect("valid");
+        let table = NoiseSchedule::linear_beta(100, 1e-4, 0.02).expect("valid");
+        let mut expected = 1.0;
+        for s in 0..100 {
+            expected *= 1.0 - (1e-4 + (0.02 - 1e-4) * s as f64 / 99.0);
+        }
+        let mut at_t: std::collections::BTreeMap<usize, f64> = Default::default();
+        for steps in [25, 50, 100] {
+            let x = planner.strided(steps).expect("valid");
+            let k = SamplingSchedule::by_noise_level(&table, &x, 100).expect("valid");
+            assert_eq!(k.alpha(0), 1.0);
+            assert!((k.alpha(steps) - expected).abs() < 1e-12, "{}", k.alpha(steps));
+            for i in 1..=steps {
+                let a = *at_t.entry(x.timestep(i)).or_insert(k.alpha(i));
+                assert_eq!(a, k.alpha(i), "t = {}", x.timestep(i));
+            }
+        }
+        // A coarser table: planner timestep t meets table level ⌊t·L/T⌋.
+        let coarse = NoiseSchedule::linear_beta(10, 1e-3, 0.1).expect("valid");
+        let x = planner.strided(4).expect("valid");
+        let k = SamplingSchedule::by_noise_level(&coarse, &x, 100).expect("valid");
+        assert_eq!(x.timestep(1), 24);
+        assert_eq!(k.timestep(1), 2);
+        assert_eq!(k.alpha(1), coarse.alpha_bar(2));
     }
 
     #[test]

@@ -44,6 +44,10 @@ fn run(threads: usize, block: usize) -> Plan {
 }
 
 fn run_seed(threads: usize, block: usize, seed: u64) -> Plan {
+    run_with(threads, block, seed, |_| {})
+}
+
+fn run_with(threads: usize, block: usize, seed: u64, edit: impl Fn(&mut Jm2dConfig)) -> Plan {
     let gmm = Gmm::new(vec![
         Component {
             weight: 1.0,
@@ -58,13 +62,14 @@ fn run_seed(threads: usize, block: usize, seed: u64) -> Plan {
     ])
     .expect("valid");
     let denoiser = GmmDenoiser::new(gmm, NoiseSchedule::cosine(100).expect("valid"));
-    let config = Jm2dConfig {
+    let mut config = Jm2dConfig {
         n_chains: 12,
         n_k: 10,
         steps: 10,
         chain_block: block,
         ..Jm2dConfig::default()
     };
+    edit(&mut config);
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build()
@@ -101,4 +106,48 @@ fn plans_are_bitwise_equal_across_threads_and_block_sizes() {
 #[test]
 fn different_seeds_give_different_plans() {
     assert_ne!(run_seed(1, 12, 42).x, run_seed(1, 12, 43).x);
+}
+
+/// The released Donut settings: own k candidates per plan candidate, a noise-level k schedule,
+/// clipped candidates and the final refinement.
+fn released(c: &mut Jm2dConfig) {
+    c.k_per_x = true;
+    c.k_levels = Some(100);
+    c.k_beta_end = 0.02;
+    c.clip_k = Some(1.0);
+    c.k_refine = Some(jm2d_shared::sampler::KRefine {
+        iterations: 4,
+        samples: 32,
+        level_stride: 5,
+    });
+}
+
+#[test]
+fn own_k_candidates_and_refinement_are_deterministic_too() {
+    let reference = run_with(1, 12, 42, released);
+    for (threads, block) in [(2, 12), (1, 5), (2, 1), (2, 7)] {
+        let other = run_with(threads, block, 42, released);
+        assert_eq!(reference.x, other.x, "threads={threads} block={block}");
+        assert_eq!(reference.k, other.k, "threads={threads} block={block}");
+        assert_eq!(reference.log_weight, other.log_weight);
+    }
+    // Own candidates change the run (N·N_K distinct k̂0 instead of N_K).
+    let shared = run_with(1, 12, 42, |c| {
+        released(c);
+        c.k_per_x = false;
+    });
+    assert_ne!(reference.k, shared.k);
+}
+
+#[test]
+fn own_k_candidates_of_a_single_plan_candidate_are_the_shared_ones() {
+    let one = |per_x: bool| {
+        run_with(1, 4, 9, move |c| {
+            c.n_chains = 1;
+            c.k_per_x = per_x;
+        })
+    };
+    let (a, b) = (one(true), one(false));
+    assert_eq!(a.x, b.x);
+    assert_eq!(a.k, b.k);
 }

@@ -9,21 +9,21 @@ use jm2d_shared::{Potential, PotentialError};
 use serde::{Deserialize, Serialize};
 
 use crate::avoiding_service::AvoidingContext;
-use crate::donut::constrained::BoxPotential;
-use crate::donut::geometry::BoxUnion;
-use crate::donut::joint::PathPotential;
+use crate::donut::constrained::FeasiblePotential;
+use crate::donut::geometry::FeasibleSet;
+use crate::donut::joint::JointPotential;
 use crate::maze_service::MazeContext;
 
 /// Schema version of [`SimContext`]; bump on any change of its encoding.
-pub const CONTEXT_VERSION: u32 = 1;
+pub const CONTEXT_VERSION: u32 = 2;
 
 /// The scenario a request is for, with everything its potential needs.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum SimContext {
-    /// Donut joint sampling: start–goal pairs with a via point (x 4-D, k 2-D).
-    DonutJoint(PathPotential),
-    /// Donut constrained generation: x 2-D inside a union of boxes, no k.
-    DonutConstrained(BoxUnion),
+    /// Donut joint sampling: two points of the donut and a third from the module (x 4-D, k 2-D).
+    DonutJoint(JointPotential),
+    /// Donut constrained generation: x 2-D inside the feasible set, no k.
+    DonutConstrained(FeasibleSet),
     /// PointMaze: the RTD/RAIL safety filter from the current state (x 64-D, k 2-D).
     Maze(Box<MazeContext>),
     /// Avoiding: JM2D as conditional generation under the test-time constraints (x 48-D, no k).
@@ -49,7 +49,7 @@ impl SimContext {
     pub fn potential(self) -> Result<Box<dyn Potential>, PotentialError> {
         Ok(match self {
             SimContext::DonutJoint(p) => Box::new(p),
-            SimContext::DonutConstrained(f) => Box::new(BoxPotential { feasible: f }),
+            SimContext::DonutConstrained(f) => Box::new(FeasiblePotential { feasible: f }),
             SimContext::Maze(m) => Box::new(m.potential()?),
             SimContext::Avoiding(a) => Box::new(a.potential()?),
         })
@@ -68,7 +68,7 @@ mod tests {
 
     #[test]
     fn contexts_round_trip_and_garbage_is_refused() {
-        let s = crate::donut::scenario::DonutScenario::default_scenario();
+        let s = crate::donut::scenario::JointScenario::default_scenario();
         let ctx = SimContext::DonutJoint(s.joint.clone());
         let p = build_potential(&ctx.encode().expect("encode")).expect("decode");
         assert_eq!((p.x_dim(), p.k_dim()), (4, 2));

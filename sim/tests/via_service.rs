@@ -27,6 +27,10 @@ fn donut_through_the_service_is_bitwise_the_in_process_plan() {
     let v = sim(&[
         "donut",
         "--via-service",
+        "--constrained",
+        "sim/scenarios/donut/ring_constrained.toml",
+        "--joint",
+        "sim/scenarios/donut/ring_joint.toml",
         "--json",
         "--samples",
         "8",

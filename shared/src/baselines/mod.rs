@@ -3,11 +3,14 @@
 //! - [`conditional`]: conditional generation (Cor. 1: JM2D with no k);
 //! - [`mbd_given_x`]: model-based diffusion over k for a fixed plan (MBD);
 //! - [`sequential`]: x ~ p_θ, then k | x by MBD (RAIL-style post-hoc);
-//! - [`gibbs`]: alternate x | k (conditional generation) and k | x (MBD);
+//! - [`gibbs`]: alternate x | k (conditional generation) and k | x (MBD), whole runs at a time;
+//! - [`gibbs_per_step`]: alternate x | k and k | x at every diffusion level (the released Donut code);
 //! - [`projected`]: plain reverse diffusion with a projection after every step (Christopher et al.).
 
+mod gibbs_step;
 mod projection;
 
+pub use gibbs_step::gibbs_per_step;
 pub use projection::{Projection, projected};
 
 use rayon::prelude::*;
@@ -85,14 +88,17 @@ pub fn conditional<D: Denoiser + ?Sized, P: Potential + ?Sized>(
         .into());
     }
     let backend = InProcessBackend::new(denoiser, potential, config.chain_block);
-    Jm2dSampler::new(
-        backend,
-        Jm2dConfig {
-            n_k: 1,
-            ..config.clone()
-        },
-    )?
-    .sample(req)
+    Jm2dSampler::new(backend, without_k(config))?.sample(req)
+}
+
+/// `config` for a run with no model-based variable: one (empty) k candidate, nothing to refine.
+pub(crate) fn without_k(config: &Jm2dConfig) -> Jm2dConfig {
+    Jm2dConfig {
+        n_k: 1,
+        k_per_x: false,
+        k_refine: None,
+        ..config.clone()
+    }
 }
 
 /// Model-based diffusion over k for the fixed plan `x` (x_dim values): one k (k_dim values) and
@@ -122,6 +128,8 @@ pub fn mbd_given_x<P: Potential + ?Sized>(
         backend,
         Jm2dConfig {
             n_chains: 1,
+            // One (empty) plan candidate: own k candidates per plan candidate are the shared ones.
+            k_per_x: false,
             ..config.clone()
         },
     )?;
@@ -209,14 +217,7 @@ pub fn gibbs<D: Denoiser + ?Sized, P: Potential + ?Sized>(
                 };
                 let backend = InProcessBackend::new(denoiser, &fixed, config.chain_block);
                 // Sequentially inside the particle: the outer loop is already parallel.
-                let p = Jm2dSampler::new(
-                    backend,
-                    Jm2dConfig {
-                        n_k: 1,
-                        ..config.clone()
-                    },
-                )?
-                .sample(&sub)?;
+                let p = Jm2dSampler::new(backend, without_k(config))?.sample(&sub)?;
                 Ok::<_, SampleError>(p.x)
             })
             .collect::<Result<_, _>>()?;

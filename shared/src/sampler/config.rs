@@ -28,9 +28,27 @@ pub struct Jm2dConfig {
     pub inner_substeps: usize,
     /// Clip clean plan estimates to [−clip_x, clip_x] (None: no clipping).
     pub clip_x: Option<f32>,
-    /// Model-based schedule: β linear from `k_beta_start` to `k_beta_end` over the I levels.
+    /// Model-based schedule: β linear from `k_beta_start` to `k_beta_end`, over the I outer levels
+    /// (`k_levels` absent) or over a fixed grid of `k_levels` levels indexed by noise level.
     pub k_beta_start: f64,
     pub k_beta_end: f64,
+    /// `Some(L)`: k's schedule is a fixed L-level linear-β schedule and outer level i uses its level
+    /// ⌊t_i·L/T⌋, where t_i is the planner's training timestep at level i and T the planner's T. k's
+    /// noise at a given noise level of x then does not depend on I (MBD's and the released code's
+    /// choice: 100 levels, β 1e-4 → 0.02). `None`: the β are spread over the I outer levels, so
+    /// ᾱk_I shrinks as I grows (MBD as a stand-alone optimiser; kept as the default for the
+    /// scenarios tuned with it).
+    pub k_levels: Option<usize>,
+    /// Clip every model-based candidate k̂0 to [−clip_k, clip_k] (None: no clipping). The weighted
+    /// mean of clipped candidates stays in the box, so k does too.
+    pub clip_k: Option<f32>,
+    /// Draw N_K model-based candidates for *each* clean plan candidate (N·N_K distinct k̂0, pair
+    /// (j, l) = (x̂0_j, k̂0_jl)) instead of N_K shared by all N plan candidates. The released Donut
+    /// code does this; needs a backend that supports it ([`crate::StepBackend::supports_k_per_x`]).
+    pub k_per_x: bool,
+    /// Final model-based refinement of k for the returned x_0 (before the final check), as the
+    /// released code runs it at t = 0 for every joint method (None: no refinement).
+    pub k_refine: Option<KRefine>,
     /// Chains per job/task (performance only; results do not depend on it).
     pub chain_block: usize,
     /// Repair a final sample with V = 0 by one model-based step (and report it).
@@ -53,9 +71,37 @@ impl Default for Jm2dConfig {
             clip_x: Some(1.0),
             k_beta_start: 1e-4,
             k_beta_end: 0.2,
+            k_levels: None,
+            clip_k: None,
+            k_per_x: false,
+            k_refine: None,
             chain_block: 16,
             repair: true,
             max_buffer_bytes: 1 << 30,
+        }
+    }
+}
+
+/// The final refinement of k given the returned plan x_0: `iterations` rounds of `samples`
+/// candidates k̂ = k + s_m z (clipped like every candidate) weighted by exp ℓ(x_0, k̂); k moves to
+/// the weighted mean, and the best feasible candidate seen (or the incoming k, if better) is kept.
+/// Round m = 0..iterations uses the noise of k-schedule training level (iterations − 1 − m)·stride,
+/// s_m² = 1/ᾱk − 1: coarse to fine, ending at level 0 (the released code: 10 × 512, stride 5 of
+/// 100 levels).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct KRefine {
+    pub iterations: usize,
+    pub samples: usize,
+    pub level_stride: usize,
+}
+
+impl Default for KRefine {
+    fn default() -> Self {
+        Self {
+            iterations: 10,
+            samples: 512,
+            level_stride: 5,
         }
     }
 }
@@ -84,6 +130,17 @@ impl Jm2dConfig {
         if let Some(c) = self.clip_x {
             check_range("clip_x", c as f64, f64::MIN_POSITIVE, f64::MAX)?;
         }
+        if let Some(c) = self.clip_k {
+            check_range("clip_k", c as f64, f64::MIN_POSITIVE, f64::MAX)?;
+        }
+        if let Some(l) = self.k_levels {
+            check_range("k_levels", l as f64, 1.0, MAX_STEPS as f64)?;
+        }
+        if let Some(r) = &self.k_refine {
+            check_range("k_refine.iterations", r.iterations as f64, 1.0, MAX_STEPS as f64)?;
+            check_range("k_refine.samples", r.samples as f64, 1.0, MAX_CANDIDATES as f64)?;
+            check_nonzero("k_refine.level_stride", r.level_stride)?;
+        }
         Ok(())
     }
 
@@ -92,7 +149,8 @@ impl Jm2dConfig {
         let b = particles as u64;
         let (n, nk) = (self.n_chains as u64, self.n_k as u64);
         let x_hat = b * n * x_dim as u64 * 4;
-        let k_hat = b * nk * k_dim as u64 * 4;
+        let k_rows = if self.k_per_x { n * nk } else { nk };
+        let k_hat = b * k_rows * k_dim as u64 * 4;
         let log_w = b * n * nk * 8;
         let state = b * (x_dim + k_dim) as u64 * 4 * 2;
         x_hat + k_hat + log_w + state

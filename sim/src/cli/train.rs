@@ -6,7 +6,8 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::{Args, Subcommand};
 use jm2d_network::train::{Dataset, TrainConfig, train_with_report};
-use jm2d_sim::donut::constrained_prior;
+use jm2d_sim::donut::data::DonutData;
+use jm2d_sim::donut::scenario::{self, CONSTRAINED_PATH, ConstrainedScenario};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde_json::json;
@@ -14,8 +15,8 @@ use serde_json::json;
 /// Which planner to train.
 #[derive(Debug, Subcommand)]
 pub enum TrainCommand {
-    /// The Donut planner: an unconditional 2-D ε-network on samples of the constrained-Donut prior
-    /// (the ring mixture of `jm2d_sim::donut::constrained_prior`), in the Donut's own units.
+    /// The Donut planner: an unconditional 2-D ε-network on draws of a Donut scenario's data (the
+    /// shipped constrained scenario's annulus by default), in the Donut's own units.
     Donut(DonutTrainArgs),
     /// PointMaze: the Diffusion-Policy planner on `jm2d-sim maze demos` data.
     Maze(super::maze::train::TrainArgs),
@@ -47,7 +48,11 @@ pub struct DonutTrainArgs {
     /// Peak learning rate.
     #[arg(long)]
     lr: Option<f64>,
-    /// Number of prior samples to train on (5% held out for validation).
+    /// Donut scenario file (constrained or joint) whose `[data]` to train on; default: the shipped
+    /// sim/scenarios/donut/constrained.toml (the annulus, also the joint task's data).
+    #[arg(long)]
+    scenario: Option<PathBuf>,
+    /// Number of data samples to train on (5% held out for validation).
     #[arg(long, default_value_t = 20_000)]
     samples: usize,
     /// Seed of the data draw and of the trainer.
@@ -119,12 +124,18 @@ fn donut(a: DonutTrainArgs) -> anyhow::Result<()> {
         a.samples
     );
 
-    let prior = constrained_prior();
+    let (prior, source) = match &a.scenario {
+        Some(p) => (data_of(p)?, p.display().to_string()),
+        None => (
+            ConstrainedScenario::default_scenario().data,
+            CONSTRAINED_PATH.to_string(),
+        ),
+    };
     let mut rng = ChaCha8Rng::seed_from_u64(jm2d_shared::rng::derive_seed(a.seed, 0xD0));
     let x: Vec<f32> = (0..a.samples)
         .flat_map(|_| prior.sample(&mut rng).into_iter().map(|v| v as f32))
         .collect();
-    let data = Dataset::new(x, prior.dim(), Vec::new(), 0)?;
+    let data = Dataset::new(x, 2, Vec::new(), 0)?;
     let (model, report) = train_with_report(&config, &data)?;
     if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -136,9 +147,9 @@ fn donut(a: DonutTrainArgs) -> anyhow::Result<()> {
         jm2d_shared::rng::derive_seed(a.seed, 0xE7),
     )?;
     let info = json!({
-        "scenario": "donut-constrained",
+        "scenario": "donut",
         "against_exact": check,
-        "data": {"source": "jm2d_sim::donut::constrained_prior", "samples": a.samples, "seed": a.seed},
+        "data": {"source": source, "distribution": prior, "samples": a.samples, "seed": a.seed},
         "config": config,
         "report": report,
         "command": std::env::args().collect::<Vec<_>>().join(" "),
@@ -170,18 +181,27 @@ fn donut(a: DonutTrainArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// ε-prediction loss of the network and of the exact mixture denoiser (the Bayes-optimal floor of
+/// The `[data]` of a Donut scenario file, constrained or joint.
+fn data_of(path: &std::path::Path) -> anyhow::Result<DonutData> {
+    if let Ok(c) = scenario::load::<ConstrainedScenario>(path) {
+        return Ok(c.data);
+    }
+    let j: scenario::JointScenario = scenario::load(path)?;
+    Ok(j.data)
+}
+
+/// ε-prediction loss of the network and of the data's exact denoiser (the Bayes-optimal floor of
 /// the training objective) on `rows` fresh (x₀, τ, ε) draws, and their mean squared difference.
 fn compare_with_exact(
     net: &jm2d_network::MlpDenoiser,
-    prior: &jm2d_shared::gmm::Gmm,
+    prior: &DonutData,
     rows: usize,
     seed: u64,
 ) -> anyhow::Result<serde_json::Value> {
     use jm2d_shared::{Denoiser, NoiseLevel};
     use rand::Rng;
     let schedule = net.train_schedule().clone();
-    let exact = jm2d_shared::gmm::GmmDenoiser::new(prior.clone(), schedule.clone());
+    let exact = prior.denoiser(schedule.clone());
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let (mut net_loss, mut exact_loss, mut gap) = (0.0f64, 0.0f64, 0.0f64);
     let (mut e_net, mut e_exact) = ([0.0f32; 2], [0.0f32; 2]);

@@ -1,27 +1,29 @@
-//! Constrained generation on the donut (paper Fig. 9 and App. D): x ∈ R² from the donut and a
-//! tight constraint unseen by the planner. As in the paper's App. D, the feasible set has two
-//! disjoint parts, only one of which overlaps the data (a small arc of the ring); the other sits in
-//! the donut's hole, where projection sends samples that start nearer to it. JM2D runs as conditional
-//! generation (Cor. 1: no k, V = 1(x feasible)); the baseline projects onto the box after every
-//! denoising step (Christopher et al.).
+//! Constrained generation on the donut (paper Fig. 9, App. D): x ∈ R² from the donut data under a
+//! constraint the planner never saw. The released task ("great_wall_rectangle"): the annulus data
+//! must avoid a super-ellipse wall over x ∈ (−1.2, 0.8), which leaves only the cap x ≥ 0.8 (~7 % of
+//! the data) valid. JM2D runs as conditional generation (Cor. 1: no k, V = 1(x feasible), so
+//! infeasible candidates get weight 0); the baseline projects onto the feasible set after every
+//! denoising step (Christopher et al.), which is always valid but leaves the data where the
+//! nearest feasible point is off the donut.
 
 use jm2d_shared::baselines::{PlainSettings, Projection, projected};
 use jm2d_shared::error::PotentialError;
-use jm2d_shared::potential::check_pair_shapes;
+use jm2d_shared::potential::pairwise;
 use jm2d_shared::{Denoiser, Jm2dConfig, PlanRequest, Potential, SampleError};
 use rand::SeedableRng;
 use serde::Serialize;
 
-use super::geometry::BoxUnion;
-use super::metrics::{chamfer, ood_share};
+use super::data::DonutData;
+use super::geometry::FeasibleSet;
+use super::metrics::chamfer;
 
-/// V(x) = 1(x in the feasible union): log-weight 0 inside, −∞ outside; no model-based variable.
+/// V(x) = 1(x feasible): log-weight 0 inside, −∞ outside; no model-based variable.
 #[derive(Debug, Clone)]
-pub struct BoxPotential {
-    pub feasible: BoxUnion,
+pub struct FeasiblePotential {
+    pub feasible: FeasibleSet,
 }
 
-impl Potential for BoxPotential {
+impl Potential for FeasiblePotential {
     fn x_dim(&self) -> usize {
         2
     }
@@ -36,96 +38,78 @@ impl Potential for BoxPotential {
         nk: usize,
         out: &mut [f64],
     ) -> Result<(), PotentialError> {
-        check_pair_shapes(self, xs, ks, out, nx, nk)?;
-        for (j, row) in out.chunks_mut(nk.max(1)).enumerate().take(nx) {
-            let p = [xs[2 * j] as f64, xs[2 * j + 1] as f64];
-            let v = if self.feasible.contains(p) {
+        pairwise(self, xs, nx, ks, nk, out, |x, _| {
+            if self.feasible.contains([x[0] as f64, x[1] as f64]) {
                 0.0
             } else {
                 f64::NEG_INFINITY
-            };
-            row.iter_mut().for_each(|o| *o = v);
-        }
-        Ok(())
-    }
-}
-
-/// Euclidean projection onto the feasible union, applied to every iterate.
-#[derive(Debug, Clone)]
-pub struct BoxProjection {
-    pub feasible: BoxUnion,
-}
-
-impl Projection for BoxProjection {
-    fn project(&self, _level: usize, x: &mut [f32]) {
-        let p = self.feasible.project([x[0] as f64, x[1] as f64]);
-        for d in 0..2 {
-            // Rows are f32: round a point on a box face towards the inside, else the f32 nearest
-            // to e.g. −0.15 lies just outside the face and the "projected" sample is infeasible.
-            let mut v = p[d] as f32;
-            if !self.feasible.contains(with(p, d, v as f64)) {
-                let up = v.next_up();
-                v = if self.feasible.contains(with(p, d, up as f64)) {
-                    up
-                } else {
-                    v.next_down()
-                };
             }
-            x[d] = v;
-        }
+        })
     }
 }
 
-fn with(mut p: [f64; 2], d: usize, v: f64) -> [f64; 2] {
-    p[d] = v;
-    p
+/// Euclidean projection onto the feasible set, applied to every iterate.
+#[derive(Debug, Clone)]
+pub struct FeasibleProjection {
+    pub feasible: FeasibleSet,
+}
+
+impl Projection for FeasibleProjection {
+    fn project(&self, _level: usize, x: &mut [f32]) {
+        // Rows are f32: `project_f32` returns a point that is feasible after rounding.
+        let v = self.feasible.project_f32([x[0] as f64, x[1] as f64]);
+        x[..2].copy_from_slice(&v);
+    }
 }
 
 /// Metrics of one method on the constrained experiment.
 #[derive(Debug, Clone, Serialize)]
 pub struct ConstrainedMetrics {
-    /// Constraint alignment: share of feasible samples.
+    /// Constraint alignment: share of samples feasible as the method produced them (no repair).
     pub ca: f64,
-    /// Data fidelity: Chamfer distance between all samples and in-distribution feasible reference
-    /// samples (rejection samples of the donut prior inside the feasible set). Lower is better.
+    /// Share of samples a final repair step made feasible (JM2D only; reported apart from CA).
+    pub repaired: f64,
+    /// Data fidelity: Chamfer distance between the samples and feasible in-distribution
+    /// reference samples (rejection samples of the data inside the feasible set). Lower is better.
     pub df: f64,
-    /// Share of samples more than 3 stds off the ring.
+    /// Share of samples out of the data's support.
     pub ood: f64,
-    /// Samples that were repaired (JM2D only; the rest came out feasible on their own).
-    pub repaired: usize,
     #[serde(skip)]
     pub samples: Vec<[f64; 2]>,
 }
 
 fn metrics(
     samples: Vec<[f64; 2]>,
-    feasible: &BoxUnion,
-    reference: &[[f64; 2]],
+    unrepaired_feasible: usize,
     repaired: usize,
+    data: &DonutData,
+    reference: &[[f64; 2]],
 ) -> ConstrainedMetrics {
-    let ca = samples.iter().filter(|p| feasible.contains(**p)).count() as f64
-        / samples.len().max(1) as f64;
+    let n = samples.len().max(1) as f64;
     ConstrainedMetrics {
-        ca,
+        ca: unrepaired_feasible as f64 / n,
+        repaired: repaired as f64 / n,
         df: chamfer(&samples, reference),
-        ood: ood_share(&samples),
-        repaired,
+        ood: samples.iter().filter(|p| data.is_ood(**p)).count() as f64 / n,
         samples,
     }
 }
 
-/// `count` samples of the donut prior that are feasible (rejection sampling, exact).
-pub fn reference_samples(feasible: &BoxUnion, count: usize, seed: u64) -> Vec<[f64; 2]> {
-    let prior = super::constrained_prior();
+/// `count` draws of the data inside the feasible set (rejection sampling, exact); fewer if the
+/// set holds less than 1/100,000 of the data.
+pub fn reference_samples(
+    data: &DonutData,
+    feasible: &FeasibleSet,
+    count: usize,
+    seed: u64,
+) -> Vec<[f64; 2]> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let mut out = Vec::with_capacity(count);
-    // The feasible arc holds ~1/12 of the mass; cap the attempts so a bad box cannot loop forever.
-    for _ in 0..count * 100_000 {
+    for _ in 0..count.saturating_mul(100_000) {
         if out.len() == count {
             break;
         }
-        let s = prior.sample(&mut rng);
-        let p = [s[0], s[1]];
+        let p = data.sample(&mut rng);
         if feasible.contains(p) {
             out.push(p);
         }
@@ -139,17 +123,24 @@ fn rows_to_points(x: &[f32]) -> Vec<[f64; 2]> {
         .collect()
 }
 
-/// Runs JM2D (conditional generation) with `config`.
+/// The experiment's inputs besides the planner and the sampler settings.
+#[derive(Debug, Clone, Copy)]
+pub struct ConstrainedTask<'a> {
+    pub data: &'a DonutData,
+    pub feasible: &'a FeasibleSet,
+    pub reference: &'a [[f64; 2]],
+}
+
+/// Runs JM2D (conditional generation) with `config` for `samples` samples.
 pub fn run_jm2d<D: Denoiser + ?Sized>(
     denoiser: &D,
-    feasible: &BoxUnion,
-    reference: &[[f64; 2]],
+    task: ConstrainedTask<'_>,
     config: &Jm2dConfig,
     samples: usize,
     seed: u64,
 ) -> Result<ConstrainedMetrics, SampleError> {
-    let potential = BoxPotential {
-        feasible: feasible.clone(),
+    let potential = FeasiblePotential {
+        feasible: task.feasible.clone(),
     };
     let req = PlanRequest {
         seed,
@@ -157,39 +148,38 @@ pub fn run_jm2d<D: Denoiser + ?Sized>(
         cond: vec![],
     };
     let plan = jm2d_shared::baselines::conditional(denoiser, &potential, config, &req)?;
-    let repaired = plan
-        .repair
-        .iter()
-        .filter(|r| **r != jm2d_shared::RepairKind::None)
-        .count();
+    let unrepaired = (plan.feasible_unrepaired_share() * samples as f64).round() as usize;
+    let repaired = (plan.repaired_share() * samples as f64).round() as usize;
     Ok(metrics(
         rows_to_points(&plan.x),
-        feasible,
-        reference,
+        unrepaired,
         repaired,
+        task.data,
+        task.reference,
     ))
 }
 
 /// Runs the projection baseline with the same I, η and clipping as `config`.
 pub fn run_projection<D: Denoiser + ?Sized>(
     denoiser: &D,
-    feasible: &BoxUnion,
-    reference: &[[f64; 2]],
+    task: ConstrainedTask<'_>,
     config: &Jm2dConfig,
     samples: usize,
     seed: u64,
 ) -> Result<ConstrainedMetrics, SampleError> {
     let x = projected(
         denoiser,
-        &BoxProjection {
-            feasible: feasible.clone(),
+        &FeasibleProjection {
+            feasible: task.feasible.clone(),
         },
         PlainSettings::from(config),
         seed,
         samples,
         &[],
     )?;
-    Ok(metrics(rows_to_points(&x), feasible, reference, 0))
+    let points = rows_to_points(&x);
+    let feasible = points.iter().filter(|p| task.feasible.contains(**p)).count();
+    Ok(metrics(points, feasible, 0, task.data, task.reference))
 }
 
 /// Unconstrained samples of the planner (for the plot's background and as a sanity check).

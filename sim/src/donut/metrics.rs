@@ -1,6 +1,5 @@
 //! Metrics of the Donut experiments.
 
-use super::{OOD_STDS, ring_offset_in_std};
 use crate::donut::geometry::dist;
 
 /// Symmetric Chamfer distance between point sets a and b (mean nearest-neighbour distance from a
@@ -25,18 +24,6 @@ pub fn chamfer(a: &[[f64; 2]], b: &[[f64; 2]]) -> f64 {
     one_way(a, b) + one_way(b, a)
 }
 
-/// Share of points more than [`OOD_STDS`] component stds off the ring.
-pub fn ood_share(points: &[[f64; 2]]) -> f64 {
-    if points.is_empty() {
-        return 0.0;
-    }
-    points
-        .iter()
-        .filter(|p| ring_offset_in_std(**p) > OOD_STDS)
-        .count() as f64
-        / points.len() as f64
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -48,12 +35,5 @@ mod tests {
         let b = [[0.0, 1.0], [1.0, 1.0]];
         assert!((chamfer(&a, &b) - 2.0).abs() < 1e-12);
         assert!(chamfer(&a, &[]).is_infinite());
-    }
-
-    #[test]
-    fn ood_counts_points_off_the_ring() {
-        let on = [super::super::RING_RADIUS, 0.0];
-        let off = [0.0, 0.0];
-        assert_eq!(ood_share(&[on, off]), 0.5);
     }
 }

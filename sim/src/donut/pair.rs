@@ -58,12 +58,15 @@ mod tests {
     #[test]
     fn pair_of_ring_denoisers_equals_the_exact_product_denoiser() {
         let schedule = NoiseSchedule::cosine(100).expect("valid");
-        let pair = PairDenoiser::new(GmmDenoiser::new(
-            crate::donut::constrained_prior(),
-            schedule.clone(),
-        ))
-        .expect("unconditional");
-        let product = GmmDenoiser::new(crate::donut::joint_prior(), schedule);
+        let data = crate::donut::data::DonutData::RingMixture {
+            radius: 0.6,
+            std: 0.04,
+            components: 24,
+        };
+        let ring = data.as_gmm().expect("a mixture");
+        let pair =
+            PairDenoiser::new(GmmDenoiser::new(ring.clone(), schedule.clone())).expect("unconditional");
+        let product = GmmDenoiser::new(crate::donut::joint_prior(&ring), schedule);
         let x = [0.3f32, -0.2, 0.5, 0.4, -0.6, 0.1, 0.0, 0.7];
         for (t, a) in [(10usize, 0.9f64), (60, 0.3)] {
             let level = NoiseLevel {

@@ -1,27 +1,36 @@
-//! The Donut scenario file (TOML): the inference-time constraints of both experiments.
+//! The Donut scenario files (TOML): one per task, each with the planner's data distribution and the
+//! inference-time constraint. The shipped defaults are the released tasks
+//! (`sim/scenarios/donut/constrained.toml`, `joint.toml`); the project's earlier ring-mixture
+//! variants are `ring_constrained.toml` and `ring_joint.toml`.
 
+use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
-use super::geometry::BoxUnion;
-use super::joint::PathPotential;
+use super::data::DonutData;
+use super::geometry::FeasibleSet;
+use super::joint::JointPotential;
 
-/// The shipped default scenario, `sim/scenarios/donut.toml`.
-pub const DEFAULT_SCENARIO: &str = include_str!("../../scenarios/donut.toml");
+/// The shipped constrained scenario and where it lives in the repository.
+pub const CONSTRAINED_PATH: &str = "sim/scenarios/donut/constrained.toml";
+pub const CONSTRAINED_SCENARIO: &str = include_str!("../../scenarios/donut/constrained.toml");
+/// The shipped joint scenario and where it lives in the repository.
+pub const JOINT_PATH: &str = "sim/scenarios/donut/joint.toml";
+pub const JOINT_SCENARIO: &str = include_str!("../../scenarios/donut/joint.toml");
 
-/// Constrained-generation settings.
+/// Constrained generation (Fig. 9): the data and the feasible set.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ConstrainedScenario {
-    /// The feasible set, a union of boxes (unseen by the planner).
-    pub feasible: BoxUnion,
+    pub data: DonutData,
+    pub feasible: FeasibleSet,
 }
 
-/// Both Donut experiments' constraints.
+/// Joint sampling (Fig. 2/3): the data of each of the two points and the model-based module.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct DonutScenario {
-    pub constrained: ConstrainedScenario,
-    pub joint: PathPotential,
+pub struct JointScenario {
+    pub data: DonutData,
+    pub joint: JointPotential,
 }
 
 /// Errors of reading a scenario file.
@@ -45,59 +54,90 @@ pub enum ScenarioError {
     },
 }
 
-impl DonutScenario {
-    /// Parses and validates a scenario; `path` only names it in errors.
-    pub fn parse(text: &str, path: &str) -> Result<Self, ScenarioError> {
-        let s: DonutScenario = toml::from_str(text).map_err(|source| ScenarioError::Parse {
-            path: path.into(),
-            source,
-        })?;
-        let invalid = |field, reason: String| {
-            Err(ScenarioError::Invalid {
-                path: path.into(),
-                field,
-                reason,
-            })
-        };
-        if s.constrained.feasible.0.is_empty() {
-            return invalid("constrained.feasible", "needs at least one box".into());
+/// A scenario file's semantic checks beyond its schema.
+pub trait Checked {
+    /// The first bad field and why, if any.
+    fn problem(&self) -> Option<(&'static str, String)>;
+}
+
+impl Checked for ConstrainedScenario {
+    fn problem(&self) -> Option<(&'static str, String)> {
+        self.data.check().or_else(|| self.feasible.check())
+    }
+}
+
+impl Checked for JointScenario {
+    fn problem(&self) -> Option<(&'static str, String)> {
+        if let Some(p) = self.data.check() {
+            return Some(p);
         }
-        for f in &s.constrained.feasible.0 {
-            if !(0..2).all(|d| f.lo[d].is_finite() && f.hi[d].is_finite() && f.lo[d] < f.hi[d]) {
-                return invalid(
-                    "constrained.feasible",
-                    format!("needs finite lo < hi, got lo {:?} hi {:?}", f.lo, f.hi),
-                );
-            }
-        }
-        if !(s.joint.lambda.is_finite() && s.joint.lambda > 0.0) {
-            return invalid(
+        let j = &self.joint;
+        if !(j.lambda.is_finite() && j.lambda > 0.0) {
+            return Some((
                 "joint.lambda",
-                format!("must be a positive number, got {}", s.joint.lambda),
-            );
+                format!("must be a positive number, got {}", j.lambda),
+            ));
         }
-        for o in &s.joint.obstacles {
-            if !(o.radius.is_finite() && o.radius > 0.0 && o.center.iter().all(|c| c.is_finite())) {
-                return invalid(
+        if let super::joint::KMap::Polar { radius } = j.k_map
+            && !(radius.is_finite() && radius > 0.0)
+        {
+            return Some((
+                "joint.k_map.radius",
+                format!("must be positive, got {radius}"),
+            ));
+        }
+        j.obstacles
+            .iter()
+            .find(|o| {
+                !(o.radius.is_finite() && o.radius > 0.0 && o.center.iter().all(|c| c.is_finite()))
+            })
+            .map(|o| {
+                (
                     "joint.obstacles",
                     format!("needs finite centres and positive radii, got {o:?}"),
-                );
-            }
-        }
-        Ok(s)
+                )
+            })
     }
+}
 
-    pub fn load(path: &std::path::Path) -> Result<Self, ScenarioError> {
-        let name = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|source| ScenarioError::Read {
-            path: name.clone(),
-            source,
-        })?;
-        Self::parse(&text, &name)
+/// Parses and validates a scenario; `path` only names it in errors.
+pub fn parse<T: DeserializeOwned + Checked>(text: &str, path: &str) -> Result<T, ScenarioError> {
+    let s: T = toml::from_str(text).map_err(|source| ScenarioError::Parse {
+        path: path.into(),
+        source,
+    })?;
+    match s.problem() {
+        Some((field, reason)) => Err(ScenarioError::Invalid {
+            path: path.into(),
+            field,
+            reason,
+        }),
+        None => Ok(s),
     }
+}
 
+/// Reads, parses and validates a scenario file.
+pub fn load<T: DeserializeOwned + Checked>(path: &std::path::Path) -> Result<T, ScenarioError> {
+    let name = path.display().to_string();
+    let text = std::fs::read_to_string(path).map_err(|source| ScenarioError::Read {
+        path: name.clone(),
+        source,
+    })?;
+    parse(&text, &name)
+}
+
+impl ConstrainedScenario {
+    /// The shipped default (the released task).
     pub fn default_scenario() -> Self {
-        Self::parse(DEFAULT_SCENARIO, "sim/scenarios/donut.toml")
+        parse(CONSTRAINED_SCENARIO, CONSTRAINED_PATH)
+            .unwrap_or_else(|e| unreachable!("the shipped scenario is valid: {e}"))
+    }
+}
+
+impl JointScenario {
+    /// The shipped default (the released task).
+    pub fn default_scenario() -> Self {
+        parse(JOINT_SCENARIO, JOINT_PATH)
             .unwrap_or_else(|e| unreachable!("the shipped scenario is valid: {e}"))
     }
 }
@@ -106,23 +146,43 @@ impl DonutScenario {
 mod tests {
     use super::*;
 
+    const RING_CONSTRAINED: &str = include_str!("../../scenarios/donut/ring_constrained.toml");
+    const RING_JOINT: &str = include_str!("../../scenarios/donut/ring_joint.toml");
+
     #[test]
-    fn shipped_scenario_parses() {
-        let s = DonutScenario::default_scenario();
-        assert_eq!(s.joint.obstacles.len(), 4);
+    fn shipped_scenarios_parse() {
+        let j = JointScenario::default_scenario();
+        assert_eq!(j.joint.obstacles.len(), 4);
+        assert_eq!(j.joint.lambda, 0.1);
+        let c = ConstrainedScenario::default_scenario();
+        assert!(!c.feasible.contains([0.0, 0.7]) && c.feasible.contains([0.9, 0.1]));
+        let rc: ConstrainedScenario = parse(RING_CONSTRAINED, "ring_constrained.toml").expect("ok");
+        assert!(matches!(rc.feasible, FeasibleSet::Boxes { ref boxes } if boxes.len() == 2));
+        let rj: JointScenario = parse(RING_JOINT, "ring_joint.toml").expect("ok");
+        assert_eq!(rj.joint.lambda, 1.0);
     }
 
     #[test]
     fn unknown_keys_and_bad_values_are_rejected_by_name() {
-        let bad = DEFAULT_SCENARIO.replace("lambda = 1.0", "lambda = 1.0\ntemperature = 2");
-        let e = DonutScenario::parse(&bad, "x.toml")
+        let bad = JOINT_SCENARIO.replace("lambda = 0.1", "lambda = 0.1\ntemperature = 2");
+        let e = parse::<JointScenario>(&bad, "x.toml")
             .unwrap_err()
             .to_string();
         assert!(e.contains("temperature"), "{e}");
-        let bad = DEFAULT_SCENARIO.replace("lambda = 1.0", "lambda = -1.0");
-        let e = DonutScenario::parse(&bad, "x.toml")
+        let bad = JOINT_SCENARIO.replace("lambda = 0.1", "lambda = -1.0");
+        let e = parse::<JointScenario>(&bad, "x.toml")
             .unwrap_err()
             .to_string();
         assert!(e.contains("joint.lambda"), "{e}");
+        let bad = CONSTRAINED_SCENARIO.replace("r_max = 1.0", "r_max = 0.5");
+        let e = parse::<ConstrainedScenario>(&bad, "x.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("data.r_min"), "{e}");
+        let bad = CONSTRAINED_SCENARIO.replace("exponent = 4.0", "exponent = 0.5");
+        let e = parse::<ConstrainedScenario>(&bad, "x.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("feasible.obstacle"), "{e}");
     }
 }
