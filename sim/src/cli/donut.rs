@@ -4,8 +4,9 @@
 //! Protocols (`--protocol`): `paper` is the released code's settings (I = 100; constrained N = 512,
 //! 64 samples; joint 16 samples, JM2D N = N_K = 128 with its own k candidates per x candidate,
 //! Gibbs N = 128, N_K = 16384 at every level, final k refinement 10 × 512). `default` is the same
-//! experiment made cheaper for a 2-core machine (I = 25, smaller N, 64 joint samples for steadier
-//! shares). Any count can be overridden by a flag.
+//! experiment made cheaper for a 2-core machine: I = 25 outer levels (the nested chains still walk
+//! the planner's full 100-level grid), constrained N = 128, and 64 joint samples for steadier
+//! shares. Any count can be overridden by a flag.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -41,8 +42,8 @@ pub enum DonutModel {
 /// Which settings to run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum Protocol {
-    /// Sized for a 2-core machine (I = 25, constrained N = 128, joint N = N_K = 64, Gibbs
-    /// N_K = 4096, 64 samples each).
+    /// Sized for a 2-core machine (I = 25 outer levels with the nested chains on the planner's
+    /// full grid, constrained N = 128, joint N = N_K = 128, Gibbs N_K = 16384, 64 samples each).
     Default,
     /// The released code's settings (I = 100, constrained N = 512 × 64 samples, joint 16 samples
     /// with N = N_K = 128, Gibbs N_K = 16384).
@@ -90,15 +91,15 @@ pub struct DonutArgs {
     /// Samples per method, both experiments (default 64 / 64; paper 64 constrained, 16 joint).
     #[arg(long)]
     samples: Option<usize>,
-    /// Clean plan candidates per particle and step N, both experiments and Gibbs (default 128
-    /// constrained, 64 joint; paper 512 / 128).
+    /// Clean plan candidates per particle and step N, both experiments and Gibbs (default 128 /
+    /// 128; paper 512 / 128).
     #[arg(long)]
     n: Option<usize>,
-    /// Model-based candidates N_K of JM2D and of the sequential baseline's k | x (default 64;
+    /// Model-based candidates N_K of JM2D and of the sequential baseline's k | x (default and
     /// paper 128).
     #[arg(long)]
     nk: Option<usize>,
-    /// N_K of Gibbs' k | x step (default 4096; paper 16384).
+    /// N_K of Gibbs' k | x step (default and paper 16384).
     #[arg(long)]
     gibbs_nk: Option<usize>,
     /// Share JM2D's N_K model-based candidates among a particle's N plan candidates instead of
@@ -108,9 +109,11 @@ pub struct DonutArgs {
     /// Skip the final k refinement of the joint methods (the released code runs it).
     #[arg(long)]
     no_refine: bool,
-    /// Inner chain levels per outer level (1 = the paper; see `Jm2dConfig::inner_substeps`).
-    #[arg(long, default_value_t = 1)]
-    inner_substeps: usize,
+    /// Inner chain levels per outer level (`Jm2dConfig::inner_substeps`). Default: T / I, so that
+    /// the nested chains walk the planner's full T-level grid whatever I is (at I = T = 100, the
+    /// paper protocol, that is 1: the chains walk the outer levels, as in Alg. 2).
+    #[arg(long)]
+    inner_substeps: Option<usize>,
     /// Training steps T of the planner's cosine schedule (the exact denoisers use it too).
     #[arg(long, default_value_t = 100)]
     train_steps: usize,
@@ -143,6 +146,7 @@ struct Settings {
     gibbs_nk: usize,
     k_per_x: bool,
     refine: Option<KRefine>,
+    inner_substeps: usize,
 }
 
 impl Settings {
@@ -153,11 +157,12 @@ impl Settings {
                 constrained_samples: 64,
                 constrained_n: 128,
                 joint_samples: 64,
-                joint_n: 64,
-                joint_nk: 64,
-                gibbs_nk: 4096,
+                joint_n: 128,
+                joint_nk: 128,
+                gibbs_nk: 16384,
                 k_per_x: true,
                 refine: Some(KRefine::default()),
+                inner_substeps: 0,
             },
             Protocol::Paper => Settings {
                 steps: 100,
@@ -169,10 +174,12 @@ impl Settings {
                 gibbs_nk: 16384,
                 k_per_x: true,
                 refine: Some(KRefine::default()),
+                inner_substeps: 0,
             },
         };
+        let steps = a.steps.unwrap_or(p.steps);
         Settings {
-            steps: a.steps.unwrap_or(p.steps),
+            steps,
             constrained_samples: a.samples.unwrap_or(p.constrained_samples),
             constrained_n: a.n.unwrap_or(p.constrained_n),
             joint_samples: a.samples.unwrap_or(p.joint_samples),
@@ -181,17 +188,22 @@ impl Settings {
             gibbs_nk: a.gibbs_nk.unwrap_or(p.gibbs_nk),
             k_per_x: p.k_per_x && !a.shared_k && !a.via_service,
             refine: if a.no_refine { None } else { p.refine },
+            // Coarse chains under-disperse multi-modal posteriors (README, Donut finding): both
+            // protocols walk the planner's full grid, T / I inner levels per outer level.
+            inner_substeps: a
+                .inner_substeps
+                .unwrap_or((a.train_steps / steps.max(1)).max(1)),
         }
     }
 
     /// JM2D's joint sampler settings: the released code's fixed 100-level linear-β k schedule
     /// (β 1e-4 → 0.02, read at the planner's noise level), candidates clipped to p0's box [−1, 1]².
-    fn joint_config(&self, inner_substeps: usize) -> Jm2dConfig {
+    fn joint_config(&self) -> Jm2dConfig {
         Jm2dConfig {
             steps: self.steps,
             n_chains: self.joint_n,
             n_k: self.joint_nk,
-            inner_substeps,
+            inner_substeps: self.inner_substeps,
             k_levels: Some(100),
             k_beta_start: 1e-4,
             k_beta_end: 0.02,
@@ -202,12 +214,12 @@ impl Settings {
         }
     }
 
-    fn constrained_config(&self, inner_substeps: usize) -> Jm2dConfig {
+    fn constrained_config(&self) -> Jm2dConfig {
         Jm2dConfig {
             steps: self.steps,
             n_chains: self.constrained_n,
             n_k: 1,
-            inner_substeps,
+            inner_substeps: self.inner_substeps,
             ..Jm2dConfig::default()
         }
     }
@@ -249,14 +261,8 @@ fn planner(
 
 pub fn run(args: DonutArgs) -> anyhow::Result<()> {
     let started = Instant::now();
-    let c_path = args
-        .constrained
-        .as_ref()
-        .map_or(CONSTRAINED_PATH.to_string(), |p| p.display().to_string());
-    let j_path = args
-        .joint
-        .as_ref()
-        .map_or(JOINT_PATH.to_string(), |p| p.display().to_string());
+    let c_path = scenario_name(args.constrained.as_deref(), CONSTRAINED_PATH);
+    let j_path = scenario_name(args.joint.as_deref(), JOINT_PATH);
     let c_scn: ConstrainedScenario = match &args.constrained {
         Some(p) => scenario::load(p)?,
         None => ConstrainedScenario::default_scenario(),
@@ -266,8 +272,8 @@ pub fn run(args: DonutArgs) -> anyhow::Result<()> {
         None => JointScenario::default_scenario(),
     };
     let s = Settings::of(&args);
-    let joint_cfg = s.joint_config(args.inner_substeps);
-    let c_cfg = s.constrained_config(args.inner_substeps);
+    let joint_cfg = s.joint_config();
+    let c_cfg = s.constrained_config();
     joint_cfg.validate()?;
     c_cfg.validate()?;
     anyhow::ensure!(
@@ -318,10 +324,10 @@ pub fn run(args: DonutArgs) -> anyhow::Result<()> {
             info!(method = method.name(), compatible = m.compatible, wall_s = wall, "joint");
             results.insert(
                 method.name().into(),
-                json!({"compatible": m.compatible, "repaired": m.repaired, "ood": m.ood,
+                json!({"compatible": m.compatible, "repaired": m.repaired, "ood": m.ood, "admissible": m.admissible,
                        "mean_objective": finite_or_null(m.mean_objective), "wall_s": wall}),
             );
-            rows.push((method.name(), m.compatible, m.repaired, m.ood, wall));
+            rows.push((method.name(), m.compatible, m.repaired, m.admissible, m.ood, wall));
             panels.push(joint_panel(method.name(), &m.plan, &j_scn));
         }
         let png = args.out_dir.join("joint.png");
@@ -334,11 +340,11 @@ pub fn run(args: DonutArgs) -> anyhow::Result<()> {
                 s.joint_samples
             );
             println!(
-                "{:<12} {:>11} {:>9} {:>6} {:>8}",
-                "method", "compatible", "repaired", "OOD", "wall s"
+                "{:<12} {:>11} {:>9} {:>11} {:>6} {:>8}",
+                "method", "compatible", "repaired", "admissible", "OOD", "wall s"
             );
-            for (name, c, r, o, w) in rows {
-                println!("{name:<12} {c:>11.3} {r:>9.3} {o:>6.3} {w:>8.1}");
+            for (name, c, r, a, o, w) in rows {
+                println!("{name:<12} {c:>11.3} {r:>9.3} {a:>11.3} {o:>6.3} {w:>8.1}");
             }
             println!();
         }
@@ -410,7 +416,6 @@ pub fn run(args: DonutArgs) -> anyhow::Result<()> {
             "settings": s,
             "k_schedule": {"levels": joint_cfg.k_levels, "beta_start": joint_cfg.k_beta_start,
                            "beta_end": joint_cfg.k_beta_end, "clip_k": joint_cfg.clip_k},
-            "inner_substeps": args.inner_substeps,
             "train_steps": args.train_steps,
             "model": model_name,
             "threads": rayon::current_num_threads(),

@@ -86,11 +86,11 @@ impl JointPotential {
         }
     }
 
-    /// Whether some k could make x compatible: no end point inside an obstacle. (Necessary, not
-    /// sufficient; used to explain failures.)
-    pub fn ends_clear(&self, x: [f64; 4]) -> bool {
-        let (p1, p2) = ([x[0], x[1]], [x[2], x[3]]);
-        !self.obstacles.iter().any(|o| o.contains(p1) || o.contains(p2))
+    /// Whether some k on a `grid` × `grid` lattice of [−1, 1]² makes x compatible: tells a plan
+    /// no module could serve from a module that missed its k.
+    pub fn admissible(&self, x: [f64; 4], grid: usize) -> bool {
+        let at = |q: usize| -1.0 + 2.0 * q as f64 / (grid.max(2) - 1) as f64;
+        (0..grid).any(|a| (0..grid).any(|b| self.log_weight(x, [at(a), at(b)]).is_finite()))
     }
 }
 
@@ -162,6 +162,9 @@ pub struct JointMetrics {
     pub repaired: f64,
     /// Share of plans with a point outside the data's support.
     pub ood: f64,
+    /// Share of plans for which some k (on a 101 × 101 lattice) is compatible: the ceiling of
+    /// `compatible` given the plans.
+    pub admissible: f64,
     /// Mean objective −J over the compatible pairs without repair (triangle perimeter or path
     /// length; NaN if there is none).
     pub mean_objective: f64,
@@ -206,6 +209,13 @@ pub fn run<D: Denoiser + ?Sized>(
         })
         .count() as f64
         / n;
+    let admissible = (0..plan.particles())
+        .filter(|b| {
+            let x = plan.x_row(*b);
+            potential.admissible([0, 1, 2, 3].map(|d| x[d] as f64), 101)
+        })
+        .count() as f64
+        / n;
     let clean: Vec<usize> = (0..plan.particles())
         .filter(|b| plan.feasible(*b) && plan.repair[*b] == jm2d_shared::RepairKind::None)
         .collect();
@@ -219,6 +229,7 @@ pub fn run<D: Denoiser + ?Sized>(
         compatible: plan.feasible_unrepaired_share(),
         repaired: plan.repaired_share(),
         ood,
+        admissible,
         mean_objective,
         plan,
     })
