@@ -199,7 +199,9 @@ mod tests {
         let xs = [1.0f32, 2.0, 3.0, 4.0];
         let ks = [10.0f32, 1.0, 20.0, 2.0, 30.0, 3.0];
         let mut out = [0.0; 6];
-        Bilinear.log_weights(&xs, 2, &ks, 3, &mut out).expect("shapes");
+        Bilinear
+            .log_weights(&xs, 2, &ks, 3, &mut out)
+            .expect("shapes");
         assert_eq!(out, [11.0, 20.0, 29.0, 33.0, 62.0, 91.0]);
         let e = Bilinear.log_weights(&xs, 2, &ks[..4], 3, &mut out);
         assert_eq!(

@@ -1,6 +1,6 @@
 //! Cumulative noise schedules ᾱ and the I-step subsequences the sampler walks.
 //!
-//! Convention (DESIGN §2): `alpha` always means the *cumulative* product ᾱ, so that
+//! Convention (the sampler's module docs): `alpha` always means the *cumulative* product ᾱ, so that
 //! p(x_i | x_0) = N(√ᾱ_i x_0, (1 − ᾱ_i) I), and ᾱ_0 = 1 (clean data).
 
 use serde::{Deserialize, Serialize};
@@ -278,7 +278,11 @@ mod tests {
             let x = planner.strided(steps).expect("valid");
             let k = SamplingSchedule::by_noise_level(&table, &x, 100).expect("valid");
             assert_eq!(k.alpha(0), 1.0);
-            assert!((k.alpha(steps) - expected).abs() < 1e-12, "{}", k.alpha(steps));
+            assert!(
+                (k.alpha(steps) - expected).abs() < 1e-12,
+                "{}",
+                k.alpha(steps)
+            );
             for i in 1..=steps {
                 let a = *at_t.entry(x.timestep(i)).or_insert(k.alpha(i));
                 assert_eq!(a, k.alpha(i), "t = {}", x.timestep(i));

@@ -57,16 +57,26 @@ fn noise_level_config(steps: usize) -> Jm2dConfig {
 
 #[test]
 fn the_k_schedule_follows_the_noise_level_not_the_number_of_levels() {
-    let d = GmmDenoiser::new(common::gaussian_prior(2, 0.2, 0.3), NoiseSchedule::cosine(100).expect("valid"));
+    let d = GmmDenoiser::new(
+        common::gaussian_prior(2, 0.2, 0.3),
+        NoiseSchedule::cosine(100).expect("valid"),
+    );
     let table = NoiseSchedule::linear_beta(100, 1e-4, 0.02).expect("valid");
     let mut top = Vec::new();
     for steps in [25, 50, 100] {
-        let s = Jm2dSampler::new(InProcessBackend::new(&d, &Bowl, 4), noise_level_config(steps))
-            .expect("valid");
+        let s = Jm2dSampler::new(
+            InProcessBackend::new(&d, &Bowl, 4),
+            noise_level_config(steps),
+        )
+        .expect("valid");
         let (x, k) = s.schedules();
         // Every level reads the table at the planner's timestep (T = L = 100: the same index).
         for i in 1..=steps {
-            assert_eq!(k.alpha(i), table.alpha_bar(x.timestep(i)), "I {steps} level {i}");
+            assert_eq!(
+                k.alpha(i),
+                table.alpha_bar(x.timestep(i)),
+                "I {steps} level {i}"
+            );
         }
         top.push(k.alpha(steps));
         // The per-I schedule of the default config does depend on I.
@@ -82,7 +92,12 @@ fn the_k_schedule_follows_the_noise_level_not_the_number_of_levels() {
     }
     assert_eq!(top[0], top[2]);
     assert_eq!(top[0], top[4]);
-    assert!(top[1] > 10.0 * top[5], "per-I ᾱk_I: {} vs {}", top[1], top[5]);
+    assert!(
+        top[1] > 10.0 * top[5],
+        "per-I ᾱk_I: {} vs {}",
+        top[1],
+        top[5]
+    );
 }
 
 #[test]
@@ -103,10 +118,18 @@ fn refinement_finds_the_closed_form_optimum_and_never_lowers_the_weight() {
     for seed in 0..8 {
         let (k0, lw0, _) = mbd_given_x(&Bowl, &x, &base, seed).expect("mbd");
         let (k1, lw1, _) = mbd_given_x(&Bowl, &x, &refined, seed).expect("mbd");
-        assert!(lw1.is_finite(), "seed {seed}: refinement found no feasible k");
+        assert!(
+            lw1.is_finite(),
+            "seed {seed}: refinement found no feasible k"
+        );
         assert!(lw1 >= lw0 || !lw0.is_finite(), "seed {seed}: {lw1} < {lw0}");
         // 10 rounds × 512 draws down to std 0.01: within 0.01 of k* (ℓ ≥ −0.01).
-        assert!((k1[0] - 0.3).abs() < 0.01, "seed {seed}: k {} (before {})", k1[0], k0[0]);
+        assert!(
+            (k1[0] - 0.3).abs() < 0.01,
+            "seed {seed}: k {} (before {})",
+            k1[0],
+            k0[0]
+        );
     }
 }
 
@@ -129,11 +152,20 @@ fn settings_a_backend_cannot_honour_are_refused_by_name() {
     )
     .err();
     assert!(
-        matches!(e, Some(ConfigError::Unsupported { field: "k_per_x", .. })),
+        matches!(
+            e,
+            Some(ConfigError::Unsupported {
+                field: "k_per_x",
+                ..
+            })
+        ),
         "{e:?}"
     );
     // A refinement deeper than the k table.
-    let d = GmmDenoiser::new(common::gaussian_prior(2, 0.2, 0.3), NoiseSchedule::cosine(100).expect("valid"));
+    let d = GmmDenoiser::new(
+        common::gaussian_prior(2, 0.2, 0.3),
+        NoiseSchedule::cosine(100).expect("valid"),
+    );
     let e = Jm2dSampler::new(
         InProcessBackend::new(&d, &Bowl, 4),
         Jm2dConfig {

@@ -84,8 +84,12 @@ fn small_settings() -> JointSettings {
 #[test]
 fn every_joint_method_runs_on_the_released_task_and_jm2d_is_most_compatible() {
     let scenario = JointScenario::default_scenario();
-    let d = PairDenoiser::new(scenario.data.denoiser(NoiseSchedule::cosine(100).expect("valid")))
-        .expect("unconditional");
+    let d = PairDenoiser::new(
+        scenario
+            .data
+            .denoiser(NoiseSchedule::cosine(100).expect("valid")),
+    )
+    .expect("unconditional");
     let data = scenario.data.clone();
     let ood = move |p: [f64; 2]| data.is_ood(p);
     let mut compat = Vec::new();

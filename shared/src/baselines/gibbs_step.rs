@@ -15,9 +15,9 @@ use crate::error::{ConfigError, SampleError, check_nonzero, check_range};
 use crate::potential::Potential;
 use crate::rows::{rows, rows_mut};
 use crate::sampler::{
-    JointState, Jm2dConfig, Jm2dSampler, Levels, PairSet, Plan, PlanRequest, RepairKind,
-    StepAt, StepDiagnostics, draw_k_candidates, refine_k, step_k, step_x, weighted_estimates,
-    MAX_CANDIDATES,
+    Jm2dConfig, Jm2dSampler, JointState, Levels, MAX_CANDIDATES, PairSet, Plan, PlanRequest,
+    RepairKind, StepAt, StepDiagnostics, draw_k_candidates, refine_k, step_k, step_x,
+    weighted_estimates,
 };
 
 /// Gibbs at every level with `config`'s I, N, η, clipping, k schedule and refinement, and `n_k_gibbs`

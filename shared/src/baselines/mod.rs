@@ -1,4 +1,4 @@
-//! Baselines expressed with the same engine (DESIGN §2 "variants"):
+//! Baselines expressed with the same engine (each a configuration of the same pieces, not a fork):
 //! - [`sample_planner`]: the planner alone (plain reverse diffusion, no potential);
 //! - [`conditional`]: conditional generation (Cor. 1: JM2D with no k);
 //! - [`mbd_given_x`]: model-based diffusion over k for a fixed plan (MBD);

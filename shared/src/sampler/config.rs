@@ -6,7 +6,8 @@ use crate::chain::CleanEstimator;
 use crate::error::{ConfigError, check_nonzero, check_range};
 
 /// Settings of a JM2D run. Defaults follow the paper where it states them (I = 25; Alg. 2's full
-/// chains) and DESIGN §2 otherwise.
+/// chains) and MBD's stand-alone settings for k otherwise (see the module docs of
+/// [`crate::sampler`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Jm2dConfig {
@@ -137,8 +138,18 @@ impl Jm2dConfig {
             check_range("k_levels", l as f64, 1.0, MAX_STEPS as f64)?;
         }
         if let Some(r) = &self.k_refine {
-            check_range("k_refine.iterations", r.iterations as f64, 1.0, MAX_STEPS as f64)?;
-            check_range("k_refine.samples", r.samples as f64, 1.0, MAX_CANDIDATES as f64)?;
+            check_range(
+                "k_refine.iterations",
+                r.iterations as f64,
+                1.0,
+                MAX_STEPS as f64,
+            )?;
+            check_range(
+                "k_refine.samples",
+                r.samples as f64,
+                1.0,
+                MAX_CANDIDATES as f64,
+            )?;
             check_nonzero("k_refine.level_stride", r.level_stride)?;
         }
         Ok(())

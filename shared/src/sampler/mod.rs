@@ -257,11 +257,7 @@ impl StepBuffers {
 
 /// Model-based candidate rows one particle holds per step.
 fn k_rows_per_particle(c: &Jm2dConfig) -> usize {
-    if c.k_per_x {
-        c.n_chains * c.n_k
-    } else {
-        c.n_k
-    }
+    if c.k_per_x { c.n_chains * c.n_k } else { c.n_k }
 }
 
 /// The weighted clean estimates of one step: x̄0 (B × x_dim), k̄0 (B × k_dim) and what each
@@ -394,7 +390,11 @@ impl<B: StepBackend> Jm2dSampler<B> {
         }
         if kd == 0 && (config.k_per_x || config.k_refine.is_some()) {
             return unsupported(
-                if config.k_per_x { "k_per_x" } else { "k_refine" },
+                if config.k_per_x {
+                    "k_per_x"
+                } else {
+                    "k_refine"
+                },
                 "needs a model-based variable (k has width 0)".into(),
             );
         }
@@ -646,7 +646,8 @@ impl<B: StepBackend> Jm2dSampler<B> {
         let ks = row(&bufs.k_hat, k_rows * kd, b);
         if kd > 0 {
             let mut lw = vec![0.0f64; k_rows];
-            self.backend.evaluate(row(&y.x, xd, b), 1, ks, k_rows, &mut lw)?;
+            self.backend
+                .evaluate(row(&y.x, xd, b), 1, ks, k_rows, &mut lw)?;
             let best = lw
                 .iter()
                 .copied()
@@ -724,7 +725,14 @@ impl<B: StepBackend> Jm2dSampler<B> {
             x: x.to_vec(),
             k: k.to_vec(),
         };
-        self.estimate(&spec, StepAt { seed, level: i }, &y, cond, &mut bufs, &mut est)?;
+        self.estimate(
+            &spec,
+            StepAt { seed, level: i },
+            &y,
+            cond,
+            &mut bufs,
+            &mut est,
+        )?;
         let score = |v: &[f32], mean: &[f64], alpha: f64| -> Vec<f64> {
             v.iter()
                 .zip(mean)

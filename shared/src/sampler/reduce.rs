@@ -141,7 +141,11 @@ mod tests {
         let (mut xb, mut kb) = ([0.0], [0.0]);
         let r = weighted_estimates(&p, &mut xb, &mut kb);
         assert!((xb[0] - (4.0 * 1.0 + 6.0) / 5.0).abs() < 1e-12, "{}", xb[0]);
-        assert!((kb[0] - (10.0 + 60.0 + 40.0) / 5.0).abs() < 1e-12, "{}", kb[0]);
+        assert!(
+            (kb[0] - (10.0 + 60.0 + 40.0) / 5.0).abs() < 1e-12,
+            "{}",
+            kb[0]
+        );
         assert_eq!(r.best_pair, Some((0, 1)));
         assert_eq!(p.k_row(1, 0), &[30.0]);
         assert!((r.ess - 25.0 / 11.0).abs() < 1e-12);

@@ -232,7 +232,8 @@ fn planner(
 ) -> anyhow::Result<(std::sync::Arc<dyn Denoiser>, String)> {
     match args.model {
         DonutModel::Exact => Ok((
-            data.denoiser(NoiseSchedule::cosine(args.train_steps)?).into(),
+            data.denoiser(NoiseSchedule::cosine(args.train_steps)?)
+                .into(),
             "exact".into(),
         )),
         DonutModel::Net => {
@@ -321,13 +322,25 @@ pub fn run(args: DonutArgs) -> anyhow::Result<()> {
                 &is_ood,
             )?;
             let wall = t0.elapsed().as_secs_f64();
-            info!(method = method.name(), compatible = m.compatible, wall_s = wall, "joint");
+            info!(
+                method = method.name(),
+                compatible = m.compatible,
+                wall_s = wall,
+                "joint"
+            );
             results.insert(
                 method.name().into(),
                 json!({"compatible": m.compatible, "repaired": m.repaired, "ood": m.ood, "admissible": m.admissible,
                        "mean_objective": finite_or_null(m.mean_objective), "wall_s": wall}),
             );
-            rows.push((method.name(), m.compatible, m.repaired, m.admissible, m.ood, wall));
+            rows.push((
+                method.name(),
+                m.compatible,
+                m.repaired,
+                m.admissible,
+                m.ood,
+                wall,
+            ));
             panels.push(joint_panel(method.name(), &m.plan, &j_scn));
         }
         let png = args.out_dir.join("joint.png");
@@ -462,7 +475,11 @@ fn joint_panel(name: &str, plan: &jm2d_shared::Plan, scn: &JointScenario) -> Pan
         let q = scn.joint.k_map.point([k[0] as f64, k[1] as f64]);
         let c = if plan.feasible(b) { BLUE } else { RED };
         p.lines.push((
-            vec![(x[0] as f64, x[1] as f64), (q[0], q[1]), (x[2] as f64, x[3] as f64)],
+            vec![
+                (x[0] as f64, x[1] as f64),
+                (q[0], q[1]),
+                (x[2] as f64, x[3] as f64),
+            ],
             c,
         ));
         p.points.push((x[0] as f64, x[1] as f64, c, 3));
@@ -499,8 +516,10 @@ fn constrained_panel(
                     let t = std::f64::consts::TAU * i as f64 / 400.0;
                     let (c, s) = (t.cos(), t.sin());
                     (
-                        obstacle.center[0] + obstacle.semi_axes[0] * c.signum() * c.abs().powf(2.0 / e),
-                        obstacle.center[1] + obstacle.semi_axes[1] * s.signum() * s.abs().powf(2.0 / e),
+                        obstacle.center[0]
+                            + obstacle.semi_axes[0] * c.signum() * c.abs().powf(2.0 / e),
+                        obstacle.center[1]
+                            + obstacle.semi_axes[1] * s.signum() * s.abs().powf(2.0 / e),
                     )
                 })
                 .filter(|q| q.1.abs() <= 1.1)
@@ -512,7 +531,11 @@ fn constrained_panel(
         (
             q[0],
             q[1],
-            if scn.feasible.contains(*q) { GREEN } else { RED },
+            if scn.feasible.contains(*q) {
+                GREEN
+            } else {
+                RED
+            },
             3,
         )
     }));

@@ -178,7 +178,10 @@ pub fn run_projection<D: Denoiser + ?Sized>(
         &[],
     )?;
     let points = rows_to_points(&x);
-    let feasible = points.iter().filter(|p| task.feasible.contains(**p)).count();
+    let feasible = points
+        .iter()
+        .filter(|p| task.feasible.contains(**p))
+        .count();
     Ok(metrics(points, feasible, 0, task.data, task.reference))
 }
 

@@ -37,13 +37,14 @@ impl DonutData {
     pub fn check(&self) -> Option<(&'static str, String)> {
         match *self {
             DonutData::Annulus { r_min, r_max } => {
-                (!(r_min.is_finite() && r_max.is_finite() && 0.0 <= r_min && r_min < r_max))
-                    .then(|| {
+                (!(r_min.is_finite() && r_max.is_finite() && 0.0 <= r_min && r_min < r_max)).then(
+                    || {
                         (
                             "data.r_min",
                             format!("needs finite 0 ≤ r_min < r_max, got {r_min} and {r_max}"),
                         )
-                    })
+                    },
+                )
             }
             DonutData::RingMixture {
                 radius,

@@ -94,7 +94,9 @@ impl SuperEllipse {
     /// The boundary as four graphs over t ∈ [−1, 1]: `side` 0/1 is x = c₀ ± a(1 − |t|^p)^(1/p),
     /// y = c₁ + b t; `side` 2/3 is y = c₁ ± b(1 − |t|^p)^(1/p), x = c₀ + a t.
     fn boundary_point(&self, side: usize, t: f64) -> [f64; 2] {
-        let w = (1.0 - t.abs().powf(self.exponent)).max(0.0).powf(1.0 / self.exponent);
+        let w = (1.0 - t.abs().powf(self.exponent))
+            .max(0.0)
+            .powf(1.0 / self.exponent);
         let sign = if side % 2 == 0 { 1.0 } else { -1.0 };
         let [a, b] = self.semi_axes;
         let [cx, cy] = self.center;
@@ -230,7 +232,9 @@ impl FeasibleSet {
                 boxes
                     .iter()
                     .find(|f| {
-                        !(0..2).all(|d| f.lo[d].is_finite() && f.hi[d].is_finite() && f.lo[d] < f.hi[d])
+                        !(0..2).all(|d| {
+                            f.lo[d].is_finite() && f.hi[d].is_finite() && f.lo[d] < f.hi[d]
+                        })
                     })
                     .map(|f| {
                         (
@@ -324,7 +328,10 @@ mod tests {
         // within 1e-3 of (0.8 − 5.2e-5, 0.6) (the flank is nearly vertical there), and on it.
         let q = f.project([0.7, 0.6]);
         assert!((wall.level(q) - 1.0).abs() < 1e-9);
-        assert!((q[1] - 0.6).abs() < 1e-3 && (q[0] - 0.799_948).abs() < 1e-3, "{q:?}");
+        assert!(
+            (q[1] - 0.6).abs() < 1e-3 && (q[0] - 0.799_948).abs() < 1e-3,
+            "{q:?}"
+        );
         // Feasible points are kept; f32 projections are feasible.
         assert_eq!(f.project([0.9, 0.1]), [0.9, 0.1]);
         for p in [[0.5, 0.0], [0.7, 0.6], [-0.1, -0.9], [0.0, 4.9]] {

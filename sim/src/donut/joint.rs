@@ -14,8 +14,7 @@ use jm2d_shared::baselines::{gibbs_per_step, sequential};
 use jm2d_shared::error::PotentialError;
 use jm2d_shared::potential::pairwise;
 use jm2d_shared::{
-    Denoiser, InProcessBackend, Jm2dConfig, Jm2dSampler, Plan, PlanRequest, Potential,
-    SampleError,
+    Denoiser, InProcessBackend, Jm2dConfig, Jm2dSampler, Plan, PlanRequest, Potential, SampleError,
 };
 use serde::{Deserialize, Serialize};
 
@@ -223,7 +222,11 @@ pub fn run<D: Denoiser + ?Sized>(
     let mean_objective = if clean.is_empty() {
         f64::NAN
     } else {
-        clean.iter().map(|b| plan.log_weight[*b] * lambda).sum::<f64>() / clean.len() as f64
+        clean
+            .iter()
+            .map(|b| plan.log_weight[*b] * lambda)
+            .sum::<f64>()
+            / clean.len() as f64
     };
     Ok(JointMetrics {
         compatible: plan.feasible_unrepaired_share(),

@@ -64,8 +64,8 @@ mod tests {
             components: 24,
         };
         let ring = data.as_gmm().expect("a mixture");
-        let pair =
-            PairDenoiser::new(GmmDenoiser::new(ring.clone(), schedule.clone())).expect("unconditional");
+        let pair = PairDenoiser::new(GmmDenoiser::new(ring.clone(), schedule.clone()))
+            .expect("unconditional");
         let product = GmmDenoiser::new(crate::donut::joint_prior(&ring), schedule);
         let x = [0.3f32, -0.2, 0.5, 0.4, -0.6, 0.1, 0.0, 0.7];
         for (t, a) in [(10usize, 0.9f64), (60, 0.3)] {
