@@ -108,6 +108,9 @@ fn refinement_finds_the_closed_form_optimum_and_never_lowers_the_weight() {
         n_k: 16,
         k_levels: Some(100),
         k_beta_end: 0.02,
+        // The released schedule's noise is weak (ᾱk ≥ 0.37): without p0's box a bad start far
+        // from the feasible half-line is never left; clipped candidates stay within reach.
+        clip_k: Some(1.0),
         repair: false,
         ..Jm2dConfig::default()
     };
@@ -120,7 +123,7 @@ fn refinement_finds_the_closed_form_optimum_and_never_lowers_the_weight() {
         let (k1, lw1, _) = mbd_given_x(&Bowl, &x, &refined, seed).expect("mbd");
         assert!(
             lw1.is_finite(),
-            "seed {seed}: refinement found no feasible k"
+            "seed {seed}: refinement found no feasible k ({k0:?} {lw0} → {k1:?})"
         );
         assert!(lw1 >= lw0 || !lw0.is_finite(), "seed {seed}: {lw1} < {lw0}");
         // 10 rounds × 512 draws down to std 0.01: within 0.01 of k* (ℓ ≥ −0.01).
