@@ -112,8 +112,11 @@ fn every_joint_method_runs_on_the_released_task_and_jm2d_is_most_compatible() {
         assert!(r.ood <= 0.05, "{}: OOD {}", m.name(), r.ood);
         compat.push(r.compatible);
     }
-    // Deterministic (fixed seed); measured at this size (cargo test -p jm2d-sim --test donut):
-    // see the assertion message.
+    // Deterministic (fixed seed); printed with `-- --nocapture`.
+    eprintln!(
+        "compatible: sequential {} gibbs {} jm2d {}",
+        compat[0], compat[1], compat[2]
+    );
     assert!(
         compat[2] > compat[1] && compat[2] > compat[0],
         "sequential {} gibbs {} jm2d {}",

@@ -502,13 +502,13 @@ fn constrained_panel(
     p.points
         .extend(background.iter().map(|q| (q[0], q[1], GRAY, 2)));
     match &scn.feasible {
-        FeasibleSet::Boxes { boxes } => {
+        FeasibleSet::Boxes(boxes) => {
             for b in boxes {
                 p.rects
                     .push(((b.lo[0], b.lo[1]), (b.hi[0], b.hi[1]), GREEN));
             }
         }
-        FeasibleSet::OutsideSuperellipse { obstacle } => {
+        FeasibleSet::OutsideSuperellipse(obstacle) => {
             // The obstacle's outline (its |y| ≤ 1.1 part: the plot's window).
             let e = obstacle.exponent;
             let outline = (0..=400)

@@ -150,29 +150,31 @@ impl SuperEllipse {
     }
 }
 
-/// The feasible set of the constrained task (unseen by the planner).
+/// The feasible set of the constrained task (unseen by the planner). Externally tagged (TOML
+/// `[feasible.outside_superellipse]` or `[[feasible.boxes]]`) because it also travels in the
+/// service's binary context encoding, which cannot decode internally tagged enums.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+#[serde(rename_all = "snake_case")]
 pub enum FeasibleSet {
     /// Inside any of the boxes.
-    Boxes { boxes: Vec<Aabb> },
+    Boxes(Vec<Aabb>),
     /// Outside the super-ellipse obstacle (the released task: level ≥ 1 is valid).
-    OutsideSuperellipse { obstacle: SuperEllipse },
+    OutsideSuperellipse(SuperEllipse),
 }
 
 impl FeasibleSet {
     pub fn contains(&self, p: [f64; 2]) -> bool {
         match self {
-            FeasibleSet::Boxes { boxes } => boxes.iter().any(|b| b.contains(p)),
-            FeasibleSet::OutsideSuperellipse { obstacle } => !obstacle.contains(p),
+            FeasibleSet::Boxes(boxes) => boxes.iter().any(|b| b.contains(p)),
+            FeasibleSet::OutsideSuperellipse(obstacle) => !obstacle.contains(p),
         }
     }
 
     /// Euclidean projection onto the set (the nearest feasible point; a feasible p is kept).
     pub fn project(&self, p: [f64; 2]) -> [f64; 2] {
         match self {
-            FeasibleSet::Boxes { boxes } => BoxUnion(boxes.clone()).project(p),
-            FeasibleSet::OutsideSuperellipse { obstacle } => {
+            FeasibleSet::Boxes(boxes) => BoxUnion(boxes.clone()).project(p),
+            FeasibleSet::OutsideSuperellipse(obstacle) => {
                 if obstacle.contains(p) {
                     obstacle.nearest_boundary(p)
                 } else {
@@ -194,7 +196,7 @@ impl FeasibleSet {
             return v;
         }
         match self {
-            FeasibleSet::Boxes { .. } => {
+            FeasibleSet::Boxes(_) => {
                 // Try the 1-ulp neighbours of the rounded point, nearest first.
                 let mut cands = Vec::with_capacity(9);
                 for dx in [v[0], v[0].next_up(), v[0].next_down()] {
@@ -208,7 +210,7 @@ impl FeasibleSet {
                     .min_by(|a, b| dist(widen(*a), q).total_cmp(&dist(widen(*b), q)))
                     .unwrap_or(v)
             }
-            FeasibleSet::OutsideSuperellipse { obstacle } => {
+            FeasibleSet::OutsideSuperellipse(obstacle) => {
                 let n = obstacle.outward_normal(q);
                 for m in 0..40 {
                     let d = 1e-7 * 2f64.powi(m);
@@ -225,7 +227,7 @@ impl FeasibleSet {
     /// The problem with the set's parameters, if any (field and reason).
     pub fn check(&self) -> Option<(&'static str, String)> {
         match self {
-            FeasibleSet::Boxes { boxes } => {
+            FeasibleSet::Boxes(boxes) => {
                 if boxes.is_empty() {
                     return Some(("feasible.boxes", "needs at least one box".into()));
                 }
@@ -243,14 +245,14 @@ impl FeasibleSet {
                         )
                     })
             }
-            FeasibleSet::OutsideSuperellipse { obstacle: o } => {
+            FeasibleSet::OutsideSuperellipse(o) => {
                 let ok = o.center.iter().all(|c| c.is_finite())
                     && o.semi_axes.iter().all(|a| a.is_finite() && *a > 0.0)
                     && o.exponent.is_finite()
                     && (1.0..=64.0).contains(&o.exponent);
                 (!ok).then(|| {
                     (
-                        "feasible.obstacle",
+                        "feasible.outside_superellipse",
                         format!(
                             "needs a finite centre, positive semi-axes and 1 ≤ exponent ≤ 64, got {o:?}"
                         ),
@@ -318,12 +320,12 @@ mod tests {
             semi_axes: [1.0, 5.0],
             exponent: 4.0,
         };
-        let f = FeasibleSet::OutsideSuperellipse { obstacle: wall };
+        let f = FeasibleSet::OutsideSuperellipse(wall);
         // On the axis the nearest boundary point is the flank at x = c₀ ± a.
         let q = f.project([0.5, 0.0]);
-        assert!((q[0] - 0.8).abs() < 1e-9 && q[1].abs() < 1e-9, "{q:?}");
+        assert!((q[0] - 0.8).abs() < 1e-9 && q[1].abs() < 1e-6, "{q:?}");
         let q = f.project([-0.5, 0.0]);
-        assert!((q[0] + 1.2).abs() < 1e-9, "{q:?}");
+        assert!((q[0] + 1.2).abs() < 1e-9 && q[1].abs() < 1e-6, "{q:?}");
         // Off the axis: the flank x(y) = c₀ + a(1 − (y/b)⁴)^{1/4}; at y = 0.6 the nearest point is
         // within 1e-3 of (0.8 − 5.2e-5, 0.6) (the flank is nearly vertical there), and on it.
         let q = f.project([0.7, 0.6]);

@@ -20,9 +20,10 @@ use serde::{Deserialize, Serialize};
 
 use super::geometry::{Disc, dist};
 
-/// How k ∈ [−1, 1]² becomes a point of the plane.
+/// How k ∈ [−1, 1]² becomes a point of the plane. Externally tagged (TOML `k_map = "identity"` or
+/// `k_map = { polar = { radius = 0.6 } }`): it travels in the service's binary context encoding.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+#[serde(rename_all = "snake_case", deny_unknown_fields)]
 pub enum KMap {
     /// q = k.
     Identity,

@@ -157,7 +157,7 @@ mod tests {
         let c = ConstrainedScenario::default_scenario();
         assert!(!c.feasible.contains([0.0, 0.7]) && c.feasible.contains([0.9, 0.1]));
         let rc: ConstrainedScenario = parse(RING_CONSTRAINED, "ring_constrained.toml").expect("ok");
-        assert!(matches!(rc.feasible, FeasibleSet::Boxes { ref boxes } if boxes.len() == 2));
+        assert!(matches!(rc.feasible, FeasibleSet::Boxes(ref boxes) if boxes.len() == 2));
         let rj: JointScenario = parse(RING_JOINT, "ring_joint.toml").expect("ok");
         assert_eq!(rj.joint.lambda, 1.0);
     }
@@ -183,6 +183,6 @@ mod tests {
         let e = parse::<ConstrainedScenario>(&bad, "x.toml")
             .unwrap_err()
             .to_string();
-        assert!(e.contains("feasible.obstacle"), "{e}");
+        assert!(e.contains("feasible.outside_superellipse"), "{e}");
     }
 }
