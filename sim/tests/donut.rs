@@ -57,9 +57,11 @@ fn joint_potential_closed_forms() {
 
 fn small_settings() -> JointSettings {
     let jm2d = Jm2dConfig {
-        steps: 15,
-        n_chains: 16,
-        n_k: 16,
+        // Ten outer levels, the nested chains on the planner's full 100-level grid.
+        steps: 10,
+        inner_substeps: 10,
+        n_chains: 32,
+        n_k: 32,
         k_levels: Some(100),
         k_beta_end: 0.02,
         clip_k: Some(1.0),
@@ -109,10 +111,13 @@ fn every_joint_method_runs_on_the_released_task_and_jm2d_is_most_compatible() {
             );
             assert!(k[0].abs() <= 1.0 && k[1].abs() <= 1.0, "{k:?}");
         }
-        assert!(r.ood <= 0.05, "{}: OOD {}", m.name(), r.ood);
+        // The planner alone walks only the 10 outer levels (a coarse DDPM: a few points land
+        // off the annulus); JM2D's and Gibbs' x come from the full-grid chains.
+        let ood_limit = if m == JointMethod::Sequential { 0.15 } else { 0.05 };
+        assert!(r.ood <= ood_limit, "{}: OOD {}", m.name(), r.ood);
         compat.push(r.compatible);
     }
-    // Deterministic (fixed seed); printed with `-- --nocapture`.
+    // Deterministic (fixed seed); printed with `-- --nocapture`: measured 0 / 0.125 / 0.375.
     eprintln!(
         "compatible: sequential {} gibbs {} jm2d {}",
         compat[0], compat[1], compat[2]
