@@ -113,7 +113,11 @@ fn every_joint_method_runs_on_the_released_task_and_jm2d_is_most_compatible() {
         }
         // The planner alone walks only the 10 outer levels (a coarse DDPM: a few points land
         // off the annulus); JM2D's and Gibbs' x come from the full-grid chains.
-        let ood_limit = if m == JointMethod::Sequential { 0.15 } else { 0.05 };
+        let ood_limit = if m == JointMethod::Sequential {
+            0.15
+        } else {
+            0.05
+        };
         assert!(r.ood <= ood_limit, "{}: OOD {}", m.name(), r.ood);
         compat.push(r.compatible);
     }

@@ -97,7 +97,7 @@ impl SuperEllipse {
         let w = (1.0 - t.abs().powf(self.exponent))
             .max(0.0)
             .powf(1.0 / self.exponent);
-        let sign = if side % 2 == 0 { 1.0 } else { -1.0 };
+        let sign = if side.is_multiple_of(2) { 1.0 } else { -1.0 };
         let [a, b] = self.semi_axes;
         let [cx, cy] = self.center;
         if side < 2 {

@@ -201,12 +201,12 @@ fn evaluate(
                 r.config.clone(),
                 std::time::Duration::from_secs(300),
             ))),
-            _ => EvalSource::InProcess(InProcessSource {
+            _ => EvalSource::InProcess(Box::new(InProcessSource {
                 method,
                 model,
                 config: r.config.clone(),
                 gibbs_rounds: a.gibbs_rounds,
-            }),
+            })),
         },
         &|| pb.inc(1),
     )?;
@@ -232,7 +232,8 @@ fn evaluate(
 
 /// Where an episode's plans come from: in-process, or JM2D through the service.
 enum EvalSource<'a> {
-    InProcess(InProcessSource<'a>),
+    // Boxed like the service variant: a sampler configuration makes it a few hundred bytes.
+    InProcess(Box<InProcessSource<'a>>),
     Service(Box<ServiceSource>),
 }
 
