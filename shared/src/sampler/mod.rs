@@ -514,6 +514,7 @@ impl<B: StepBackend> Jm2dSampler<B> {
         let (xd, kd, bsz) = (self.backend.x_dim(), self.backend.k_dim(), req.particles);
         let spec = self.chain_spec();
 
+        // 1. y_I ~ N(0, I).
         let mut y = JointState::initialise(req.seed, self.config.steps, bsz, xd, kd);
         let mut bufs = StepBuffers::new(&self.config, bsz, xd, kd);
         let mut est = Estimates::new(bsz, xd, kd);
@@ -524,6 +525,7 @@ impl<B: StepBackend> Jm2dSampler<B> {
                 seed: req.seed,
                 level: i,
             };
+            // 2. x̄0, k̄0 from the weighted candidate pairs; 3. and 4. one reverse step of each.
             self.estimate(&spec, at, &y, &req.cond, &mut bufs, &mut est)?;
             let x_levels = Levels {
                 alpha: self.x_schedule.alpha(i),
@@ -533,6 +535,7 @@ impl<B: StepBackend> Jm2dSampler<B> {
             step_k(self.k_schedule.alpha(i - 1), &mut y.k, &est.k_bar);
             diagnostics.push(StepDiagnostics::of(i, &est.reduced));
         }
+        // 5. k for the returned plans.
         if let Some(r) = self.config.k_refine {
             refine_k(
                 &mut self.backend,
@@ -544,6 +547,7 @@ impl<B: StepBackend> Jm2dSampler<B> {
                 &mut y.k,
             )?;
         }
+        // 6. The final check, and a reported repair where V = 0.
         let mut log_weight = self.final_log_weights(&y)?;
         let mut repair = vec![RepairKind::None; bsz];
         if self.config.repair {

@@ -330,7 +330,7 @@ pub fn run(args: DonutArgs) -> anyhow::Result<()> {
             );
             results.insert(
                 method.name().into(),
-                json!({"compatible": m.compatible, "repaired": m.repaired, "ood": m.ood, "admissible": m.admissible,
+                json!({"compatible": m.compatible, "repaired": m.repaired, "ood": m.ood, "admissible": m.admissible, "fallback": m.fallback,
                        "mean_objective": finite_or_null(m.mean_objective), "wall_s": wall}),
             );
             rows.push((
@@ -396,7 +396,7 @@ pub fn run(args: DonutArgs) -> anyhow::Result<()> {
         out.insert(
             "constrained".into(),
             json!({
-                "jm2d": {"ca": jm2d.ca, "repaired": jm2d.repaired, "df": jm2d.df, "ood": jm2d.ood, "wall_s": jm2d_s},
+                "jm2d": {"ca": jm2d.ca, "repaired": jm2d.repaired, "df": jm2d.df, "ood": jm2d.ood, "fallback": jm2d.fallback, "wall_s": jm2d_s},
                 "projection": {"ca": proj.ca, "df": proj.df, "ood": proj.ood, "wall_s": proj_s},
             }),
         );

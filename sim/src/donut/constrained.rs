@@ -74,6 +74,9 @@ pub struct ConstrainedMetrics {
     pub df: f64,
     /// Share of samples out of the data's support.
     pub ood: f64,
+    /// Share of (level, sample) steps in which every candidate was infeasible, so the step fell
+    /// back to the planner's own estimate (JM2D only).
+    pub fallback: f64,
     #[serde(skip)]
     pub samples: Vec<[f64; 2]>,
 }
@@ -91,6 +94,7 @@ fn metrics(
         repaired: repaired as f64 / n,
         df: chamfer(&samples, reference),
         ood: samples.iter().filter(|p| data.is_ood(**p)).count() as f64 / n,
+        fallback: 0.0,
         samples,
     }
 }
@@ -150,13 +154,22 @@ pub fn run_jm2d<D: Denoiser + ?Sized>(
     let plan = jm2d_shared::baselines::conditional(denoiser, &potential, config, &req)?;
     let unrepaired = (plan.feasible_unrepaired_share() * samples as f64).round() as usize;
     let repaired = (plan.repaired_share() * samples as f64).round() as usize;
-    Ok(metrics(
-        rows_to_points(&plan.x),
-        unrepaired,
-        repaired,
-        task.data,
-        task.reference,
-    ))
+    let fallback = plan
+        .steps
+        .iter()
+        .map(|s| s.fallback_particles)
+        .sum::<usize>() as f64
+        / (plan.steps.len() * samples).max(1) as f64;
+    Ok(ConstrainedMetrics {
+        fallback,
+        ..metrics(
+            rows_to_points(&plan.x),
+            unrepaired,
+            repaired,
+            task.data,
+            task.reference,
+        )
+    })
 }
 
 /// Runs the projection baseline with the same I, η and clipping as `config`.

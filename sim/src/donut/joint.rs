@@ -165,6 +165,9 @@ pub struct JointMetrics {
     /// Share of plans for which some k (on a 101 × 101 lattice) is compatible: the ceiling of
     /// `compatible` given the plans.
     pub admissible: f64,
+    /// Share of (level, sample) steps in which every candidate pair was infeasible (JM2D; Gibbs:
+    /// its x | k step; 0 for sequential, whose x ignores the module).
+    pub fallback: f64,
     /// Mean objective −J over the compatible pairs without repair (triangle perimeter or path
     /// length; NaN if there is none).
     pub mean_objective: f64,
@@ -229,7 +232,14 @@ pub fn run<D: Denoiser + ?Sized>(
             .sum::<f64>()
             / clean.len() as f64
     };
+    let fallback = plan
+        .steps
+        .iter()
+        .map(|s| s.fallback_particles)
+        .sum::<usize>() as f64
+        / (plan.steps.len() * plan.particles()).max(1) as f64;
     Ok(JointMetrics {
+        fallback,
         compatible: plan.feasible_unrepaired_share(),
         repaired: plan.repaired_share(),
         ood,
