@@ -114,6 +114,10 @@ pub struct DonutArgs {
     /// paper protocol, that is 1: the chains walk the outer levels, as in Alg. 2).
     #[arg(long)]
     inner_substeps: Option<usize>,
+    /// η of JM2D's outer update in x, both experiments (1 = DDPM, as the released code; 0 =
+    /// deterministic DDIM).
+    #[arg(long, default_value_t = 1.0)]
+    eta: f64,
     /// Training steps T of the planner's cosine schedule (the exact denoisers use it too).
     #[arg(long, default_value_t = 100)]
     train_steps: usize,
@@ -273,8 +277,14 @@ pub fn run(args: DonutArgs) -> anyhow::Result<()> {
         None => JointScenario::default_scenario(),
     };
     let s = Settings::of(&args);
-    let joint_cfg = s.joint_config();
-    let c_cfg = s.constrained_config();
+    let joint_cfg = Jm2dConfig {
+        eta: args.eta,
+        ..s.joint_config()
+    };
+    let c_cfg = Jm2dConfig {
+        eta: args.eta,
+        ..s.constrained_config()
+    };
     joint_cfg.validate()?;
     c_cfg.validate()?;
     anyhow::ensure!(
@@ -430,6 +440,7 @@ pub fn run(args: DonutArgs) -> anyhow::Result<()> {
             "k_schedule": {"levels": joint_cfg.k_levels, "beta_start": joint_cfg.k_beta_start,
                            "beta_end": joint_cfg.k_beta_end, "clip_k": joint_cfg.clip_k},
             "train_steps": args.train_steps,
+            "eta": args.eta,
             "model": model_name,
             "threads": rayon::current_num_threads(),
         }),
