@@ -67,9 +67,11 @@ pub struct ServiceConfig {
     pub max_requests_per_client: usize,
     /// Defaults of a request that brings no sampler config. `chain_block` sets the job size.
     pub sampler: Jm2dConfig,
-    /// Denoiser workers. Default: `{exe} denoiser-worker` (add `--model <file>`).
+    /// Denoiser workers. Default: one per core ([`default_denoisers`]), `{exe} denoiser-worker`
+    /// (add `--model <file>`).
     pub denoiser: PoolConfig,
-    /// Potential evaluators. Default: `{exe} demo-evaluator` (the built-in test potential).
+    /// Potential evaluators. Default: one per two cores ([`default_evaluators`]),
+    /// `{exe} demo-evaluator` (the built-in test potential).
     pub evaluator: PoolConfig,
     pub limits: Limits,
     /// A job running longer than this is presumed hung: its worker is killed and restarted and
@@ -90,11 +92,11 @@ impl Default for ServiceConfig {
             max_requests_per_client: 4,
             sampler: Jm2dConfig::default(),
             denoiser: PoolConfig {
-                workers: 1,
+                workers: default_denoisers(),
                 command: vec!["{exe}".into(), "denoiser-worker".into()],
             },
             evaluator: PoolConfig {
-                workers: 1,
+                workers: default_evaluators(),
                 command: vec!["{exe}".into(), "demo-evaluator".into()],
             },
             limits: Limits::default(),
@@ -103,6 +105,22 @@ impl Default for ServiceConfig {
             worker_start_timeout_ms: 30_000,
         }
     }
+}
+
+/// The machine's available parallelism (1 if unknown).
+pub fn available_cores() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
+/// Default denoiser pool: one worker per core (denoising is the bulk of a plan's compute).
+pub fn default_denoisers() -> usize {
+    available_cores()
+}
+
+/// Default evaluator pool: one worker per two cores, at least one (pair scoring is lighter and
+/// runs interleaved with denoising on the same cores).
+pub fn default_evaluators() -> usize {
+    (available_cores() / 2).max(1)
 }
 
 impl Default for PoolConfig {

@@ -97,6 +97,27 @@ pub struct StatusReport {
     /// The `[sampler]` defaults a request with `config: None` runs with.
     #[serde(with = "json_inside")]
     pub default_config: Option<Jm2dConfig>,
+    /// Where the answered plans' time went (summed since the service started).
+    pub stages: StageTotals,
+}
+
+/// Where the answered plans' time went, summed over `plans` plans, in µs: divide by `plans` for
+/// one plan's breakdown. The five stages add up to `total_us`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct StageTotals {
+    pub plans: u64,
+    /// A step's (or check's) work reached the dispatcher → its first job was sent.
+    pub queue_wait_us: u64,
+    /// First chain job sent → the last chain block's x̂0 rows back.
+    pub denoise_us: u64,
+    /// Last x̂0 rows back (or, without chains, first pair job sent) → the last log-weights back.
+    pub evaluate_us: u64,
+    /// The sampler thread's own compute: weights, resampling, model-based candidates, outer steps.
+    pub reduce_us: u64,
+    /// The rest of the time the sampler thread waited on its works: channels, wake-ups, copies.
+    pub ipc_wait_us: u64,
+    /// Sampling time of the plans (from the sampler thread taking the request to its reply).
+    pub total_us: u64,
 }
 
 /// What the service answers.

@@ -14,7 +14,7 @@ use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
-use jm2d_shared::chain::{ChainJob, ChainScratch, ChainSpec, run_chain_job};
+use jm2d_shared::chain::{ChainRows, ChainScratch, ChainSpec, run_chain_rows};
 use jm2d_shared::{Denoiser, Potential, PotentialError, SamplingSchedule};
 use thiserror::Error;
 use tracing::{debug, info, info_span, warn};
@@ -470,6 +470,7 @@ impl<D: Denoiser + ?Sized> DenoiserWorker<D> {
         let max_values = (max_bytes / 4) as u64;
         let layout = match ChainLayout::checked(
             h.levels,
+            h.x_rows,
             h.x_dim,
             h.cond_dim,
             max_values,
@@ -540,21 +541,47 @@ impl<D: Denoiser + ?Sized> DenoiserWorker<D> {
         spec.eta = h.eta;
         spec.stride = h.stride as usize;
         spec.clip = (h.has_clip != 0).then_some(h.clip);
-        let job = ChainJob {
+        if h.n_chains == 0 || h.chain_begin >= h.n_chains || h.n_chains > max_values {
+            return fail(
+                ReplyStatus::Rejected,
+                format!(
+                    "`chain_begin` {} is not a chain of the {} per particle",
+                    h.chain_begin, h.n_chains
+                ),
+            );
+        }
+        let n = h.n_chains as usize;
+        let Some(first) = (h.particle as usize)
+            .checked_mul(n)
+            .and_then(|f| f.checked_add(h.chain_begin as usize))
+        else {
+            return fail(ReplyStatus::Rejected, "`particle` out of range".into());
+        };
+        let rows = ChainRows {
             seed: h.seed,
             step: h.step as usize,
-            particle: h.particle as usize,
-            chain_begin: h.chain_begin as usize,
-            chain_count: h.chain_count as usize,
+            n_chains: n,
+            first,
+            count: h.chain_count as usize,
         };
+        if rows.particles().max(1) as u64 != h.x_rows.max(1) {
+            return fail(
+                ReplyStatus::Rejected,
+                format!(
+                    "`x_rows` {}: the job's rows touch {} particles",
+                    h.x_rows,
+                    rows.particles()
+                ),
+            );
+        }
         let mut resp = req
-            .loan_slice(job.chain_count * xd)
+            .loan_slice(rows.count * xd)
             .map_err(ipc_err("loan x̂0 reply"))?;
         // The chains write their clean candidates straight into shared memory.
-        match run_chain_job(
+        match run_chain_rows(
             &*self.denoiser,
             spec,
-            &job,
+            &rows,
             x_start,
             cond,
             resp.payload_mut(),

@@ -4,7 +4,7 @@
 
 use std::sync::Arc;
 use std::sync::mpsc::{self, RecvTimeoutError, Sender};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
@@ -15,7 +15,7 @@ use jm2d_shared::{NoiseSchedule, SampleError};
 use thiserror::Error;
 
 use crate::dispatch::messages::{
-    EvalWork, JobFailure, ModelInfo, StepOutcome, StepWork, ToDispatcher,
+    EvalWork, JobFailure, ModelInfo, StepOutcome, StepWork, ToDispatcher, WorkStages,
 };
 
 /// Why the service backend could not produce a step (carried in [`SampleError::Backend`]).
@@ -68,6 +68,9 @@ pub struct ServiceBackend<'a> {
     deadline: Option<Instant>,
     cond: Option<Arc<Vec<f32>>>,
     buffers: (Vec<f32>, Vec<f64>),
+    /// Time spent waiting on works, and the dispatcher's stages of them.
+    waited: Duration,
+    stages: WorkStages,
 }
 
 fn backend_err(e: BackendError) -> SampleError {
@@ -98,7 +101,14 @@ impl<'a> ServiceBackend<'a> {
             deadline,
             cond: None,
             buffers: (Vec::new(), Vec::new()),
+            waited: Duration::ZERO,
+            stages: WorkStages::default(),
         }
+    }
+
+    /// Time spent waiting on works so far, and the dispatcher's stages of them.
+    pub fn waited(&self) -> (Duration, WorkStages) {
+        (self.waited, self.stages)
     }
 
     fn check_deadline(&self) -> Result<(), SampleError> {
@@ -115,6 +125,7 @@ impl<'a> ServiceBackend<'a> {
     ) -> Result<StepOutcome, SampleError> {
         self.check_deadline()?;
         let (tx, rx) = mpsc::channel();
+        let start = Instant::now();
         self.link.send(make(tx)).map_err(backend_err)?;
         let outcome = match self.deadline {
             Some(d) => rx
@@ -127,6 +138,8 @@ impl<'a> ServiceBackend<'a> {
                 .recv()
                 .map_err(|_| backend_err(BackendError::Disconnected))?,
         };
+        self.waited += start.elapsed();
+        self.stages.add(&outcome.stages);
         match &outcome.result {
             Ok(()) => Ok(outcome),
             Err(JobFailure::Deadline) => Err(backend_err(BackendError::Deadline)),

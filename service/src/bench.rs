@@ -1,69 +1,212 @@
-//! `jm2d-service bench`: plan latency in-process (`Jm2dSampler<InProcessBackend>` on a rayon pool
-//! of T threads) against through the service (D denoiser + E evaluator worker processes, T = D + E),
-//! measured side by side in one run on the same requests. The model is an exact GMM denoiser over
-//! R^x_dim and the potential the built-in demo potential, so the figures measure the service's
-//! overhead on a workload whose per-row compute is lighter than a trained network's (a
-//! conservative setting for the ratio).
+//! `jm2d-service bench`: plan latency in-process (`Jm2dSampler<InProcessBackend>` on rayon pools
+//! of 1 … T threads, the best one reported) against through the service (default pools: one
+//! denoiser per core, one evaluator per two cores, unless `--denoisers`/`--evaluators` say
+//! otherwise), measured side by side in one run on the same requests, plans compared bitwise.
+//! The potential is the built-in demo potential; the model an exact GMM denoiser over R^x_dim or
+//! `--model` (e.g. the shipped maze planner).
+//!
+//! Each row also carries the in-process plan's share of the same-run GEMM throughput
+//! (`gemm_share`: planner rows × FLOPs per row / plan time, over the rate of a 128 × 256 × 256
+//! f32 GEMM — the maze MLP's hidden-layer shape at batch 128 — run on the same number of threads
+//! in the same run), the service's stage breakdown of a plan, and the report an IPC sweep (one
+//! job round trip per payload size, [`crate::ipc_bench`]).
 
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use clap::Args;
 use hdrhistogram::Histogram;
+use jm2d_client::proto::StageTotals;
 use jm2d_client::{PlanOrder, ServiceConfig, ServiceProcess, encode_context};
+use jm2d_network::gemm::{gemm, rm, rm_mut};
 use jm2d_shared::gmm::Component;
 use jm2d_shared::schedule::ScheduleKind;
-use jm2d_shared::{Denoiser, InProcessBackend, Jm2dConfig, Jm2dSampler, PlanRequest};
+use jm2d_shared::{
+    DenoiseError, Denoiser, InProcessBackend, Jm2dConfig, Jm2dSampler, NoiseLevel, NoiseSchedule,
+    Plan, PlanRequest,
+};
 use serde::Serialize;
 
 use crate::demo::{DEMO_CONTEXT_VERSION, DemoContext, DemoPotential};
+use crate::ipc_bench::{IpcRow, SWEEP_BYTES, sweep};
 use crate::model::{GmmModelFile, load_denoiser};
 
 /// Options of `jm2d-service bench`.
 #[derive(Debug, Clone, Args)]
 pub struct BenchArgs {
-    /// Print the result as JSON (`{"rows": [...]}`) on stdout instead of a table.
+    /// Print the result as JSON (`{"rows": [...], "ipc": [...]}`) on stdout instead of tables.
     #[arg(long)]
     pub json: bool,
     /// Plans measured per setting and path (after 3 warm-up plans).
-    #[arg(long, default_value_t = 50)]
+    #[arg(long, default_value_t = 30)]
     pub plans: usize,
-    /// Denoiser worker processes D.
-    #[arg(long, default_value_t = 1)]
-    pub denoisers: usize,
-    /// Evaluator worker processes E (the in-process pool gets D + E threads).
-    #[arg(long, default_value_t = 1)]
-    pub evaluators: usize,
-    /// Width of a plan row x.
+    /// Denoiser worker processes D (default: one per core).
+    #[arg(long)]
+    pub denoisers: Option<usize>,
+    /// Evaluator worker processes E (default: one per two cores, at least one).
+    #[arg(long)]
+    pub evaluators: Option<usize>,
+    /// In-process thread counts tried: 1 ..= this (default: the available parallelism).
+    #[arg(long)]
+    pub max_threads: Option<usize>,
+    /// Width of a plan row x (GMM model only).
     #[arg(long, default_value_t = 64)]
     pub x_dim: usize,
-    /// Chains per job (`chain_block`) in both paths.
-    #[arg(long, default_value_t = 16)]
-    pub chain_block: usize,
-    /// Only run the setting with this name ("paper" or "small").
+    /// Largest rows per job / forward batch (`chain_block`) in both paths (default: the
+    /// sampler's default).
+    #[arg(long)]
+    pub chain_block: Option<usize>,
+    /// Only run the setting with this name ("paper", "pointmaze" or "small").
     #[arg(long)]
     pub only: Option<String>,
     /// Denoiser model file (e.g. `models/maze.safetensors`); default: an exact GMM over
     /// R^`x-dim`. The condition is all zeros (latency does not depend on its value).
     #[arg(long)]
     pub model: Option<PathBuf>,
+    /// Round trips per payload size of the IPC sweep (0: skip the sweep).
+    #[arg(long, default_value_t = 500)]
+    pub ipc_rounds: usize,
+}
+
+/// One plan thread count of the in-process path.
+#[derive(Debug, Clone, Serialize)]
+pub struct ThreadsRow {
+    pub threads: usize,
+    pub ms_p50: f64,
+    pub ms_p99: f64,
+}
+
+/// A plan's stage breakdown through the service, ms per plan (the stages add up to `total_ms`).
+#[derive(Debug, Clone, Serialize)]
+pub struct StagesRow {
+    pub queue_wait_ms: f64,
+    pub denoise_ms: f64,
+    pub evaluate_ms: f64,
+    pub reduce_ms: f64,
+    pub ipc_wait_ms: f64,
+    pub total_ms: f64,
+}
+
+impl StagesRow {
+    fn per_plan(after: &StageTotals, before: &StageTotals) -> Option<Self> {
+        let plans = after.plans.checked_sub(before.plans).filter(|p| *p > 0)? as f64;
+        let ms = |a: u64, b: u64| a.saturating_sub(b) as f64 / 1e3 / plans;
+        Some(Self {
+            queue_wait_ms: ms(after.queue_wait_us, before.queue_wait_us),
+            denoise_ms: ms(after.denoise_us, before.denoise_us),
+            evaluate_ms: ms(after.evaluate_us, before.evaluate_us),
+            reduce_ms: ms(after.reduce_us, before.reduce_us),
+            ipc_wait_ms: ms(after.ipc_wait_us, before.ipc_wait_us),
+            total_ms: ms(after.total_us, before.total_us),
+        })
+    }
 }
 
 /// One row of the result table.
 #[derive(Debug, Clone, Serialize)]
 pub struct BenchRow {
     pub setting: String,
+    pub steps: usize,
+    pub n_chains: usize,
+    pub n_k: usize,
+    pub chain_block: usize,
+    /// p50 of the best in-process thread count.
     pub inproc_ms_p50: f64,
-    pub service_ms_p50: f64,
-    pub ratio_p50: f64,
     pub inproc_ms_p99: f64,
+    pub inproc_best_threads: usize,
+    pub inproc: Vec<ThreadsRow>,
+    pub denoisers: usize,
+    pub evaluators: usize,
+    pub service_ms_p50: f64,
     pub service_ms_p99: f64,
+    /// service p50 / best in-process p50.
+    pub ratio_p50: f64,
+    /// Plans bitwise identical to in-process (of `compared`).
+    pub identical: usize,
+    pub compared: usize,
+    /// Planner rows (ε-network evaluations) of one plan.
+    pub planner_rows: u64,
+    /// FLOPs of one plan's forwards (null for a model whose cost is not known, e.g. a GMM).
+    pub plan_gflop: Option<f64>,
+    /// Same-run GEMM rate on `inproc_best_threads` threads.
+    pub gemm_gflops: f64,
+    /// Best in-process plan's FLOP rate / `gemm_gflops`.
+    pub gemm_share: Option<f64>,
+    pub stages: Option<StagesRow>,
 }
 
 #[derive(Debug, Clone, Serialize)]
 pub struct BenchReport {
     pub rows: Vec<BenchRow>,
+    pub ipc: Vec<IpcRow>,
+}
+
+/// Counts the rows the sampler sends through the denoiser.
+struct Counting<'a> {
+    inner: &'a dyn Denoiser,
+    rows: AtomicU64,
+}
+
+impl Denoiser for Counting<'_> {
+    fn x_dim(&self) -> usize {
+        self.inner.x_dim()
+    }
+    fn cond_dim(&self) -> usize {
+        self.inner.cond_dim()
+    }
+    fn train_schedule(&self) -> &NoiseSchedule {
+        self.inner.train_schedule()
+    }
+    fn predict_eps(
+        &self,
+        level: NoiseLevel,
+        x: &[f32],
+        cond: &[f32],
+        eps: &mut [f32],
+    ) -> Result<(), DenoiseError> {
+        let xd = self.inner.x_dim().max(1);
+        self.rows
+            .fetch_add((x.len() / xd) as u64, Ordering::Relaxed);
+        self.inner.predict_eps(level, x, cond, eps)
+    }
+}
+
+/// FLOP/s of a 128 × 256 × 256 f32 GEMM (`Par::Seq`) run on `threads` threads at once for `min`.
+fn gemm_rate(threads: usize, min: Duration) -> anyhow::Result<f64> {
+    let (m, k, n) = (128usize, 256usize, 256usize);
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .context("rayon pool")?;
+    let calls: Vec<(u64, f64)> = pool.broadcast(|_| {
+        let a: Vec<f32> = (0..m * k)
+            .map(|i| ((i % 89) as f32 - 44.0) * 1e-2)
+            .collect();
+        let w: Vec<f32> = (0..n * k)
+            .map(|i| ((i % 97) as f32 - 48.0) * 1e-3)
+            .collect();
+        let mut y = vec![0.0f32; m * n];
+        let mut run = || {
+            gemm(
+                rm_mut(&mut y, m, n),
+                false,
+                rm(&a, m, k),
+                rm(&w, n, k).transpose(),
+            )
+        };
+        run();
+        let start = Instant::now();
+        let mut c = 0u64;
+        while start.elapsed() < min {
+            run();
+            c += 1;
+        }
+        (c, start.elapsed().as_secs_f64())
+    });
+    let flop = 2.0 * (m * k * n) as f64;
+    Ok(calls.iter().map(|(c, s)| *c as f64 * flop / s).sum())
 }
 
 fn gmm_model(x_dim: usize) -> GmmModelFile {
@@ -92,22 +235,29 @@ fn context(x_dim: usize) -> DemoContext {
     }
 }
 
-fn quantiles(h: &Histogram<u64>) -> (f64, f64) {
-    (
-        h.value_at_quantile(0.5) as f64 / 1e3,
-        h.value_at_quantile(0.99) as f64 / 1e3,
-    )
+fn ms(h: &Histogram<u64>, q: f64) -> f64 {
+    h.value_at_quantile(q) as f64 / 1e3
 }
 
-/// Runs both settings and prints the table (or JSON).
+/// Runs the settings (and the IPC sweep) and prints the tables (or JSON).
 pub fn run_bench(args: &BenchArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.plans >= 1, "`--plans` must be at least 1");
-    let threads = args.denoisers + args.evaluators;
+    let defaults = ServiceConfig::default();
+    let denoisers = args.denoisers.unwrap_or(defaults.denoiser.workers);
+    let evaluators = args.evaluators.unwrap_or(defaults.evaluator.workers);
+    let max_threads = args
+        .max_threads
+        .unwrap_or_else(jm2d_client::config::available_cores)
+        .max(1);
+    let chain_block = args
+        .chain_block
+        .unwrap_or(Jm2dConfig::default().chain_block);
     let settings = [
         ("paper", 25usize, 128usize, 128usize),
+        ("pointmaze", 10, 16, 128),
         ("small", 10, 16, 16),
     ];
-    let (model_path, temp_model) = match &args.model {
+    let (model_path, flops_per_row) = match &args.model {
         Some(p) => {
             // A private copy: both paths must serve the same bytes even if the file is replaced
             // (e.g. retrained) while the benchmark runs.
@@ -116,7 +266,16 @@ pub fn run_bench(args: &BenchArgs) -> anyhow::Result<()> {
                 std::env::temp_dir().join(format!("jm2d-bench-model-{}.{ext}", std::process::id()));
             std::fs::copy(p, &copy).with_context(|| p.display().to_string())?;
             eprintln!("benchmarking a copy of {}", p.display());
-            (copy, true)
+            let flops = if ext == "safetensors" {
+                Some(
+                    jm2d_network::load_denoiser(&copy)
+                        .with_context(|| p.display().to_string())?
+                        .serve_flops_per_row(),
+                )
+            } else {
+                None
+            };
+            (copy, flops)
         }
         None => {
             let p =
@@ -127,10 +286,103 @@ pub fn run_bench(args: &BenchArgs) -> anyhow::Result<()> {
                     .to_toml()
                     .map_err(anyhow::Error::msg)?,
             )?;
-            (p, true)
+            (p, None)
         }
     };
-    let denoiser = load_denoiser(&model_path)?;
+    let result = bench_settings(
+        args,
+        &settings,
+        &model_path,
+        flops_per_row,
+        (denoisers, evaluators, max_threads, chain_block),
+    );
+    let _ = std::fs::remove_file(&model_path);
+    let rows = result?;
+    let ipc = if args.ipc_rounds > 0 {
+        sweep(&std::env::current_exe()?, &SWEEP_BYTES, args.ipc_rounds)?
+    } else {
+        Vec::new()
+    };
+    let report = BenchReport { rows, ipc };
+    if args.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        print_tables(&report);
+    }
+    Ok(())
+}
+
+fn print_tables(report: &BenchReport) {
+    println!(
+        "{:<10} {:>9} {:>5} {:>10} {:>7} {:>10} {:>7} {:>9} {:>10} {:>8}",
+        "setting",
+        "inproc ms",
+        "T",
+        "service ms",
+        "D+E",
+        "ratio p50",
+        "same",
+        "rows",
+        "GEMM GF/s",
+        "share"
+    );
+    for r in &report.rows {
+        println!(
+            "{:<10} {:>9.2} {:>5} {:>10.2} {:>7} {:>10.3} {:>7} {:>9} {:>10.1} {:>8}",
+            r.setting,
+            r.inproc_ms_p50,
+            r.inproc_best_threads,
+            r.service_ms_p50,
+            format!("{}+{}", r.denoisers, r.evaluators),
+            r.ratio_p50,
+            format!("{}/{}", r.identical, r.compared),
+            r.planner_rows,
+            r.gemm_gflops,
+            r.gemm_share.map_or("-".into(), |s| format!("{s:.3}"))
+        );
+    }
+    println!();
+    println!(
+        "{:<10} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10}",
+        "stages ms", "queue", "denoise", "evaluate", "reduce", "ipc wait", "total"
+    );
+    for r in &report.rows {
+        if let Some(s) = &r.stages {
+            println!(
+                "{:<10} {:>10.2} {:>10.2} {:>10.2} {:>10.2} {:>10.2} {:>10.2}",
+                r.setting,
+                s.queue_wait_ms,
+                s.denoise_ms,
+                s.evaluate_ms,
+                s.reduce_ms,
+                s.ipc_wait_ms,
+                s.total_ms
+            );
+        }
+    }
+    if !report.ipc.is_empty() {
+        println!();
+        println!(
+            "{:>14} {:>10} {:>10} {:>12}",
+            "payload bytes", "p50 µs", "p99 µs", "fill p50 µs"
+        );
+        for r in &report.ipc {
+            println!(
+                "{:>14} {:>10.1} {:>10.1} {:>12.1}",
+                r.payload_bytes, r.p50_us, r.p99_us, r.fill_p50_us
+            );
+        }
+    }
+}
+
+fn bench_settings(
+    args: &BenchArgs,
+    settings: &[(&str, usize, usize, usize)],
+    model_path: &std::path::Path,
+    flops_per_row: Option<f64>,
+    (denoisers, evaluators, max_threads, chain_block): (usize, usize, usize, usize),
+) -> anyhow::Result<Vec<BenchRow>> {
+    let denoiser = load_denoiser(model_path)?;
     let (x_dim, cond_dim) = (denoiser.x_dim(), denoiser.cond_dim());
     eprintln!(
         "model {}: x_dim {x_dim}, cond_dim {cond_dim}",
@@ -139,13 +391,10 @@ pub fn run_bench(args: &BenchArgs) -> anyhow::Result<()> {
     let ctx = context(x_dim);
     let ctx_bytes = encode_context(DEMO_CONTEXT_VERSION, &ctx)?;
     let potential = DemoPotential { ctx };
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(threads)
-        .build()
-        .context("rayon pool")?;
     let exe = std::env::current_exe()?;
     let mut rows = Vec::new();
-    for (name, steps, n, nk) in settings {
+    let mut gemm_by_threads: Vec<Option<f64>> = vec![None; max_threads + 1];
+    for &(name, steps, n, nk) in settings {
         if args.only.as_deref().is_some_and(|o| o != name) {
             continue;
         }
@@ -153,7 +402,7 @@ pub fn run_bench(args: &BenchArgs) -> anyhow::Result<()> {
             steps,
             n_chains: n,
             n_k: nk,
-            chain_block: args.chain_block,
+            chain_block,
             ..Jm2dConfig::default()
         };
         let request = |seed: u64| PlanRequest {
@@ -161,27 +410,58 @@ pub fn run_bench(args: &BenchArgs) -> anyhow::Result<()> {
             particles: 1,
             cond: vec![0.0; cond_dim],
         };
-        // In-process.
-        let mut inproc = Histogram::<u64>::new(3)?;
-        let mut inproc_plans = Vec::new();
-        let backend = InProcessBackend::new(&*denoiser, &potential, cfg.chain_block);
-        let mut sampler = Jm2dSampler::new(backend, cfg.clone())?;
-        for i in 0..args.plans + 3 {
-            let t = Instant::now();
-            let plan = pool.install(|| sampler.sample(&request(i as u64)))?;
-            let us = t.elapsed().as_micros() as u64;
-            if i >= 3 {
-                inproc.record(us.max(1))?;
+        // In-process, every thread count; the plans of every count must agree.
+        let counting = Counting {
+            inner: &*denoiser,
+            rows: AtomicU64::new(0),
+        };
+        let mut inproc = Vec::new();
+        let mut best: Option<(usize, Histogram<u64>)> = None;
+        let mut inproc_plans: Vec<Plan> = Vec::new();
+        for threads in 1..=max_threads {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .context("rayon pool")?;
+            let backend = InProcessBackend::new(&counting, &potential, cfg.chain_block);
+            let mut sampler = Jm2dSampler::new(backend, cfg.clone())?;
+            let mut h = Histogram::<u64>::new(3)?;
+            for i in 0..args.plans + 3 {
+                counting.rows.store(0, Ordering::Relaxed);
+                let t = Instant::now();
+                let plan = pool.install(|| sampler.sample(&request(i as u64)))?;
+                let us = t.elapsed().as_micros() as u64;
+                if i >= 3 {
+                    h.record(us.max(1))?;
+                }
+                match inproc_plans.get(i) {
+                    None => inproc_plans.push(plan),
+                    Some(p) => anyhow::ensure!(
+                        *p == plan,
+                        "{name}: the in-process plan of seed {i} differs between thread counts"
+                    ),
+                }
             }
-            inproc_plans.push(plan);
+            inproc.push(ThreadsRow {
+                threads,
+                ms_p50: ms(&h, 0.5),
+                ms_p99: ms(&h, 0.99),
+            });
+            if best.as_ref().is_none_or(|(_, b)| ms(&h, 0.5) < ms(b, 0.5)) {
+                best = Some((threads, h));
+            }
         }
+        let planner_rows = counting.rows.load(Ordering::Relaxed);
+        let Some((best_threads, best_h)) = best else {
+            anyhow::bail!("no in-process thread count ran");
+        };
         // Through the service.
         let svc_cfg = ServiceConfig {
             service_name: format!("bench-{}-{name}", std::process::id()),
             max_in_flight: 1,
             sampler: cfg.clone(),
             denoiser: jm2d_client::PoolConfig {
-                workers: args.denoisers,
+                workers: denoisers,
                 command: vec![
                     "{exe}".into(),
                     "denoiser-worker".into(),
@@ -190,7 +470,7 @@ pub fn run_bench(args: &BenchArgs) -> anyhow::Result<()> {
                 ],
             },
             evaluator: jm2d_client::PoolConfig {
-                workers: args.evaluators,
+                workers: evaluators,
                 command: vec!["{exe}".into(), "demo-evaluator".into()],
             },
             ..ServiceConfig::default()
@@ -198,8 +478,12 @@ pub fn run_bench(args: &BenchArgs) -> anyhow::Result<()> {
         let service = ServiceProcess::spawn(&exe, &svc_cfg, Duration::from_secs(60))?;
         let mut client = service.connect()?;
         let mut via = Histogram::<u64>::new(3)?;
-        let (mut identical, mut same_feasibility, mut max_diff) = (0usize, true, 0.0f64);
+        let mut identical = 0usize;
+        let mut before = StageTotals::default();
         for (i, r) in inproc_plans.iter().enumerate() {
+            if i == 3 {
+                before = client.status(Duration::from_secs(10))?.stages;
+            }
             let order = PlanOrder {
                 request: request(i as u64),
                 config: None,
@@ -214,58 +498,48 @@ pub fn run_bench(args: &BenchArgs) -> anyhow::Result<()> {
                 via.record(us.max(1))?;
             }
             identical += (*r == plan) as usize;
-            same_feasibility &= (0..plan.particles()).all(|b| plan.feasible(b) == r.feasible(b));
-            for (a, b) in plan.x.iter().chain(&plan.k).zip(r.x.iter().chain(&r.k)) {
-                max_diff = max_diff.max((*a as f64 - *b as f64).abs());
-            }
         }
+        let after = client.status(Duration::from_secs(10))?.stages;
         drop(client);
         drop(service);
-        let (ip50, ip99) = quantiles(&inproc);
-        let (sp50, sp99) = quantiles(&via);
+        let gemm_flops = match gemm_by_threads[best_threads] {
+            Some(g) => g,
+            None => {
+                let g = gemm_rate(best_threads, Duration::from_millis(500))?;
+                gemm_by_threads[best_threads] = Some(g);
+                g
+            }
+        };
+        let (ip50, sp50) = (ms(&best_h, 0.5), ms(&via, 0.5));
+        let plan_flop = flops_per_row.map(|f| f * planner_rows as f64);
         eprintln!(
-            "{name}: I={steps} N={n} N_K={nk}, {} plans, T={threads} (D={} E={}); vs in-process: {identical}/{} bitwise identical, max |Δ| {max_diff:.3e}, same feasibility: {same_feasibility}",
+            "{name}: I={steps} N={n} N_K={nk}, {} plans; in-process best T={best_threads}; service D={denoisers} E={evaluators}; {identical}/{} bitwise identical",
             args.plans,
-            args.denoisers,
-            args.evaluators,
-            args.plans + 3
+            inproc_plans.len()
         );
         rows.push(BenchRow {
             setting: name.to_string(),
+            steps,
+            n_chains: n,
+            n_k: nk,
+            chain_block,
             inproc_ms_p50: ip50,
+            inproc_ms_p99: ms(&best_h, 0.99),
+            inproc_best_threads: best_threads,
+            inproc,
+            denoisers,
+            evaluators,
             service_ms_p50: sp50,
+            service_ms_p99: ms(&via, 0.99),
             ratio_p50: sp50 / ip50,
-            inproc_ms_p99: ip99,
-            service_ms_p99: sp99,
+            identical,
+            compared: inproc_plans.len(),
+            planner_rows,
+            plan_gflop: plan_flop.map(|f| f / 1e9),
+            gemm_gflops: gemm_flops / 1e9,
+            gemm_share: plan_flop.map(|f| f / (ip50 / 1e3) / gemm_flops),
+            stages: StagesRow::per_plan(&after, &before),
         });
     }
-    if temp_model {
-        let _ = std::fs::remove_file(&model_path);
-    }
-    let report = BenchReport { rows };
-    if args.json {
-        println!("{}", serde_json::to_string(&report)?);
-    } else {
-        println!(
-            "{:<8} {:>14} {:>15} {:>9} {:>14} {:>15}",
-            "setting",
-            "inproc p50 ms",
-            "service p50 ms",
-            "ratio",
-            "inproc p99 ms",
-            "service p99 ms"
-        );
-        for r in &report.rows {
-            println!(
-                "{:<8} {:>14.2} {:>15.2} {:>9.3} {:>14.2} {:>15.2}",
-                r.setting,
-                r.inproc_ms_p50,
-                r.service_ms_p50,
-                r.ratio_p50,
-                r.inproc_ms_p99,
-                r.service_ms_p99
-            );
-        }
-    }
-    Ok(())
+    Ok(rows)
 }

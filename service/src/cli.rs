@@ -52,8 +52,16 @@ pub enum Command {
         #[arg(long)]
         json: bool,
     },
-    /// Plan latency in-process vs through the service, same total threads (not a timed test).
+    /// Plan latency in-process (best thread count) vs through the service (default pools), its
+    /// stage breakdown, and an IPC round-trip sweep from 64 B to 4 MiB (not a timed test).
     Bench(BenchArgs),
+    /// The echo worker of the bench's IPC sweep (started by `bench`).
+    #[command(hide = true)]
+    IpcEcho {
+        /// The bench's private service name.
+        #[arg(long)]
+        service_name: String,
+    },
 }
 
 fn init_tracing() {
@@ -125,6 +133,7 @@ where
             }
         }
         Command::Bench(args) => run_bench(&args)?,
+        Command::IpcEcho { service_name } => crate::ipc_bench::echo_worker(&service_name)?,
     }
     Ok(())
 }

@@ -15,5 +15,6 @@ pub mod bench;
 pub mod cli;
 pub mod demo;
 pub mod dispatch;
+pub mod ipc_bench;
 pub mod model;
 pub mod sampler_thread;

@@ -2,6 +2,7 @@
 
 use std::sync::mpsc::{Receiver, Sender};
 use std::sync::{Arc, Mutex};
+use std::time::Instant;
 
 use iceoryx2::prelude::*;
 use jm2d_client::Limits;
@@ -11,7 +12,7 @@ use jm2d_shared::{Jm2dConfig, Jm2dSampler, SampleError};
 use tracing::{info, info_span, warn};
 
 use crate::backend::{BackendError, DispatchLink, ServiceBackend};
-use crate::dispatch::messages::{PlanJob, ToDispatcher};
+use crate::dispatch::messages::{PlanJob, PlanStages, ToDispatcher};
 
 /// Checks a request against the service's limits (what every job message of it will be checked
 /// against too); the reason names the field and the limit.
@@ -32,11 +33,16 @@ pub fn check_limits(cfg: &Jm2dConfig, job: &PlanJob, limits: &Limits) -> Result<
     over("k_dim", o.k_dim, limits.max_dim)?;
     over("context", o.context.len(), limits.max_context_bytes)?;
     let (xd, cd, kd) = (job.info.x_dim, job.info.cond_dim, o.k_dim);
-    let block = cfg.chain_block.min(cfg.n_chains);
+    // A chain job has at most `chain_block` rows of the B × N chain matrix (spanning at most
+    // ⌈rows / N⌉ + 1 particles); a pair job has one particle's share of them.
+    let particles = o.request.particles.max(1);
+    let rows = cfg.chain_block.min(cfg.n_chains.saturating_mul(particles));
+    let block = rows.min(cfg.n_chains);
+    let x_rows = (rows.div_ceil(cfg.n_chains.max(1)) + 1).min(particles);
     let levels = cfg.steps * cfg.inner_substeps.max(1) + 1;
-    let chain_req = ChainLayout::new(levels, xd, cd).total;
+    let chain_req = ChainLayout::new(levels, x_rows * xd, cd).total;
     let pair_req = PairLayout::new(o.context.len(), block * xd, cfg.n_k * kd).total;
-    let replies = [block * xd * 4, block * cfg.n_k * 8];
+    let replies = [rows * xd * 4, block * cfg.n_k * 8];
     let biggest = chain_req.max(pair_req).max(replies[0]).max(replies[1]);
     over(
         "chain_block × (x_dim, n_k) job size in bytes (limits.max_request_bytes)",
@@ -46,8 +52,14 @@ pub fn check_limits(cfg: &Jm2dConfig, job: &PlanJob, limits: &Limits) -> Result<
     Ok(())
 }
 
-/// Runs one request; every outcome becomes a reply.
-pub fn run_plan(link: &DispatchLink, job: PlanJob, limits: &Limits) -> ServiceReply {
+/// Runs one request; every outcome becomes a reply. `stages` gets where its time went.
+pub fn run_plan(
+    link: &DispatchLink,
+    job: PlanJob,
+    limits: &Limits,
+    stages: &mut PlanStages,
+) -> ServiceReply {
+    let start = Instant::now();
     let span = info_span!(
         "request",
         id = job.request_id,
@@ -79,7 +91,14 @@ pub fn run_plan(link: &DispatchLink, job: PlanJob, limits: &Limits) -> ServiceRe
             };
         }
     };
-    match sampler.sample(&job.order.request) {
+    let result = sampler.sample(&job.order.request);
+    let (waited, works) = sampler.backend_mut().waited();
+    *stages = PlanStages {
+        total: start.elapsed(),
+        waited,
+        works,
+    };
+    match result {
         Ok(plan) => ServiceReply::Plan(Box::new(plan)),
         Err(SampleError::Config(e)) => ServiceReply::Rejected {
             reason: e.to_string(),
@@ -133,9 +152,10 @@ pub fn sampler_thread(
             }
         };
         let request_id = job.request_id;
+        let mut stages = PlanStages::default();
         // A panic in the engine must cost one request, not a sampler thread.
         let reply = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-            run_plan(&link, job, &limits)
+            run_plan(&link, job, &limits, &mut stages)
         }))
         .unwrap_or_else(|p| ServiceReply::Failed {
             reason: format!(
@@ -153,6 +173,7 @@ pub fn sampler_thread(
             .send(ToDispatcher::PlanDone {
                 request_id,
                 reply: Box::new(reply),
+                stages,
             })
             .is_err()
         {

@@ -1,12 +1,12 @@
 //! The seam the sampler is generic over: who produces a step's candidates and log-weights.
 //!
 //! [`InProcessBackend`] runs chain blocks and their pair evaluations with rayon; the IPC service
-//! implements the same trait by dispatching the same [`ChainJob`]s to denoiser-worker processes and
+//! implements the same trait by dispatching the same chain row blocks ([`row_blocks`]) to denoiser-worker processes and
 //! pair blocks to potential-evaluator processes. Same sampler code, so same results.
 
 use rayon::prelude::*;
 
-use crate::chain::{ChainJob, ChainScratch, ChainSpec, run_chain_job};
+use crate::chain::{ChainRows, ChainScratch, ChainSpec, run_chain_rows};
 use crate::denoiser::Denoiser;
 use crate::error::{PotentialError, SampleError};
 use crate::potential::Potential;
@@ -59,13 +59,16 @@ pub trait StepBackend {
     ) -> Result<(), SampleError>;
 }
 
-/// Rayon backend: one task per (particle, block of `chain_block` chains) runs the chains and at once
-/// scores the block's pairs, so denoising and evaluation overlap across tasks.
+/// Rayon backend: a step's B × N chains are cut into row blocks ([`row_blocks`]: at most
+/// `chain_block` rows each, at least one block per rayon thread while there are rows for it); a
+/// block may span particles, so each block is one batched forward per level. Each task runs its
+/// block's chains and at once scores the block's pairs, so denoising and evaluation overlap.
 #[derive(Debug)]
 pub struct InProcessBackend<'a, D: ?Sized, P: ?Sized> {
     pub denoiser: &'a D,
     pub potential: &'a P,
-    /// Chains per task. Results do not depend on it (each chain has its own random stream).
+    /// Largest rows per forward batch. Results do not depend on it (each chain has its own
+    /// random stream and the denoiser is row-independent).
     pub chain_block: usize,
 }
 
@@ -79,23 +82,23 @@ impl<'a, D: Denoiser + ?Sized, P: Potential + ?Sized> InProcessBackend<'a, D, P>
     }
 }
 
-/// Splits `buf` (particles × n rows of `width` values) into blocks of `block` rows, particle-major,
-/// the last block of each particle possibly shorter. A zero-width buffer (x in MBD) gives empty
-/// slices, so it still pairs block for block with its twin.
-fn particle_blocks<T>(
-    buf: &mut [T],
-    particles: usize,
-    n: usize,
-    block: usize,
-    width: usize,
-) -> Vec<&mut [T]> {
-    if width == 0 {
-        return (0..particles * n.div_ceil(block))
-            .map(|_| Default::default())
-            .collect();
+/// Cuts `rows` rows into contiguous blocks of at most `max_block` rows and at least
+/// min(`workers`, `rows`) blocks, as even as possible: (first row, count) of each. The in-process
+/// backend (workers = rayon threads) and the service (workers = denoiser processes) block alike.
+pub fn row_blocks(rows: usize, max_block: usize, workers: usize) -> Vec<(usize, usize)> {
+    if rows == 0 {
+        return Vec::new();
     }
-    buf.chunks_mut(n * width)
-        .flat_map(|p| p.chunks_mut(block * width))
+    let blocks = rows.div_ceil(max_block.max(1)).max(workers.clamp(1, rows));
+    let (base, extra) = (rows / blocks, rows % blocks);
+    let mut at = 0;
+    (0..blocks)
+        .map(|k| {
+            let count = base + usize::from(k < extra);
+            let b = (at, count);
+            at += count;
+            b
+        })
         .collect()
 }
 
@@ -131,34 +134,45 @@ impl<D: Denoiser + ?Sized, P: Potential + ?Sized> StepBackend for InProcessBacke
         let xd = self.x_dim();
         let kd = self.k_dim();
         let (n, nk) = (input.n_chains, input.n_k);
-        let block = self.chain_block;
         let denoiser = self.denoiser;
         let potential = self.potential;
-        // One task per (particle, block of chains); blocks never straddle particles.
-        let per_particle = n.div_ceil(block);
-        let tasks: Vec<(usize, usize, &mut [f32], &mut [f64])> =
-            particle_blocks(x_hat, input.particles, n, block, xd)
-                .into_iter()
-                .zip(particle_blocks(log_w, input.particles, n, block, nk))
-                .enumerate()
-                .map(|(t, (xb, lb))| (t / per_particle, (t % per_particle) * block, xb, lb))
-                .collect();
+        let blocks = row_blocks(
+            input.particles * n,
+            self.chain_block,
+            rayon::current_num_threads(),
+        );
+        // Each block's rows of x_hat and log_w, split off in order.
+        let mut tasks = Vec::with_capacity(blocks.len());
+        let (mut xr, mut lr) = (x_hat, log_w);
+        for &(first, count) in &blocks {
+            let (xb, xrest) = std::mem::take(&mut xr).split_at_mut(count * xd);
+            let (lb, lrest) = std::mem::take(&mut lr).split_at_mut(count * nk);
+            xr = xrest;
+            lr = lrest;
+            tasks.push((first, count, xb, lb));
+        }
         tasks.into_par_iter().try_for_each_init(
             ChainScratch::default,
-            |scratch, (b, begin, xb, lb)| {
-                let count = lb.len() / nk.max(1);
-                let job = ChainJob {
+            |scratch, (first, count, xb, lb)| {
+                let rows = ChainRows {
                     seed: input.seed,
                     step: input.step,
-                    particle: b,
-                    chain_begin: begin,
-                    chain_count: count,
+                    n_chains: n,
+                    first,
+                    count,
                 };
-                let x_start = &input.x_noisy[b * xd..(b + 1) * xd];
-                run_chain_job(denoiser, spec, &job, x_start, input.cond, xb, scratch)?;
-                let ks = &input.k_hat[b * nk * kd..(b + 1) * nk * kd];
-                potential.log_weights(xb, count, ks, nk, lb)?;
-                check_no_nan(lb, (b * n + begin) * nk)?;
+                let p0 = rows.first_particle();
+                let ps = rows.particles();
+                let x_starts = &input.x_noisy[p0 * xd..(p0 + ps) * xd];
+                run_chain_rows(denoiser, spec, &rows, x_starts, input.cond, xb, scratch)?;
+                for (b, at, cnt) in rows.segments() {
+                    let local = at - first;
+                    let xs = &xb[local * xd..(local + cnt) * xd];
+                    let ls = &mut lb[local * nk..(local + cnt) * nk];
+                    let ks = &input.k_hat[b * nk * kd..(b + 1) * nk * kd];
+                    potential.log_weights(xs, cnt, ks, nk, ls)?;
+                    check_no_nan(ls, at * nk)?;
+                }
                 Ok::<(), SampleError>(())
             },
         )
@@ -175,5 +189,34 @@ impl<D: Denoiser + ?Sized, P: Potential + ?Sized> StepBackend for InProcessBacke
         self.potential.log_weights(xs, nx, ks, nk, out)?;
         check_no_nan(out, 0)?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::row_blocks;
+
+    #[test]
+    fn row_blocks_cover_the_rows_evenly_within_the_limits() {
+        assert!(row_blocks(0, 16, 2).is_empty());
+        assert_eq!(row_blocks(128, 256, 2), vec![(0, 64), (64, 64)]);
+        assert_eq!(row_blocks(16, 256, 2), vec![(0, 8), (8, 8)]);
+        assert_eq!(row_blocks(1, 256, 4), vec![(0, 1)]);
+        assert_eq!(row_blocks(100, 16, 2).len(), 7);
+        for (rows, block, workers) in [(100, 16, 2), (1000, 256, 3), (7, 2, 1), (5, 256, 8)] {
+            let b = row_blocks(rows, block, workers);
+            assert!(b.iter().all(|&(_, c)| c >= 1 && c <= block), "{b:?}");
+            assert!(b.len() >= workers.min(rows));
+            let mut at = 0;
+            for &(first, count) in &b {
+                assert_eq!(first, at);
+                at += count;
+            }
+            assert_eq!(at, rows);
+            let (lo, hi) = b
+                .iter()
+                .fold((usize::MAX, 0), |(l, h), &(_, c)| (l.min(c), h.max(c)));
+            assert!(hi - lo <= 1, "{b:?}");
+        }
     }
 }

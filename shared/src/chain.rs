@@ -91,38 +91,113 @@ pub fn run_chain_job<D: Denoiser + ?Sized>(
     out: &mut [f32],
     scratch: &mut ChainScratch,
 ) -> Result<(), DenoiseError> {
+    // One particle: any chain count per particle past the block's end gives the same rows.
+    let n = job.chain_begin + job.chain_count;
+    let rows = ChainRows {
+        seed: job.seed,
+        step: job.step,
+        n_chains: n.max(1),
+        first: job.particle * n + job.chain_begin,
+        count: job.chain_count,
+    };
+    run_chain_rows(denoiser, spec, &rows, x_start, cond, out, scratch)
+}
+
+/// A run of rows of one step's B × N chain matrix, particle-major (row r is chain r mod N of
+/// particle ⌊r / N⌋): the batch of one forward may span particles, since all chains of a step
+/// start at the same level.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ChainRows {
+    pub seed: u64,
+    /// Outer level i the chains start from (1 ≤ i ≤ I).
+    pub step: usize,
+    /// Chains per particle N.
+    pub n_chains: usize,
+    /// First row (particle · N + chain).
+    pub first: usize,
+    pub count: usize,
+}
+
+impl ChainRows {
+    /// The first particle the rows touch.
+    pub fn first_particle(&self) -> usize {
+        self.first / self.n_chains.max(1)
+    }
+    /// How many particles the rows touch (0 for no rows).
+    pub fn particles(&self) -> usize {
+        if self.count == 0 {
+            return 0;
+        }
+        let n = self.n_chains.max(1);
+        (self.first + self.count - 1) / n - self.first / n + 1
+    }
+    /// Splits the rows at particle boundaries: (particle, first row, count) of each run.
+    pub fn segments(&self) -> impl Iterator<Item = (usize, usize, usize)> + '_ {
+        let n = self.n_chains.max(1);
+        let end = self.first + self.count;
+        let mut at = self.first;
+        std::iter::from_fn(move || {
+            if at >= end {
+                return None;
+            }
+            let p = at / n;
+            let stop = ((p + 1) * n).min(end);
+            let seg = (p, at, stop - at);
+            at = stop;
+            Some(seg)
+        })
+    }
+}
+
+/// Runs the chains of `rows` and writes their clean candidates into `out` (count × x_dim).
+/// `x_starts` holds the noisy rows x_i of the particles the rows touch, from
+/// [`ChainRows::first_particle`] on ([`ChainRows::particles`] × x_dim); `cond` (cond_dim) is the
+/// same for every chain. Chain j of particle b draws only from stream (seed, step, b, Chain(j)),
+/// and the denoiser is row-independent, so the result does not depend on how rows are batched.
+pub fn run_chain_rows<D: Denoiser + ?Sized>(
+    denoiser: &D,
+    spec: &ChainSpec,
+    rows: &ChainRows,
+    x_starts: &[f32],
+    cond: &[f32],
+    out: &mut [f32],
+    scratch: &mut ChainScratch,
+) -> Result<(), DenoiseError> {
     let dim = denoiser.x_dim();
-    let rows = job.chain_count;
-    if out.len() != rows * dim {
+    let count = rows.count;
+    if out.len() != count * dim {
         return Err(DenoiseError::Shape {
             field: "out",
-            expected: rows * dim,
+            expected: count * dim,
             got: out.len(),
         });
     }
-    if x_start.len() != dim {
+    if x_starts.len() != rows.particles().max(1) * dim {
         return Err(DenoiseError::Shape {
             field: "x_start",
-            expected: dim,
-            got: x_start.len(),
+            expected: rows.particles().max(1) * dim,
+            got: x_starts.len(),
         });
     }
-    if dim == 0 || rows == 0 {
+    if dim == 0 || count == 0 {
         return Ok(());
     }
-    for r in 0..rows {
-        out[r * dim..(r + 1) * dim].copy_from_slice(x_start);
+    let p0 = rows.first_particle();
+    let n = rows.n_chains.max(1);
+    for (r, row) in out.chunks_exact_mut(dim).enumerate() {
+        let p = (rows.first + r) / n - p0;
+        row.copy_from_slice(&x_starts[p * dim..(p + 1) * dim]);
     }
     scratch.cond.clear();
-    for _ in 0..rows {
+    for _ in 0..count {
         scratch.cond.extend_from_slice(cond);
     }
     let sub = spec.substeps.max(1);
-    let i = job.step * sub;
+    let i = rows.step * sub;
     if i > spec.schedule.steps() {
         return Err(DenoiseError::Other(format!(
             "chain job starts at outer level {} but the spec has only {} inner levels ({} per outer level)",
-            job.step,
+            rows.step,
             spec.schedule.steps(),
             sub
         )));
@@ -134,15 +209,8 @@ pub fn run_chain_job<D: Denoiser + ?Sized>(
         CleanEstimator::UStepTweedie { u } => (i.saturating_sub(u * sub), 1, true),
         CleanEstimator::FullChain => (0, spec.stride.max(1), false),
     };
-    let mut rngs: Vec<ChaCha8Rng> = (0..rows)
-        .map(|r| {
-            stream(
-                job.seed,
-                job.step,
-                job.particle,
-                Lane::Chain((job.chain_begin + r) as u32),
-            )
-        })
+    let mut rngs: Vec<ChaCha8Rng> = (rows.first..rows.first + count)
+        .map(|r| stream(rows.seed, rows.step, r / n, Lane::Chain((r % n) as u32)))
         .collect();
     let cond_rows = std::mem::take(&mut scratch.cond);
     let res = denoise_rows(

@@ -29,7 +29,7 @@ pub mod sampler;
 pub mod schedule;
 
 pub use backend::{InProcessBackend, StepBackend};
-pub use chain::{ChainJob, ChainSpec, CleanEstimator};
+pub use chain::{ChainJob, ChainRows, ChainSpec, CleanEstimator};
 pub use denoiser::{Denoiser, NoPlanner, NoiseLevel};
 pub use error::{ConfigError, DenoiseError, PotentialError, SampleError};
 pub use potential::Potential;

@@ -84,7 +84,8 @@ fn run_seed(threads: usize, block: usize, seed: u64) -> Plan {
 #[test]
 fn plans_are_bitwise_equal_across_threads_and_block_sizes() {
     let reference = run(1, 12);
-    for (threads, block) in [(2, 12), (1, 5), (2, 1), (2, 7)] {
+    // Blocks of 5, 7 and 40 rows span particles (N = 12): one forward batches several particles.
+    for (threads, block) in [(2, 12), (1, 5), (2, 1), (2, 7), (2, 40), (1, 72)] {
         let other = run(threads, block);
         assert_eq!(
             reference.x, other.x,

@@ -58,7 +58,8 @@ fn deadline() -> Instant {
 
 #[test]
 fn service_returns_the_in_process_plan_for_any_pools_and_block_size() {
-    for (d, e, block) in [(1, 1, 16), (2, 1, 5), (1, 2, 3), (2, 2, 1)] {
+    // Blocks of 5, 3 and 30 rows span particles (N = 12): one job batches several particles.
+    for (d, e, block) in [(1, 1, 16), (2, 1, 5), (1, 2, 3), (2, 2, 1), (2, 1, 30)] {
         let name = unique_name(&format!("same-{d}-{e}-{block}"));
         let service = start(SERVICE, &test_config(&name, EVALUATOR, d, e));
         let mut client = service.connect().unwrap();
@@ -374,4 +375,44 @@ fn a_crashed_service_is_cleaned_up_and_its_name_can_be_reused() {
     drop(client);
     drop(second);
     assert_eq!(services_of(&name), Vec::<String>::new());
+}
+
+#[test]
+fn the_status_reports_where_the_plans_time_went() {
+    let name = unique_name("stages");
+    let service = start(SERVICE, &test_config(&name, EVALUATOR, 2, 1));
+    let mut client = service.connect().unwrap();
+    let before = client.status(Duration::from_secs(5)).unwrap().stages;
+    assert_eq!(before.plans, 0);
+    let cfg = small_config(8);
+    for seed in 0..3u64 {
+        client.plan(order(seed, 2, &cfg), deadline()).unwrap();
+    }
+    let s = client.status(Duration::from_secs(5)).unwrap().stages;
+    assert_eq!(s.plans, 3, "{s:?}");
+    assert!(
+        s.denoise_us > 0 && s.evaluate_us > 0 && s.total_us > 0,
+        "{s:?}"
+    );
+    // The five stages partition the sampling time (µs rounding per stage and plan aside).
+    let sum = s.queue_wait_us + s.denoise_us + s.evaluate_us + s.reduce_us + s.ipc_wait_us;
+    assert!(
+        sum.abs_diff(s.total_us) <= 5 * 3 * 5 + 5,
+        "stages {sum} µs vs total {} µs: {s:?}",
+        s.total_us
+    );
+}
+
+#[test]
+fn the_ipc_sweep_measures_every_payload_size_through_an_echo_worker() {
+    let sizes = [64usize, 4 << 20];
+    let rows = jm2d_service::ipc_bench::sweep(std::path::Path::new(SERVICE), &sizes, 30).unwrap();
+    assert_eq!(rows.len(), 2);
+    for (r, bytes) in rows.iter().zip(sizes) {
+        assert_eq!(r.payload_bytes, bytes);
+        assert_eq!(r.round_trips, 30);
+        assert!(r.p50_us > 0.0 && r.p99_us >= r.p50_us, "{r:?}");
+    }
+    // Writing 4 MiB costs more than writing 64 B (the fill is measured apart from the trip).
+    assert!(rows[1].fill_p50_us > rows[0].fill_p50_us, "{rows:?}");
 }

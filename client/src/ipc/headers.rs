@@ -41,9 +41,12 @@ impl EstimatorCode {
     }
 }
 
-/// Header of a denoiser job. The payload holds, at 8-byte aligned offsets (see
-/// [`super::ChainLayout`]): `levels` ᾱ values (f64), `levels` training timesteps (u64), the
-/// particle's noisy row x_i (x_dim f32) and the condition (cond_dim f32).
+/// Header of a denoiser job: rows `particle · n_chains + chain_begin ..` (`chain_count` of them)
+/// of the step's B × N chain matrix, particle-major, so one job (one batched forward per level)
+/// may span particles ([`jm2d_shared::ChainRows`]). The payload holds, at 8-byte aligned offsets
+/// (see [`super::ChainLayout`]): `levels` ᾱ values (f64), `levels` training timesteps (u64), the
+/// noisy rows x_i of the `x_rows` particles the rows touch (x_rows × x_dim f32) and the condition
+/// (cond_dim f32).
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[repr(C)]
 pub struct ChainJobHeader {
@@ -70,6 +73,10 @@ pub struct ChainJobHeader {
     /// 1 if `clip` applies.
     pub has_clip: u32,
     pub clip: f32,
+    /// Chains per particle N.
+    pub n_chains: u64,
+    /// Particles the rows touch (rows of x_i in the payload).
+    pub x_rows: u64,
 }
 
 impl ChainJobHeader {

@@ -69,10 +69,11 @@ pub struct ChainLayout {
 }
 
 impl ChainLayout {
-    pub fn new(levels: usize, x_dim: usize, cond_dim: usize) -> Self {
+    /// `x_values`: the noisy rows of the job's particles (x_rows × x_dim values).
+    pub fn new(levels: usize, x_values: usize, cond_dim: usize) -> Self {
         let a = 0..levels * 8;
         let t = a.end..a.end + levels * 8;
-        let x = t.end..t.end + x_dim * 4;
+        let x = t.end..t.end + x_values * 4;
         let c0 = pad8(x.end);
         let c = c0..c0 + cond_dim * 4;
         let total = pad8(c.end);
@@ -87,8 +88,10 @@ impl ChainLayout {
 
     /// The layout a received header implies, with every size checked against the limits first
     /// (so a corrupt header cannot make the worker compute absurd sizes).
+    #[allow(clippy::too_many_arguments)]
     pub fn checked(
         levels: u64,
+        x_rows: u64,
         x_dim: u64,
         cond_dim: u64,
         max_levels: u64,
@@ -96,9 +99,10 @@ impl ChainLayout {
         payload_len: usize,
     ) -> Result<Self, PayloadError> {
         let levels = check_field("levels", levels, max_levels)?;
-        let xd = check_field("x_dim", x_dim, max_dim)?;
+        check_field("x_dim", x_dim, max_dim)?;
         let cd = check_field("cond_dim", cond_dim, max_dim)?;
-        let l = Self::new(levels, xd, cd);
+        let xv = check_field("x_rows·x_dim", x_rows.saturating_mul(x_dim), max_dim)?;
+        let l = Self::new(levels, xv, cd);
         if l.total != payload_len {
             return Err(PayloadError::Length {
                 expected: l.total,
@@ -178,15 +182,24 @@ mod tests {
     #[test]
     fn checked_refuses_sizes_over_limits_and_bad_lengths() {
         assert!(matches!(
-            ChainLayout::checked(26, 1 << 40, 0, 100, 4096, 0),
+            ChainLayout::checked(26, 1, 1 << 40, 0, 100, 4096, 0),
             Err(PayloadError::Field { field: "x_dim", .. })
         ));
         let l = ChainLayout::new(26, 2, 0);
         assert!(matches!(
-            ChainLayout::checked(26, 2, 0, 100, 4096, l.total + 8),
+            ChainLayout::checked(26, 1, 2, 0, 100, 4096, l.total + 8),
             Err(PayloadError::Length { .. })
         ));
-        assert!(ChainLayout::checked(26, 2, 0, 100, 4096, l.total).is_ok());
+        assert!(ChainLayout::checked(26, 1, 2, 0, 100, 4096, l.total).is_ok());
+        assert!(matches!(
+            ChainLayout::checked(26, 1 << 40, 2, 0, 100, 4096, l.total),
+            Err(PayloadError::Field {
+                field: "x_rows·x_dim",
+                ..
+            })
+        ));
+        let l3 = ChainLayout::new(26, 3 * 2, 0);
+        assert!(ChainLayout::checked(26, 3, 2, 0, 100, 4096, l3.total).is_ok());
         assert!(matches!(
             PairLayout::checked(0, 1 << 20, 1 << 20, 1, 1, 10, 1 << 30, 0),
             Err(PayloadError::Field {

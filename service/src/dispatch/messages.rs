@@ -3,7 +3,7 @@
 
 use std::sync::Arc;
 use std::sync::mpsc::Sender;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use jm2d_client::PlanOrder;
 use jm2d_client::proto::ServiceReply;
@@ -83,12 +83,46 @@ pub struct EvalWork {
     pub reply: Sender<StepOutcome>,
 }
 
+/// Where a work's time went in the dispatcher: three consecutive stages of its life.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct WorkStages {
+    /// Received → first job sent.
+    pub queue: Duration,
+    /// First job sent → last chain block back (zero without chains).
+    pub denoise: Duration,
+    /// Then → last pair block back.
+    pub evaluate: Duration,
+}
+
+impl WorkStages {
+    pub fn add(&mut self, o: &WorkStages) {
+        self.queue += o.queue;
+        self.denoise += o.denoise;
+        self.evaluate += o.evaluate;
+    }
+    pub fn sum(&self) -> Duration {
+        self.queue + self.denoise + self.evaluate
+    }
+}
+
 /// The buffers of a finished work come back with its result.
 #[derive(Debug)]
 pub struct StepOutcome {
     pub result: Result<(), JobFailure>,
     pub x_hat: Vec<f32>,
     pub log_w: Vec<f64>,
+    pub stages: WorkStages,
+}
+
+/// Where one plan's sampling time went (sampler thread's view plus its works' stages).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct PlanStages {
+    /// The request's sampling time in its sampler thread.
+    pub total: Duration,
+    /// Of it, waiting on works sent to the dispatcher.
+    pub waited: Duration,
+    /// The dispatcher's stages of those works.
+    pub works: WorkStages,
 }
 
 /// The model the denoiser pool serves (reported by its workers).
@@ -117,5 +151,6 @@ pub enum ToDispatcher {
     PlanDone {
         request_id: u64,
         reply: Box<ServiceReply>,
+        stages: PlanStages,
     },
 }

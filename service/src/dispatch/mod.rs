@@ -8,9 +8,10 @@
 
 pub mod messages;
 mod pool;
+mod ports;
 mod send;
 
-use std::collections::{HashMap, VecDeque};
+use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::mpsc::{self, Receiver, Sender};
 use std::sync::{Arc, Mutex};
@@ -19,28 +20,25 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use iceoryx2::active_request::ActiveRequest;
 use iceoryx2::node::Node;
-use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 use jm2d_client::ServiceConfig;
-use jm2d_client::ipc::{
-    ChainJobHeader, IpcError, Names, PairJobHeader, PlanServer, chain_service, event_create,
-    ipc_err, pair_service, plan_service, worker_event_id,
-};
+use jm2d_client::ipc::{ChainJobHeader, IpcError, Names, PairJobHeader, ipc_err};
 use jm2d_client::proto::{
-    ClientMessage, InFlightStatus, PlanOrder, ServiceReply, StatusReport, decode, encode,
+    ClientMessage, InFlightStatus, PlanOrder, ServiceReply, StageTotals, StatusReport, decode,
+    encode,
 };
-use jm2d_shared::NoiseSchedule;
+use jm2d_shared::backend::row_blocks;
 use jm2d_shared::schedule::ScheduleKind;
+use jm2d_shared::{ChainRows, NoiseSchedule};
 use tracing::{debug, error, info, info_span, warn};
 
-use messages::{JobFailure, ModelInfo, PlanJob, StepOutcome, ToDispatcher};
-use pool::{Slot, SlotState, SpawnSpec, Task, TaskKind};
+use messages::{JobFailure, ModelInfo, PlanJob, PlanStages, StepOutcome, ToDispatcher, WorkStages};
+use pool::{Offer, Orphan, Pool, SpawnEnv, Task, TaskKind};
+use ports::Ports;
 
 use crate::sampler_thread::sampler_thread;
 
-type DenSlot = Slot<ChainJobHeader, f32>;
-type EvalSlot = Slot<PairJobHeader, f64>;
 type PlanActive = ActiveRequest<ipc::Service, [u8], (), [u8], ()>;
 
 /// A work the dispatcher is running: its buffers and how many tasks are still out.
@@ -52,6 +50,10 @@ enum WorkBody {
 struct Work {
     body: WorkBody,
     pending: usize,
+    received: Instant,
+    first_sent: Option<Instant>,
+    /// When the last chain block's rows came back.
+    chains_done: Option<Instant>,
 }
 
 impl Work {
@@ -61,7 +63,28 @@ impl Work {
             WorkBody::Eval(e) => e.deadline,
         }
     }
+    fn new(body: WorkBody, pending: usize) -> Self {
+        Self {
+            body,
+            pending,
+            received: Instant::now(),
+            first_sent: None,
+            chains_done: None,
+        }
+    }
+
+    fn stages(&self, now: Instant) -> WorkStages {
+        let sent = self.first_sent.unwrap_or(now);
+        let chains = self.chains_done.unwrap_or(sent);
+        WorkStages {
+            queue: sent - self.received,
+            denoise: chains - sent,
+            evaluate: now - chains,
+        }
+    }
+
     fn finish(self, result: Result<(), JobFailure>) {
+        let stages = self.stages(Instant::now());
         let (reply, outcome) = match self.body {
             WorkBody::Step(s) => {
                 let s = *s;
@@ -71,6 +94,7 @@ impl Work {
                         result,
                         x_hat: s.x_hat,
                         log_w: s.log_w,
+                        stages,
                     },
                 )
             }
@@ -82,6 +106,7 @@ impl Work {
                         result,
                         x_hat: Vec::new(),
                         log_w: e.out,
+                        stages,
                     },
                 )
             }
@@ -108,6 +133,17 @@ pub enum ServeError {
     NameInUse(String),
 }
 
+/// Rows `first .. first + count` of a step's chain matrix.
+fn chain_rows(s: &messages::StepWork, first: usize, count: usize) -> ChainRows {
+    ChainRows {
+        seed: s.seed,
+        step: s.step,
+        n_chains: s.n_chains,
+        first,
+        count,
+    }
+}
+
 fn instant_of_unix_ms(ms: u64) -> Instant {
     let now_ms = SystemTime::now()
         .duration_since(UNIX_EPOCH)
@@ -124,14 +160,10 @@ fn instant_of_unix_ms(ms: u64) -> Instant {
 
 pub struct Dispatcher {
     cfg: ServiceConfig,
-    exe: PathBuf,
-    node: Node<ipc::Service>,
-    plan_server: PlanServer,
-    plan_done: Notifier<ipc::Service>,
-    den: Vec<DenSlot>,
-    eval: Vec<EvalSlot>,
-    chain_q: VecDeque<Task>,
-    pair_q: VecDeque<Task>,
+    spawn_env: SpawnEnv,
+    ports: Ports,
+    den: Pool<ChainJobHeader, f32>,
+    eval: Pool<PairJobHeader, f64>,
     works: HashMap<u64, Work>,
     next_work: u64,
     next_job: u64,
@@ -144,6 +176,7 @@ pub struct Dispatcher {
     threads: Vec<JoinHandle<()>>,
     plans_answered: u64,
     redispatched: u64,
+    stages: StageTotals,
     shutdown: bool,
     last_supervise: Instant,
 }
@@ -160,106 +193,18 @@ impl std::fmt::Debug for Dispatcher {
 /// removes every shared-memory resource.
 pub fn serve(cfg: ServiceConfig) -> Result<(), ServeError> {
     let names = Names::new(&cfg.service_name);
-    let node = NodeBuilder::new()
-        .create::<ipc::Service>()
-        .map_err(ipc_err("create sampler node"))?;
-    clean_dead_nodes(&node);
+    let (mut ports, listener) = Ports::create(&cfg)?;
     let (d, e) = (cfg.denoiser.workers, cfg.evaluator.workers);
-    let plan = match plan_service(
-        &node,
-        &names.plan()?,
-        Some((cfg.max_clients, cfg.max_requests_per_client)),
-    ) {
-        Ok(Some(p)) => p,
-        Ok(None) => unreachable!("create never answers None"),
-        Err(err) if err.detail.contains("AlreadyExists") => {
-            return Err(ServeError::NameInUse(cfg.service_name.clone()));
-        }
-        Err(err) => return Err(err.into()),
-    };
-    let plan_server = plan
-        .server_builder()
-        .initial_max_slice_len(4096)
-        .allocation_strategy(AllocationStrategy::PowerOfTwo)
-        .create()
-        .map_err(ipc_err("create plan server"))?;
-    let plan_done_svc = event_create(&node, &names.plan_done()?, 2, cfg.max_clients + 2, 4)?;
-    let plan_done = plan_done_svc
-        .notifier_builder()
-        .create()
-        .map_err(ipc_err("create plan-done notifier"))?;
-    let sampler_svc = event_create(
-        &node,
-        &names.sampler_events()?,
-        d + e + cfg.max_clients + cfg.max_in_flight + 4,
-        2,
-        worker_event_id(d + e) + 1,
-    )?;
-    let listener = sampler_svc
-        .listener_builder()
-        .create()
-        .map_err(ipc_err("create sampler listener"))?;
-    let mut services = Vec::new();
-    let mut den = Vec::with_capacity(d);
-    for i in 0..d {
-        let svc = chain_service(&node, &names.chain_jobs(i)?, true)?;
-        let client = svc
-            .client_builder()
-            .initial_max_slice_len(4096)
-            .allocation_strategy(AllocationStrategy::PowerOfTwo)
-            .create()
-            .map_err(ipc_err("create chain client"))?;
-        let wake_svc = event_create(&node, &names.chain_wake(i)?, 2, 2, 2)?;
-        let wake = wake_svc
-            .notifier_builder()
-            .create()
-            .map_err(ipc_err("create chain wake notifier"))?;
-        services.push(wake_svc);
-        den.push(DenSlot {
-            pool: "denoiser",
-            index: i,
-            event_id: worker_event_id(i),
-            client,
-            wake,
-            child: None,
-            state: SlotState::Down {
-                since: Instant::now(),
-            },
-            job: None,
-            restarts: 0,
-            jobs_done: 0,
-        });
-    }
-    let mut eval = Vec::with_capacity(e);
-    for i in 0..e {
-        let svc = pair_service(&node, &names.pair_jobs(i)?, true)?;
-        let client = svc
-            .client_builder()
-            .initial_max_slice_len(4096)
-            .allocation_strategy(AllocationStrategy::PowerOfTwo)
-            .create()
-            .map_err(ipc_err("create pair client"))?;
-        let wake_svc = event_create(&node, &names.pair_wake(i)?, 2, 2, 2)?;
-        let wake = wake_svc
-            .notifier_builder()
-            .create()
-            .map_err(ipc_err("create pair wake notifier"))?;
-        services.push(wake_svc);
-        eval.push(EvalSlot {
-            pool: "evaluator",
-            index: i,
-            event_id: worker_event_id(d + i),
-            client,
-            wake,
-            child: None,
-            state: SlotState::Down {
-                since: Instant::now(),
-            },
-            job: None,
-            restarts: 0,
-            jobs_done: 0,
-        });
-    }
+    let den = Pool::new(
+        "denoiser",
+        std::mem::take(&mut ports.denoisers),
+        cfg.denoiser.command.clone(),
+    );
+    let eval = Pool::new(
+        "evaluator",
+        std::mem::take(&mut ports.evaluators),
+        cfg.evaluator.command.clone(),
+    );
 
     let (tx, rx) = mpsc::channel();
     let (job_tx, job_rx) = mpsc::channel::<PlanJob>();
@@ -287,17 +232,17 @@ pub fn serve(cfg: ServiceConfig) -> Result<(), ServeError> {
     }
     drop(tx);
 
-    let exe = std::env::current_exe().unwrap_or_else(|_| PathBuf::from("jm2d-service"));
+    let spawn_env = SpawnEnv {
+        exe: std::env::current_exe().unwrap_or_else(|_| PathBuf::from("jm2d-service")),
+        service_name: cfg.service_name.clone(),
+        max_request_bytes: cfg.limits.max_request_bytes,
+    };
     let mut disp = Dispatcher {
         cfg,
-        exe,
-        node,
-        plan_server,
-        plan_done,
+        spawn_env,
+        ports,
         den,
         eval,
-        chain_q: VecDeque::new(),
-        pair_q: VecDeque::new(),
         works: HashMap::new(),
         next_work: 1,
         next_job: 1,
@@ -310,6 +255,7 @@ pub fn serve(cfg: ServiceConfig) -> Result<(), ServeError> {
         threads,
         plans_answered: 0,
         redispatched: 0,
+        stages: StageTotals::default(),
         shutdown: false,
         last_supervise: Instant::now(),
     };
@@ -353,7 +299,6 @@ pub fn serve(cfg: ServiceConfig) -> Result<(), ServeError> {
         }
     };
     disp.stop();
-    drop(services);
     result
 }
 
@@ -373,36 +318,9 @@ pub fn clean_dead_nodes(node: &Node<ipc::Service>) {
 }
 
 impl Dispatcher {
-    fn spawn_spec(&self, pool: &'static str) -> (Vec<String>, usize) {
-        let cmd = if pool == "denoiser" {
-            self.cfg.denoiser.command.clone()
-        } else {
-            self.cfg.evaluator.command.clone()
-        };
-        (cmd, self.cfg.limits.max_request_bytes)
-    }
-
     fn spawn_all(&mut self) {
-        let (dc, max) = self.spawn_spec("denoiser");
-        let (ec, _) = self.spawn_spec("evaluator");
-        let name = self.cfg.service_name.clone();
-        let exe = self.exe.clone();
-        for s in &mut self.den {
-            s.spawn(&SpawnSpec {
-                command: &dc,
-                exe: &exe,
-                service_name: &name,
-                max_request_bytes: max,
-            });
-        }
-        for s in &mut self.eval {
-            s.spawn(&SpawnSpec {
-                command: &ec,
-                exe: &exe,
-                service_name: &name,
-                max_request_bytes: max,
-            });
-        }
+        self.den.spawn_all(&self.spawn_env);
+        self.eval.spawn_all(&self.spawn_env);
     }
 
     /// One turn of the event loop.
@@ -420,19 +338,9 @@ impl Dispatcher {
     }
 
     fn mark_ready(&mut self, ids: &[usize]) {
-        for id in ids {
-            for s in &mut self.den {
-                if s.event_id == *id && matches!(s.state, SlotState::Starting { .. }) {
-                    info!(pool = s.pool, index = s.index, "worker ready");
-                    s.state = SlotState::Idle;
-                }
-            }
-            for s in &mut self.eval {
-                if s.event_id == *id && matches!(s.state, SlotState::Starting { .. }) {
-                    info!(pool = s.pool, index = s.index, "worker ready");
-                    s.state = SlotState::Idle;
-                }
-            }
+        for &id in ids {
+            self.den.mark_ready(id);
+            self.eval.mark_ready(id);
         }
     }
 
@@ -452,12 +360,11 @@ impl Dispatcher {
             warn!("could not answer a client: {e}");
         }
         drop(active);
-        let _ = self.plan_done.notify();
+        let _ = self.ports.plan_done.notify();
     }
 
     fn status(&self) -> StatusReport {
-        let mut workers: Vec<_> = self.den.iter().map(|s| s.status()).collect();
-        workers.extend(self.eval.iter().map(|s| s.status()));
+        let workers: Vec<_> = self.den.status().chain(self.eval.status()).collect();
         let mut in_flight: Vec<_> = self
             .held
             .iter()
@@ -476,16 +383,18 @@ impl Dispatcher {
             cond_dim: self.info.as_ref().map_or(0, |i| i.cond_dim),
             workers,
             in_flight,
-            queued_chain_jobs: self.chain_q.len(),
-            queued_pair_jobs: self.pair_q.len(),
+            queued_chain_jobs: self.den.queue.len(),
+            queued_pair_jobs: self.eval.queue.len(),
             plans_answered: self.plans_answered,
             jobs_redispatched: self.redispatched,
             default_config: Some(self.cfg.sampler.clone()),
+            stages: self.stages,
         }
     }
 
     fn receive_plans(&mut self) -> Result<(), IpcError> {
         while let Some(active) = self
+            .ports
             .plan_server
             .receive()
             .map_err(ipc_err("receive plan request"))?
@@ -561,21 +470,22 @@ impl Dispatcher {
                 ToDispatcher::Eval(e) => {
                     let id = self.next_work;
                     self.next_work += 1;
-                    self.works.insert(
-                        id,
-                        Work {
-                            body: WorkBody::Eval(e),
-                            pending: 1,
-                        },
-                    );
-                    self.pair_q.push_back(Task {
+                    self.works.insert(id, Work::new(WorkBody::Eval(e), 1));
+                    self.eval.queue.push_back(Task {
                         work: id,
                         kind: TaskKind::Eval,
                         attempts: 0,
                     });
                 }
-                ToDispatcher::PlanDone { request_id, reply } => {
+                ToDispatcher::PlanDone {
+                    request_id,
+                    reply,
+                    stages,
+                } => {
                     self.plans_answered += 1;
+                    if matches!(*reply, ServiceReply::Plan(_)) {
+                        self.add_stages(&stages);
+                    }
                     if let Some(h) = self.held.remove(&request_id) {
                         info!(
                             request = request_id,
@@ -594,42 +504,52 @@ impl Dispatcher {
         let id = self.next_work;
         self.next_work += 1;
         let _span = info_span!("step", request = s.request_id, i = s.step).entered();
-        let (bsz, n, block) = (s.particles, s.n_chains, s.chain_block.max(1));
+        let n = s.n_chains;
+        // As in-process: row blocks of at most `chain_block` rows, at least one per denoiser.
+        let blocks = row_blocks(s.particles * n, s.chain_block, self.den.slots.len());
+        // The work is done when every pair block (one per particle a chain block touches) is.
         let mut tasks = 0;
-        for b in 0..bsz {
-            let mut begin = 0;
-            while begin < n {
-                let count = block.min(n - begin);
-                let kind = if s.x_dim == 0 {
-                    // No plan variable (MBD): nothing to denoise, straight to the pairs.
-                    TaskKind::Pairs { b, begin, count }
-                } else {
-                    TaskKind::Chains { b, begin, count }
-                };
-                let t = Task {
-                    work: id,
-                    kind,
-                    attempts: 0,
-                };
-                if s.x_dim == 0 {
-                    self.pair_q.push_back(t);
-                } else {
-                    self.chain_q.push_back(t);
+        for (first, count) in blocks {
+            let rows = chain_rows(&s, first, count);
+            if s.x_dim == 0 {
+                // No plan variable (MBD): nothing to denoise, straight to the pairs.
+                for (b, at, cnt) in rows.segments() {
+                    self.eval.queue.push_back(Task {
+                        work: id,
+                        kind: TaskKind::Pairs {
+                            b,
+                            begin: at - b * n,
+                            count: cnt,
+                        },
+                        attempts: 0,
+                    });
+                    tasks += 1;
                 }
-                tasks += 1;
-                begin += count;
+            } else {
+                self.den.queue.push_back(Task {
+                    work: id,
+                    kind: TaskKind::Chains { first, count },
+                    attempts: 0,
+                });
+                tasks += rows.segments().count();
             }
         }
-        self.works.insert(
-            id,
-            Work {
-                body: WorkBody::Step(s),
-                pending: tasks,
-            },
-        );
+        self.works.insert(id, Work::new(WorkBody::Step(s), tasks));
         if tasks == 0 {
             self.complete(id);
         }
+    }
+
+    fn add_stages(&mut self, p: &PlanStages) {
+        let us = |d: Duration| d.as_micros() as u64;
+        let t = &mut self.stages;
+        t.plans += 1;
+        t.queue_wait_us += us(p.works.queue);
+        t.denoise_us += us(p.works.denoise);
+        t.evaluate_us += us(p.works.evaluate);
+        t.reduce_us += us(p.total.saturating_sub(p.waited));
+        t.ipc_wait_us += us(p.waited.saturating_sub(p.works.sum()));
+        t.total_us += us(p.total);
     }
 
     fn complete(&mut self, id: u64) {
@@ -648,11 +568,12 @@ impl Dispatcher {
     /// Sends queued tasks to idle workers.
     fn pump(&mut self) {
         let now = Instant::now();
-        for i in 0..self.den.len() {
-            if !self.den[i].is_idle() {
-                continue;
-            }
-            if self.info.is_none() {
+        if self.info.is_none() {
+            // The model's dimensions come from a denoiser's answer to an info job.
+            for i in 0..self.den.slots.len() {
+                if !self.den.slots[i].is_idle() {
+                    continue;
+                }
                 let job_id = self.next_job;
                 self.next_job += 1;
                 let t = Task {
@@ -660,122 +581,91 @@ impl Dispatcher {
                     kind: TaskKind::Info,
                     attempts: 0,
                 };
-                match send::info(&self.den[i], job_id) {
-                    Ok(p) => {
-                        self.den[i].job = Some((t, job_id, p));
-                        self.den[i].state = SlotState::Busy { since: now };
-                    }
+                match send::info(&self.den.slots[i], job_id) {
+                    Ok(p) => self.den.assign(i, t, job_id, p, now),
                     Err(e) => warn!("info job: {e}"),
                 }
-                continue;
-            }
-            while let Some(task) = self.chain_q.pop_front() {
-                let Some(work) = self.works.get(&task.work) else {
-                    continue;
-                };
-                if work.deadline().is_some_and(|d| now >= d) {
-                    self.fail(task.work, JobFailure::Deadline);
-                    continue;
-                }
-                let job_id = self.next_job;
-                self.next_job += 1;
-                let WorkBody::Step(s) = &work.body else {
-                    continue;
-                };
-                match send::chains(&self.den[i], s, task.kind, job_id) {
-                    Ok(p) => {
-                        self.den[i].job = Some((task, job_id, p));
-                        self.den[i].state = SlotState::Busy { since: now };
-                    }
-                    Err(e) => {
-                        warn!(index = i, "cannot send a chain job: {e}");
-                        self.chain_q.push_front(task);
-                    }
-                }
-                break;
             }
         }
-        for i in 0..self.eval.len() {
-            if !self.eval[i].is_idle() {
-                continue;
-            }
-            while let Some(task) = self.pair_q.pop_front() {
-                let Some(work) = self.works.get(&task.work) else {
-                    continue;
-                };
-                if work.deadline().is_some_and(|d| now >= d) {
-                    self.fail(task.work, JobFailure::Deadline);
-                    continue;
-                }
-                let job_id = self.next_job;
-                self.next_job += 1;
-                let sent = match &work.body {
-                    WorkBody::Step(s) => send::pairs(&self.eval[i], s, task.kind, job_id),
-                    WorkBody::Eval(e) => send::eval(&self.eval[i], e, job_id),
-                };
-                match sent {
-                    Ok(p) => {
-                        self.eval[i].job = Some((task, job_id, p));
-                        self.eval[i].state = SlotState::Busy { since: now };
+        let (mut expired, mut sent) = (Vec::new(), Vec::new());
+        let works = &self.works;
+        if self.info.is_some() {
+            self.den.pump(
+                now,
+                &mut self.next_job,
+                |slot, task, job_id| match works.get(&task.work) {
+                    None => Offer::Gone,
+                    Some(w) if w.deadline().is_some_and(|d| now >= d) => Offer::Expired,
+                    Some(Work {
+                        body: WorkBody::Step(s),
+                        ..
+                    }) => match send::chains(slot, s, task.kind, job_id) {
+                        Ok(p) => {
+                            sent.push(task.work);
+                            Offer::Sent(p)
+                        }
+                        Err(e) => Offer::NotSent(e),
+                    },
+                    Some(_) => Offer::Gone,
+                },
+                &mut expired,
+            );
+        }
+        self.eval.pump(
+            now,
+            &mut self.next_job,
+            |slot, task, job_id| match works.get(&task.work) {
+                None => Offer::Gone,
+                Some(w) if w.deadline().is_some_and(|d| now >= d) => Offer::Expired,
+                Some(w) => {
+                    let sent_job = match &w.body {
+                        WorkBody::Step(s) => send::pairs(slot, s, task.kind, job_id),
+                        WorkBody::Eval(e) => send::eval(slot, e, job_id),
+                    };
+                    match sent_job {
+                        Ok(p) => {
+                            sent.push(task.work);
+                            Offer::Sent(p)
+                        }
+                        Err(e) => Offer::NotSent(e),
                     }
-                    Err(e) => {
-                        warn!(index = i, "cannot send a pair job: {e}");
-                        self.pair_q.push_front(task);
-                    }
                 }
-                break;
+            },
+            &mut expired,
+        );
+        for id in sent {
+            if let Some(w) = self.works.get_mut(&id) {
+                w.first_sent.get_or_insert(now);
             }
+        }
+        for id in expired {
+            self.fail(id, JobFailure::Deadline);
         }
     }
 
     /// Takes every finished job's reply and copies its rows into the work's buffers.
     fn collect(&mut self) {
-        for i in 0..self.den.len() {
-            let got = match &self.den[i].job {
-                Some((_, _, p)) => p.receive(),
-                None => continue,
-            };
-            let resp = match got {
-                Ok(Some(r)) => r,
-                Ok(None) => continue,
-                Err(e) => {
-                    warn!(index = i, "receive from denoiser: {e:?}");
-                    continue;
-                }
-            };
-            let Some((task, job_id, _pending)) = self.den[i].job.take() else {
-                continue;
-            };
-            self.den[i].state = SlotState::Idle;
-            self.den[i].jobs_done += 1;
+        let mut from = 0;
+        while let Some((i, task, resp)) = self.den.collect(&mut from) {
             let h = *resp.user_header();
-            if h.job_id != job_id {
-                warn!(
-                    index = i,
-                    got = h.job_id,
-                    expected = job_id,
-                    "stale reply ignored"
-                );
-                continue;
-            }
             // Named only when a message needs it: no allocation per successful reply.
             let who = || format!("denoiser {i}");
             if task.kind == TaskKind::Info {
                 self.set_info(&h, &who());
                 continue;
             }
-            let TaskKind::Chains { b, begin, count } = task.kind else {
+            let TaskKind::Chains { first, count } = task.kind else {
                 continue;
             };
             if let Some(failure) = JobFailure::from_reply(&h, &who) {
                 self.fail(task.work, failure);
                 continue;
             }
-            let Some(Work {
-                body: WorkBody::Step(s),
-                ..
-            }) = self.works.get_mut(&task.work)
-            else {
+            let Some(work) = self.works.get_mut(&task.work) else {
+                continue;
+            };
+            work.chains_done = Some(Instant::now());
+            let WorkBody::Step(s) = &mut work.body else {
                 continue;
             };
             let xd = s.x_dim;
@@ -790,43 +680,24 @@ impl Dispatcher {
                 self.fail(task.work, JobFailure::Failed(m));
                 continue;
             }
-            let at = (b * s.n_chains + begin) * xd;
-            s.x_hat[at..at + count * xd].copy_from_slice(rows);
+            s.x_hat[first * xd..(first + count) * xd].copy_from_slice(rows);
             // This block's candidates are ready: its pairs can be scored while other blocks denoise.
-            self.pair_q.push_back(Task {
-                work: task.work,
-                kind: TaskKind::Pairs { b, begin, count },
-                attempts: 0,
-            });
-        }
-        for i in 0..self.eval.len() {
-            let got = match &self.eval[i].job {
-                Some((_, _, p)) => p.receive(),
-                None => continue,
-            };
-            let resp = match got {
-                Ok(Some(r)) => r,
-                Ok(None) => continue,
-                Err(e) => {
-                    warn!(index = i, "receive from evaluator: {e:?}");
-                    continue;
-                }
-            };
-            let Some((task, job_id, _pending)) = self.eval[i].job.take() else {
-                continue;
-            };
-            self.eval[i].state = SlotState::Idle;
-            self.eval[i].jobs_done += 1;
-            let h = *resp.user_header();
-            if h.job_id != job_id {
-                warn!(
-                    index = i,
-                    got = h.job_id,
-                    expected = job_id,
-                    "stale reply ignored"
-                );
-                continue;
+            let n = s.n_chains;
+            for (b, at, cnt) in chain_rows(s, first, count).segments() {
+                self.eval.queue.push_back(Task {
+                    work: task.work,
+                    kind: TaskKind::Pairs {
+                        b,
+                        begin: at - b * n,
+                        count: cnt,
+                    },
+                    attempts: 0,
+                });
             }
+        }
+        let mut from = 0;
+        while let Some((i, task, resp)) = self.eval.collect(&mut from) {
+            let h = *resp.user_header();
             let who = || format!("evaluator {i}");
             if let Some(failure) = JobFailure::from_reply(&h, &who) {
                 self.fail(task.work, failure);
@@ -903,45 +774,30 @@ impl Dispatcher {
         let now = Instant::now();
         let job_timeout = Duration::from_millis(self.cfg.job_timeout_ms);
         let start_timeout = Duration::from_millis(self.cfg.worker_start_timeout_ms);
-        let mut orphaned: Vec<(Task, &'static str, usize)> = Vec::new();
-        let mut any_dead = false;
-        macro_rules! check {
-            ($slots:expr) => {
-                for s in $slots.iter_mut() {
-                    if let Some(c) = s.child.as_mut() {
-                        match c.try_wait() {
-                            Ok(Some(status)) => {
-                                warn!(pool = s.pool, index = s.index, %status, "worker died");
-                                s.child = None;
-                                s.restarts += 1;
-                                any_dead = true;
-                                if let Some((t, _, _)) = s.job.take() {
-                                    orphaned.push((t, s.pool, s.index));
-                                }
-                                s.state = SlotState::Down { since: now - Duration::from_secs(1) };
-                            }
-                            Ok(None) => {
-                                let hung = matches!(s.state, SlotState::Busy { since } if now - since > job_timeout);
-                                let stuck = matches!(s.state, SlotState::Starting { since } if now - since > start_timeout);
-                                if hung || stuck {
-                                    warn!(pool = s.pool, index = s.index, hung, stuck, "killing worker");
-                                    let _ = c.kill();
-                                }
-                            }
-                            Err(e) => warn!(pool = s.pool, index = s.index, "try_wait: {e}"),
-                        }
-                    }
-                }
-            };
-        }
-        check!(self.den);
-        check!(self.eval);
-        if any_dead {
+        let (mut den_orphans, mut eval_orphans) = (Vec::new(), Vec::new());
+        let den_dead = self
+            .den
+            .supervise(now, job_timeout, start_timeout, &mut den_orphans);
+        let eval_dead = self
+            .eval
+            .supervise(now, job_timeout, start_timeout, &mut eval_orphans);
+        if den_dead || eval_dead {
             // The dead worker's node still holds its server port and shared memory: remove it so
             // the new worker can take the port at once.
-            clean_dead_nodes(&self.node);
+            clean_dead_nodes(&self.ports.node);
         }
-        for (t, pool, index) in orphaned {
+        self.requeue(true, den_orphans);
+        self.requeue(false, eval_orphans);
+        let pause = Duration::from_millis(500);
+        self.den.respawn_down(&self.spawn_env, now, pause);
+        self.eval.respawn_down(&self.spawn_env, now, pause);
+    }
+
+    /// Puts a dead worker's task back at the head of its pool's queue, or fails its work when it
+    /// has run out of attempts.
+    fn requeue(&mut self, denoiser: bool, orphans: Vec<Orphan>) {
+        let pool = if denoiser { "denoiser" } else { "evaluator" };
+        for Orphan { task: t, index } in orphans {
             if t.kind == TaskKind::Info {
                 continue;
             }
@@ -961,39 +817,10 @@ impl Dispatcher {
                 attempts: t.attempts + 1,
                 ..t
             };
-            if pool == "denoiser" {
-                self.chain_q.push_front(t);
+            if denoiser {
+                self.den.queue.push_front(t);
             } else {
-                self.pair_q.push_front(t);
-            }
-        }
-        let (dc, max) = self.spawn_spec("denoiser");
-        let (ec, _) = self.spawn_spec("evaluator");
-        let name = self.cfg.service_name.clone();
-        let exe = self.exe.clone();
-        let again = |since: Instant| now - since >= Duration::from_millis(500);
-        for s in &mut self.den {
-            if let SlotState::Down { since } = s.state
-                && again(since)
-            {
-                s.spawn(&SpawnSpec {
-                    command: &dc,
-                    exe: &exe,
-                    service_name: &name,
-                    max_request_bytes: max,
-                });
-            }
-        }
-        for s in &mut self.eval {
-            if let SlotState::Down { since } = s.state
-                && again(since)
-            {
-                s.spawn(&SpawnSpec {
-                    command: &ec,
-                    exe: &exe,
-                    service_name: &name,
-                    max_request_bytes: max,
-                });
+                self.eval.queue.push_front(t);
             }
         }
     }
@@ -1019,19 +846,11 @@ impl Dispatcher {
             }
             let _ = h.join();
         }
-        for s in &self.den {
-            s.request_exit();
-        }
-        for s in &self.eval {
-            s.request_exit();
-        }
+        self.den.request_exit();
+        self.eval.request_exit();
         let start = Instant::now();
-        let mut children: Vec<_> = self
-            .den
-            .iter_mut()
-            .filter_map(|s| s.child.take())
-            .chain(self.eval.iter_mut().filter_map(|s| s.child.take()))
-            .collect();
+        let mut children: Vec<_> = self.den.take_children().collect();
+        children.extend(self.eval.take_children());
         while !children.is_empty() && start.elapsed() < Duration::from_secs(3) {
             children.retain_mut(|c| !matches!(c.try_wait(), Ok(Some(_))));
             std::thread::sleep(Duration::from_millis(10));
@@ -1041,7 +860,7 @@ impl Dispatcher {
             let _ = c.kill();
             let _ = c.wait();
         }
-        clean_dead_nodes(&self.node);
+        clean_dead_nodes(&self.ports.node);
         info!(plans = self.plans_answered, "service stopped");
     }
 }

@@ -11,20 +11,16 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
 use jm2d_client::ipc::{EVENT_SHUTDOWN, ReplyHeader};
 use jm2d_client::proto::WorkerStatus;
-use tracing::{error, info};
+use tracing::{error, info, warn};
 
 /// A unit of work for one worker.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum TaskKind {
     /// Ask a denoiser for its model's dimensions and schedule.
     Info,
-    /// Chains `begin .. begin + count` of particle `b`.
-    Chains {
-        b: usize,
-        begin: usize,
-        count: usize,
-    },
-    /// The pairs of those chains' candidates with the particle's k̂0 candidates.
+    /// Rows `first .. first + count` of the step's B × N chain matrix (they may span particles).
+    Chains { first: usize, count: usize },
+    /// The pairs of chains `begin .. begin + count` of particle `b` with its k̂0 candidates.
     Pairs {
         b: usize,
         begin: usize,
@@ -164,5 +160,272 @@ impl<H: std::fmt::Debug + ZeroCopySend, T: std::fmt::Debug + ZeroCopySend + 'sta
             restarts: self.restarts,
             jobs_done: self.jobs_done,
         }
+    }
+}
+
+/// A received reply of one of a pool's workers.
+pub type Reply<T> = iceoryx2::response::Response<ipc::Service, [T], ReplyHeader>;
+
+/// What the dispatcher decides for a queued task offered to an idle worker.
+#[derive(Debug)]
+pub enum Offer<P> {
+    /// The job was written and its worker woken.
+    Sent(P),
+    /// Its work is gone (failed or finished): drop the task.
+    Gone,
+    /// Its work's deadline passed: drop the task and fail the work.
+    Expired,
+    /// The job could not be written: keep the task at the head of the queue.
+    NotSent(String),
+}
+
+/// Where the supervisor finds what it appends to every worker's command line.
+#[derive(Debug, Clone)]
+pub struct SpawnEnv {
+    pub exe: std::path::PathBuf,
+    pub service_name: String,
+    pub max_request_bytes: usize,
+}
+
+/// A task whose worker died while running it.
+#[derive(Debug, Clone, Copy)]
+pub struct Orphan {
+    pub task: Task,
+    pub index: usize,
+}
+
+/// A pool of worker processes with their queue of tasks: the denoiser pool (`H` =
+/// [`jm2d_client::ipc::ChainJobHeader`], replies of `f32` rows) and the evaluator pool (pair jobs,
+/// replies of `f64` log-weights) are both one of these.
+pub struct Pool<H: std::fmt::Debug + ZeroCopySend, T: std::fmt::Debug + ZeroCopySend + 'static> {
+    pub name: &'static str,
+    pub slots: Vec<Slot<H, T>>,
+    pub queue: std::collections::VecDeque<Task>,
+    /// Program and leading arguments of each worker.
+    pub command: Vec<String>,
+}
+
+impl<H: std::fmt::Debug + ZeroCopySend, T: std::fmt::Debug + ZeroCopySend + 'static> std::fmt::Debug
+    for Pool<H, T>
+{
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Pool")
+            .field("name", &self.name)
+            .field("slots", &self.slots)
+            .field("queued", &self.queue.len())
+            .finish()
+    }
+}
+
+impl<H: std::fmt::Debug + ZeroCopySend, T: std::fmt::Debug + ZeroCopySend + 'static> Pool<H, T> {
+    pub fn new(name: &'static str, slots: Vec<Slot<H, T>>, command: Vec<String>) -> Self {
+        Self {
+            name,
+            slots,
+            queue: std::collections::VecDeque::new(),
+            command,
+        }
+    }
+
+    /// Starts every worker.
+    pub fn spawn_all(&mut self, env: &SpawnEnv) {
+        let spec = SpawnSpec {
+            command: &self.command,
+            exe: &env.exe,
+            service_name: &env.service_name,
+            max_request_bytes: env.max_request_bytes,
+        };
+        for s in &mut self.slots {
+            s.spawn(&spec);
+        }
+    }
+
+    /// Starts again the workers that have been down for at least `pause`.
+    pub fn respawn_down(&mut self, env: &SpawnEnv, now: Instant, pause: std::time::Duration) {
+        let spec = SpawnSpec {
+            command: &self.command,
+            exe: &env.exe,
+            service_name: &env.service_name,
+            max_request_bytes: env.max_request_bytes,
+        };
+        for s in &mut self.slots {
+            if let SlotState::Down { since } = s.state
+                && now - since >= pause
+            {
+                s.spawn(&spec);
+            }
+        }
+    }
+
+    /// A starting worker whose ready event is `id` becomes idle.
+    pub fn mark_ready(&mut self, id: usize) {
+        for s in &mut self.slots {
+            if s.event_id == id && matches!(s.state, SlotState::Starting { .. }) {
+                info!(pool = s.pool, index = s.index, "worker ready");
+                s.state = SlotState::Idle;
+            }
+        }
+    }
+
+    /// Records that slot `i` now runs `task` as job `job_id`.
+    pub fn assign(
+        &mut self,
+        i: usize,
+        task: Task,
+        job_id: u64,
+        pending: Pending<H, T>,
+        now: Instant,
+    ) {
+        self.slots[i].job = Some((task, job_id, pending));
+        self.slots[i].state = SlotState::Busy { since: now };
+    }
+
+    /// Offers queued tasks to idle workers, one task per idle worker. `offer` writes the job (or
+    /// says why not); returns the works whose deadline passed while their tasks were queued.
+    pub fn pump(
+        &mut self,
+        now: Instant,
+        next_job: &mut u64,
+        mut offer: impl FnMut(&Slot<H, T>, &Task, u64) -> Offer<Pending<H, T>>,
+        expired: &mut Vec<u64>,
+    ) {
+        for i in 0..self.slots.len() {
+            if !self.slots[i].is_idle() {
+                continue;
+            }
+            while let Some(task) = self.queue.pop_front() {
+                let job_id = *next_job;
+                match offer(&self.slots[i], &task, job_id) {
+                    Offer::Sent(p) => {
+                        *next_job += 1;
+                        self.assign(i, task, job_id, p, now);
+                        break;
+                    }
+                    Offer::Gone => continue,
+                    Offer::Expired => {
+                        expired.push(task.work);
+                        continue;
+                    }
+                    Offer::NotSent(e) => {
+                        *next_job += 1;
+                        warn!(pool = self.name, index = i, "cannot send a job: {e}");
+                        self.queue.push_front(task);
+                        break;
+                    }
+                }
+            }
+            if self.queue.is_empty() {
+                break;
+            }
+        }
+    }
+
+    /// The next finished job from slot `*from` on: its slot becomes idle and `*from` moves past
+    /// it. Stale replies (of an earlier job) are dropped here.
+    pub fn collect(&mut self, from: &mut usize) -> Option<(usize, Task, Reply<T>)> {
+        while *from < self.slots.len() {
+            let i = *from;
+            *from += 1;
+            let got = match &self.slots[i].job {
+                Some((_, _, p)) => p.receive(),
+                None => continue,
+            };
+            let resp = match got {
+                Ok(Some(r)) => r,
+                Ok(None) => continue,
+                Err(e) => {
+                    warn!(pool = self.name, index = i, "receive: {e:?}");
+                    continue;
+                }
+            };
+            let Some((task, job_id, _pending)) = self.slots[i].job.take() else {
+                continue;
+            };
+            self.slots[i].state = SlotState::Idle;
+            self.slots[i].jobs_done += 1;
+            let got_id = resp.user_header().job_id;
+            if got_id != job_id {
+                warn!(
+                    pool = self.name,
+                    index = i,
+                    got = got_id,
+                    expected = job_id,
+                    "stale reply ignored"
+                );
+                continue;
+            }
+            return Some((i, task, resp));
+        }
+        None
+    }
+
+    /// Reaps dead workers (their tasks go to `orphans`) and kills hung or never-ready ones.
+    /// Returns whether a worker died.
+    pub fn supervise(
+        &mut self,
+        now: Instant,
+        job_timeout: std::time::Duration,
+        start_timeout: std::time::Duration,
+        orphans: &mut Vec<Orphan>,
+    ) -> bool {
+        let mut any_dead = false;
+        for s in &mut self.slots {
+            let Some(c) = s.child.as_mut() else {
+                continue;
+            };
+            match c.try_wait() {
+                Ok(Some(status)) => {
+                    warn!(pool = s.pool, index = s.index, %status, "worker died");
+                    s.child = None;
+                    s.restarts += 1;
+                    any_dead = true;
+                    if let Some((task, _, _)) = s.job.take() {
+                        orphans.push(Orphan {
+                            task,
+                            index: s.index,
+                        });
+                    }
+                    // Restart at once (the pause applies to failed spawns only).
+                    s.state = SlotState::Down {
+                        since: now
+                            .checked_sub(std::time::Duration::from_secs(1))
+                            .unwrap_or(now),
+                    };
+                }
+                Ok(None) => {
+                    let hung =
+                        matches!(s.state, SlotState::Busy { since } if now - since > job_timeout);
+                    let stuck = matches!(s.state, SlotState::Starting { since } if now - since > start_timeout);
+                    if hung || stuck {
+                        warn!(
+                            pool = s.pool,
+                            index = s.index,
+                            hung,
+                            stuck,
+                            "killing worker"
+                        );
+                        let _ = c.kill();
+                    }
+                }
+                Err(e) => warn!(pool = s.pool, index = s.index, "try_wait: {e}"),
+            }
+        }
+        any_dead
+    }
+
+    /// Asks every worker to exit after its current job.
+    pub fn request_exit(&self) {
+        for s in &self.slots {
+            s.request_exit();
+        }
+    }
+
+    /// The worker processes, taken out of their slots (for the final wait).
+    pub fn take_children(&mut self) -> impl Iterator<Item = Child> + '_ {
+        self.slots.iter_mut().filter_map(|s| s.child.take())
+    }
+
+    pub fn status(&self) -> impl Iterator<Item = WorkerStatus> + '_ {
+        self.slots.iter().map(|s| s.status())
     }
 }

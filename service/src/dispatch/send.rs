@@ -7,6 +7,8 @@ use jm2d_client::ipc::{
     cast_mut,
 };
 
+use jm2d_shared::ChainRows;
+
 use super::messages::{EvalWork, StepWork};
 use super::pool::{Slot, TaskKind};
 
@@ -47,12 +49,20 @@ pub fn chains(
     kind: TaskKind,
     job_id: u64,
 ) -> Result<Pending<ChainJobHeader, f32>, String> {
-    let TaskKind::Chains { b, begin, count } = kind else {
+    let TaskKind::Chains { first, count } = kind else {
         return Err("not a chain task".into());
     };
+    let rows = ChainRows {
+        seed: s.seed,
+        step: s.step,
+        n_chains: s.n_chains,
+        first,
+        count,
+    };
+    let (p0, ps) = (rows.first_particle(), rows.particles());
     let levels = s.spec.schedule.steps() + 1;
     let (xd, cd) = (s.x_dim, s.cond.len());
-    let layout = ChainLayout::new(levels, xd, cd);
+    let layout = ChainLayout::new(levels, ps * xd, cd);
     let mut req = slot
         .client
         .loan_slice(layout.total)
@@ -63,11 +73,13 @@ pub fn chains(
         kind: JobKind::Chains as u32,
         seed: s.seed,
         step: s.step as u64,
-        particle: b as u64,
-        chain_begin: begin as u64,
+        particle: p0 as u64,
+        chain_begin: (first - p0 * s.n_chains) as u64,
         chain_count: count as u64,
         x_dim: xd as u64,
         cond_dim: cd as u64,
+        n_chains: s.n_chains as u64,
+        x_rows: ps as u64,
         ..Default::default()
     };
     h.set_spec(&s.spec);
@@ -89,7 +101,7 @@ pub fn chains(
     }
     cast_mut::<f32>(&mut p[layout.x_start.clone()])
         .map_err(e)?
-        .copy_from_slice(&s.x_noisy[b * xd..(b + 1) * xd]);
+        .copy_from_slice(&s.x_noisy[p0 * xd..(p0 + ps) * xd]);
     cast_mut::<f32>(&mut p[layout.cond.clone()])
         .map_err(e)?
         .copy_from_slice(&s.cond);

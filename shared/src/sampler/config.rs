@@ -31,7 +31,9 @@ pub struct Jm2dConfig {
     /// Model-based schedule: β linear from `k_beta_start` to `k_beta_end` over the I levels.
     pub k_beta_start: f64,
     pub k_beta_end: f64,
-    /// Chains per job/task (performance only; results do not depend on it).
+    /// Largest rows of a step's B × N chain matrix per job/task, i.e. per batched forward (the
+    /// rows are cut into at least one block per worker; performance only: results do not depend
+    /// on it).
     pub chain_block: usize,
     /// Repair a final sample with V = 0 by one model-based step (and report it).
     pub repair: bool,
@@ -53,7 +55,7 @@ impl Default for Jm2dConfig {
             clip_x: Some(1.0),
             k_beta_start: 1e-4,
             k_beta_end: 0.2,
-            chain_block: 16,
+            chain_block: 256,
             repair: true,
             max_buffer_bytes: 1 << 30,
         }
