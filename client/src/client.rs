@@ -68,6 +68,7 @@ pub struct Client {
     done: Listener<ipc::Service>,
     outstanding: HashMap<u64, Outstanding>,
     next_ticket: u64,
+    duplicate_replies: u64,
 }
 
 impl std::fmt::Debug for Client {
@@ -132,6 +133,7 @@ impl Client {
             done,
             outstanding: HashMap::new(),
             next_ticket: 1,
+            duplicate_replies: 0,
         })
     }
 
@@ -188,6 +190,17 @@ impl Client {
         if let Some(resp) = out.response.receive().map_err(ipc_err("receive reply"))? {
             let reply: ServiceReply = decode(resp.payload())?;
             drop(resp);
+            // The service answers a request once; a second response already here is counted.
+            let mut extra = 0;
+            while out
+                .response
+                .receive()
+                .map_err(ipc_err("receive reply"))?
+                .is_some()
+            {
+                extra += 1;
+            }
+            self.duplicate_replies += extra;
             self.outstanding.remove(&ticket.0);
             return Ok(Some(reply));
         }
@@ -244,6 +257,26 @@ impl Client {
     }
 
     /// Blocks until the plan of `ticket` is ready.
+    /// Sleeps until the service signals an answered request (to any client) or `timeout`
+    /// passes, whichever is first; then [`Client::poll`] the outstanding tickets. For callers
+    /// with several requests outstanding (an open-loop controller).
+    pub fn wait_for_replies(&mut self, timeout: Duration) -> Result<(), ClientError> {
+        self.done
+            .timed_wait(|_| {}, timeout)
+            .map_err(ipc_err("wait for plan-done"))?;
+        Ok(())
+    }
+
+    /// Responses received beyond the first of their request (the service answers once: 0).
+    pub fn duplicate_replies(&self) -> u64 {
+        self.duplicate_replies
+    }
+
+    /// Requests outstanding (submitted, not yet answered or given up).
+    pub fn outstanding(&self) -> usize {
+        self.outstanding.len()
+    }
+
     pub fn wait(&mut self, ticket: Ticket) -> Result<Plan, ClientError> {
         plan_of(self.wait_reply(ticket, None)?)
     }
