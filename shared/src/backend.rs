@@ -60,7 +60,7 @@ pub trait StepBackend {
 }
 
 /// Rayon backend: a step's B × N chains are cut into row blocks ([`row_blocks`]: at most
-/// `chain_block` rows each, at least one block per rayon thread while there are rows for it); a
+/// `chain_block` rows each, one block per rayon thread while each keeps `MIN_SPLIT_ROWS` rows); a
 /// block may span particles, so each block is one batched forward per level. Each task runs its
 /// block's chains and at once scores the block's pairs, so denoising and evaluation overlap.
 #[derive(Debug)]
@@ -82,14 +82,21 @@ impl<'a, D: Denoiser + ?Sized, P: Potential + ?Sized> InProcessBackend<'a, D, P>
     }
 }
 
+/// A step's rows are spread over more workers only while every block keeps at least this many
+/// rows: below it a forward's per-row cost grows faster than a second core saves (PointMaze
+/// setting, 16 rows a step: one thread beat two in `jm2d-service bench`).
+pub const MIN_SPLIT_ROWS: usize = 32;
+
 /// Cuts `rows` rows into contiguous blocks of at most `max_block` rows and at least
-/// min(`workers`, `rows`) blocks, as even as possible: (first row, count) of each. The in-process
-/// backend (workers = rayon threads) and the service (workers = denoiser processes) block alike.
+/// min(`workers`, ⌈`rows` / [`MIN_SPLIT_ROWS`]⌉) blocks, as even as possible: (first row, count)
+/// of each. The in-process backend (workers = rayon threads) and the service (workers = denoiser
+/// processes) block alike.
 pub fn row_blocks(rows: usize, max_block: usize, workers: usize) -> Vec<(usize, usize)> {
     if rows == 0 {
         return Vec::new();
     }
-    let blocks = rows.div_ceil(max_block.max(1)).max(workers.clamp(1, rows));
+    let spread = workers.clamp(1, rows.div_ceil(MIN_SPLIT_ROWS));
+    let blocks = rows.div_ceil(max_block.max(1)).max(spread);
     let (base, extra) = (rows / blocks, rows % blocks);
     let mut at = 0;
     (0..blocks)
@@ -194,19 +201,22 @@ impl<D: Denoiser + ?Sized, P: Potential + ?Sized> StepBackend for InProcessBacke
 
 #[cfg(test)]
 mod tests {
-    use super::row_blocks;
+    use super::{MIN_SPLIT_ROWS, row_blocks};
 
     #[test]
     fn row_blocks_cover_the_rows_evenly_within_the_limits() {
         assert!(row_blocks(0, 16, 2).is_empty());
         assert_eq!(row_blocks(128, 256, 2), vec![(0, 64), (64, 64)]);
-        assert_eq!(row_blocks(16, 256, 2), vec![(0, 8), (8, 8)]);
+        assert_eq!(row_blocks(16, 256, 2), vec![(0, 16)]);
+        assert_eq!(row_blocks(64, 256, 2), vec![(0, 32), (32, 32)]);
+        assert_eq!(row_blocks(63, 256, 2), vec![(0, 32), (32, 31)]);
+        assert_eq!(row_blocks(16, 4, 2).len(), 4);
         assert_eq!(row_blocks(1, 256, 4), vec![(0, 1)]);
         assert_eq!(row_blocks(100, 16, 2).len(), 7);
         for (rows, block, workers) in [(100, 16, 2), (1000, 256, 3), (7, 2, 1), (5, 256, 8)] {
             let b = row_blocks(rows, block, workers);
             assert!(b.iter().all(|&(_, c)| c >= 1 && c <= block), "{b:?}");
-            assert!(b.len() >= workers.min(rows));
+            assert!(b.len() >= workers.min(rows.div_ceil(MIN_SPLIT_ROWS)));
             let mut at = 0;
             for &(first, count) in &b {
                 assert_eq!(first, at);

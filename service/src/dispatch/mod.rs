@@ -505,7 +505,8 @@ impl Dispatcher {
         self.next_work += 1;
         let _span = info_span!("step", request = s.request_id, i = s.step).entered();
         let n = s.n_chains;
-        // As in-process: row blocks of at most `chain_block` rows, at least one per denoiser.
+        // As in-process: row blocks of at most `chain_block` rows, one per denoiser while each keeps
+        // `MIN_SPLIT_ROWS` rows.
         let blocks = row_blocks(s.particles * n, s.chain_block, self.den.slots.len());
         // The work is done when every pair block (one per particle a chain block touches) is.
         let mut tasks = 0;
