@@ -1,16 +1,16 @@
 //! The seam the sampler is generic over: who produces a step's candidates and log-weights.
 //!
 //! [`InProcessBackend`] runs chain blocks and their pair evaluations with rayon; the IPC service
-//! implements the same trait by dispatching the same [`ChainJob`]s to denoiser-worker processes and
+//! implements the same trait by dispatching the same chain row blocks ([`row_blocks`]) to denoiser-worker processes and
 //! pair blocks to potential-evaluator processes. Same sampler code, so same results.
 
 use rayon::prelude::*;
 
-use crate::chain::{ChainJob, ChainScratch, ChainSpec, run_chain_job};
+use crate::chain::{ChainRows, ChainScratch, ChainSpec, run_chain_rows};
 use crate::denoiser::Denoiser;
 use crate::error::{PotentialError, SampleError};
 use crate::potential::Potential;
-use crate::rows::{rows, rows_mut};
+use crate::rows::{rows as rows_of, rows_mut};
 use crate::schedule::NoiseSchedule;
 
 /// The inputs of one outer step.
@@ -68,13 +68,16 @@ pub trait StepBackend {
     ) -> Result<(), SampleError>;
 }
 
-/// Rayon backend: one task per (particle, block of `chain_block` chains) runs the chains and at once
-/// scores the block's pairs, so denoising and evaluation overlap across tasks.
+/// Rayon backend: a step's B × N chains are cut into row blocks ([`row_blocks`]: at most
+/// `chain_block` rows each, one block per rayon thread while each keeps `MIN_SPLIT_ROWS` rows); a
+/// block may span particles, so each block is one batched forward per level. Each task runs its
+/// block's chains and at once scores the block's pairs, so denoising and evaluation overlap.
 #[derive(Debug)]
 pub struct InProcessBackend<'a, D: ?Sized, P: ?Sized> {
     pub denoiser: &'a D,
     pub potential: &'a P,
-    /// Chains per task. Results do not depend on it (each chain has its own random stream).
+    /// Largest rows per forward batch. Results do not depend on it (each chain has its own
+    /// random stream and the denoiser is row-independent).
     pub chain_block: usize,
 }
 
@@ -88,23 +91,30 @@ impl<'a, D: Denoiser + ?Sized, P: Potential + ?Sized> InProcessBackend<'a, D, P>
     }
 }
 
-/// Splits `buf` (particles × n rows of `width` values) into blocks of `block` rows, particle-major,
-/// the last block of each particle possibly shorter. A zero-width buffer (x in MBD) gives empty
-/// slices, so it still pairs block for block with its twin.
-fn particle_blocks<T>(
-    buf: &mut [T],
-    particles: usize,
-    n: usize,
-    block: usize,
-    width: usize,
-) -> Vec<&mut [T]> {
-    if width == 0 {
-        return (0..particles * n.div_ceil(block))
-            .map(|_| Default::default())
-            .collect();
+/// A step's rows are spread over more workers only while every block keeps at least this many
+/// rows: below it a forward's per-row cost grows faster than a second core saves (PointMaze
+/// setting, 16 rows a step: one thread beat two in `jm2d-service bench`).
+pub const MIN_SPLIT_ROWS: usize = 32;
+
+/// Cuts `rows` rows into contiguous blocks of at most `max_block` rows and at least
+/// min(`workers`, ⌈`rows` / [`MIN_SPLIT_ROWS`]⌉) blocks, as even as possible: (first row, count)
+/// of each. The in-process backend (workers = rayon threads) and the service (workers = denoiser
+/// processes) block alike.
+pub fn row_blocks(rows: usize, max_block: usize, workers: usize) -> Vec<(usize, usize)> {
+    if rows == 0 {
+        return Vec::new();
     }
-    buf.chunks_mut(n * width)
-        .flat_map(|p| p.chunks_mut(block * width))
+    let spread = workers.clamp(1, rows.div_ceil(MIN_SPLIT_ROWS));
+    let blocks = rows.div_ceil(max_block.max(1)).max(spread);
+    let (base, extra) = (rows / blocks, rows % blocks);
+    let mut at = 0;
+    (0..blocks)
+        .map(|k| {
+            let count = base + usize::from(k < extra);
+            let b = (at, count);
+            at += count;
+            b
+        })
         .collect()
 }
 
@@ -144,46 +154,56 @@ impl<D: Denoiser + ?Sized, P: Potential + ?Sized> StepBackend for InProcessBacke
         let xd = self.x_dim();
         let kd = self.k_dim();
         let (n, nk) = (input.n_chains, input.n_k);
-        let block = self.chain_block;
         let denoiser = self.denoiser;
         let potential = self.potential;
-        // One task per (particle, block of chains); blocks never straddle particles.
-        let per_particle = n.div_ceil(block);
-        let tasks: Vec<(usize, usize, &mut [f32], &mut [f64])> =
-            particle_blocks(x_hat, input.particles, n, block, xd)
-                .into_iter()
-                .zip(particle_blocks(log_w, input.particles, n, block, nk))
-                .enumerate()
-                .map(|(t, (xb, lb))| (t / per_particle, (t % per_particle) * block, xb, lb))
-                .collect();
+        let blocks = row_blocks(
+            input.particles * n,
+            self.chain_block,
+            rayon::current_num_threads(),
+        );
+        // Each block's rows of x_hat and log_w, split off in order.
+        let mut tasks = Vec::with_capacity(blocks.len());
+        let (mut xr, mut lr) = (x_hat, log_w);
+        for &(first, count) in &blocks {
+            let (xb, xrest) = std::mem::take(&mut xr).split_at_mut(count * xd);
+            let (lb, lrest) = std::mem::take(&mut lr).split_at_mut(count * nk);
+            xr = xrest;
+            lr = lrest;
+            tasks.push((first, count, xb, lb));
+        }
         tasks.into_par_iter().try_for_each_init(
             ChainScratch::default,
-            |scratch, (b, begin, xb, lb)| {
-                let count = lb.len() / nk.max(1);
-                let job = ChainJob {
+            |scratch, (first, count, xb, lb)| {
+                let rows = ChainRows {
                     seed: input.seed,
                     step: input.step,
-                    particle: b,
-                    chain_begin: begin,
-                    chain_count: count,
+                    n_chains: n,
+                    first,
+                    count,
                 };
-                let x_start = &input.x_noisy[b * xd..(b + 1) * xd];
-                run_chain_job(denoiser, spec, &job, x_start, input.cond, xb, scratch)?;
-                if input.k_per_x {
-                    // Chain j meets only its own N_K rows of k̂0.
-                    let first = (b * n + begin) * nk;
-                    let ks = &input.k_hat[first * kd..(first + count * nk) * kd];
-                    for ((x, k), l) in rows(xb, xd, count)
-                        .zip(rows(ks, nk * kd, count))
-                        .zip(rows_mut(lb, nk, count))
-                    {
-                        potential.log_weights(x, 1, k, nk, l)?;
+                let p0 = rows.first_particle();
+                let ps = rows.particles();
+                let x_starts = &input.x_noisy[p0 * xd..(p0 + ps) * xd];
+                run_chain_rows(denoiser, spec, &rows, x_starts, input.cond, xb, scratch)?;
+                for (b, at, cnt) in rows.segments() {
+                    let local = at - first;
+                    let xs = &xb[local * xd..(local + cnt) * xd];
+                    let ls = &mut lb[local * nk..(local + cnt) * nk];
+                    if input.k_per_x {
+                        // Chain row r (of the B × N matrix) meets only its own N_K rows of k̂0.
+                        let ks = &input.k_hat[at * nk * kd..(at + cnt) * nk * kd];
+                        for ((x, k), l) in rows_of(xs, xd, cnt)
+                            .zip(rows_of(ks, nk * kd, cnt))
+                            .zip(rows_mut(ls, nk, cnt))
+                        {
+                            potential.log_weights(x, 1, k, nk, l)?;
+                        }
+                    } else {
+                        let ks = &input.k_hat[b * nk * kd..(b + 1) * nk * kd];
+                        potential.log_weights(xs, cnt, ks, nk, ls)?;
                     }
-                } else {
-                    let ks = &input.k_hat[b * nk * kd..(b + 1) * nk * kd];
-                    potential.log_weights(xb, count, ks, nk, lb)?;
+                    check_no_nan(ls, at * nk)?;
                 }
-                check_no_nan(lb, (b * n + begin) * nk)?;
                 Ok::<(), SampleError>(())
             },
         )
@@ -200,5 +220,37 @@ impl<D: Denoiser + ?Sized, P: Potential + ?Sized> StepBackend for InProcessBacke
         self.potential.log_weights(xs, nx, ks, nk, out)?;
         check_no_nan(out, 0)?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{MIN_SPLIT_ROWS, row_blocks};
+
+    #[test]
+    fn row_blocks_cover_the_rows_evenly_within_the_limits() {
+        assert!(row_blocks(0, 16, 2).is_empty());
+        assert_eq!(row_blocks(128, 256, 2), vec![(0, 64), (64, 64)]);
+        assert_eq!(row_blocks(16, 256, 2), vec![(0, 16)]);
+        assert_eq!(row_blocks(64, 256, 2), vec![(0, 32), (32, 32)]);
+        assert_eq!(row_blocks(63, 256, 2), vec![(0, 32), (32, 31)]);
+        assert_eq!(row_blocks(16, 4, 2).len(), 4);
+        assert_eq!(row_blocks(1, 256, 4), vec![(0, 1)]);
+        assert_eq!(row_blocks(100, 16, 2).len(), 7);
+        for (rows, block, workers) in [(100, 16, 2), (1000, 256, 3), (7, 2, 1), (5, 256, 8)] {
+            let b = row_blocks(rows, block, workers);
+            assert!(b.iter().all(|&(_, c)| c >= 1 && c <= block), "{b:?}");
+            assert!(b.len() >= workers.min(rows.div_ceil(MIN_SPLIT_ROWS)));
+            let mut at = 0;
+            for &(first, count) in &b {
+                assert_eq!(first, at);
+                at += count;
+            }
+            assert_eq!(at, rows);
+            let (lo, hi) = b
+                .iter()
+                .fold((usize::MAX, 0), |(l, h), &(_, c)| (l.min(c), h.max(c)));
+            assert!(hi - lo <= 1, "{b:?}");
+        }
     }
 }

@@ -50,7 +50,9 @@ pub struct Jm2dConfig {
     /// Final model-based refinement of k for the returned x_0 (before the final check), as the
     /// released code runs it at t = 0 for every joint method (None: no refinement).
     pub k_refine: Option<KRefine>,
-    /// Chains per job/task (performance only; results do not depend on it).
+    /// Largest rows of a step's B × N chain matrix per job/task, i.e. per batched forward (the
+    /// rows are cut into at least one block per worker; performance only: results do not depend
+    /// on it).
     pub chain_block: usize,
     /// Repair a final sample with V = 0 by one model-based step (and report it).
     pub repair: bool,
@@ -76,7 +78,7 @@ impl Default for Jm2dConfig {
             clip_k: None,
             k_per_x: false,
             k_refine: None,
-            chain_block: 16,
+            chain_block: 256,
             repair: true,
             max_buffer_bytes: 1 << 30,
         }
