@@ -83,6 +83,7 @@ impl BlockTape {
         }
     }
 
+    #[allow(clippy::too_many_arguments)]
     fn forward(
         &mut self,
         b: &ConvBlock,
