@@ -10,9 +10,11 @@ use super::arch::UnetArchitecture;
 use super::layout::Layout;
 use super::net::{Tape, Timesteps, forward};
 
-/// Activation rows (samples × horizon) per forward block on the serving path: large enough for
-/// GEMM-shaped convolutions at the first level, small enough that a block's tape stays a few MB.
-pub const BLOCK_STEP_ROWS: usize = 512;
+/// Activation rows (samples × horizon) per forward block on the serving path. Measured with
+/// `jm2d-sim bench planner` on the Avoiding U-Net: 256 rows keep a block's tape in L2 and ran
+/// 10–20 % faster in absolute GFLOP/s at batch ≥ 512 than 2048-row blocks (0.54–0.56 of the
+/// same-blocking GEMMs vs 0.40–0.45).
+pub const BLOCK_STEP_ROWS: usize = 256;
 
 /// The temporal U-Net ε_θ(x_τ, τ, cond) (see [`UnetArchitecture`]).
 ///
