@@ -307,7 +307,7 @@ fn default_train_config(arch: ArchFlag) -> TrainConfig {
                 film_scale: true,
             },
             time_embed_dim: 32,
-            steps: 40_000,
+            steps: 80_000,
             batch_size: 128,
             lr: 1e-3,
             warmup_steps: 500,
