@@ -254,7 +254,10 @@ pub(crate) fn write_file(path: &Path, bytes: &[u8]) -> Result<(), SaveError> {
 impl MlpDenoiser {
     /// Parses a model from the bytes of a safetensors file.
     pub fn from_bytes(bytes: &[u8]) -> Result<Self, LoadError> {
-        let file = ModelFile::parse(bytes)?;
+        Self::from_file(&ModelFile::parse(bytes)?)
+    }
+
+    pub(crate) fn from_file(file: &ModelFile<'_>) -> Result<Self, LoadError> {
         file.expect_format(FORMAT_NAME, FORMAT_VERSION)?;
         let (m, st) = (&file.metadata, &file.tensors);
         let arch: Architecture = parse(m, "architecture")?;

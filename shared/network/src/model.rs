@@ -50,6 +50,7 @@ impl Workspace {
 /// [`Denoiser::predict_eps`] works in *normalised* units (min-max to [−1, 1] per dimension, the
 /// statistics stored in the model): use [`MlpDenoiser::normalize_x`] / [`MlpDenoiser::normalize_cond`]
 /// on raw inputs and [`MlpDenoiser::denormalize_x`] on sampled plans.
+#[derive(Clone)]
 pub struct MlpDenoiser {
     arch: Architecture,
     weights: Weights,
@@ -67,18 +68,6 @@ impl std::fmt::Debug for MlpDenoiser {
             .field("parameters", &self.arch.parameter_count())
             .field("train_steps", &self.schedule.train_steps())
             .finish_non_exhaustive()
-    }
-}
-
-impl Clone for MlpDenoiser {
-    fn clone(&self) -> Self {
-        Self {
-            arch: self.arch.clone(),
-            weights: self.weights.clone(),
-            norm: self.norm.clone(),
-            schedule: self.schedule.clone(),
-            pool: ScratchPool::default(),
-        }
     }
 }
 

@@ -31,7 +31,7 @@ impl PlannerNet {
         let file = ModelFile::parse(bytes)?;
         match file.format()? {
             crate::unet::io::FORMAT_NAME => Ok(Self::Unet(UnetDenoiser::from_file(&file)?)),
-            _ => Ok(Self::Mlp(MlpDenoiser::from_bytes(bytes)?)),
+            _ => Ok(Self::Mlp(MlpDenoiser::from_file(&file)?)),
         }
     }
 

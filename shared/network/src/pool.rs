@@ -17,6 +17,13 @@ impl<T> Default for ScratchPool<T> {
     }
 }
 
+/// A clone starts empty: scratch is per value, never shared between clones.
+impl<T> Clone for ScratchPool<T> {
+    fn clone(&self) -> Self {
+        Self::default()
+    }
+}
+
 impl<T> ScratchPool<T> {
     pub fn take(&self, make: impl FnOnce() -> T) -> T {
         let popped = match self.0.lock() {

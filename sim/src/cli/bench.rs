@@ -165,7 +165,8 @@ fn random_unet(arch: UnetArchitecture) -> anyhow::Result<UnetDenoiser> {
 /// A U-Net forward's GEMMs alone (same shapes, row blocks and `Par::Seq`; FiLM GEMMs only when
 /// a condition makes them per-sample): the ceiling its forward is compared against.
 struct UnetGemmOnly {
-    convs: Vec<(usize, usize, usize, usize)>,
+    /// (output steps, im2col width, output channels) per convolution.
+    convs: Vec<(usize, usize, usize)>,
     films: Vec<(usize, usize)>,
     block: usize,
     a: Vec<f32>,
@@ -180,7 +181,7 @@ impl UnetGemmOnly {
         let convs: Vec<_> = lay
             .convs()
             .iter()
-            .map(|c| (c.t_out, c.cols(), c.out, 0))
+            .map(|c| (c.t_out, c.cols(), c.out))
             .collect();
         let films: Vec<_> = if m.architecture().cond_dim > 0 {
             lay.films().iter().map(|l| (l.inp, l.out)).collect()
@@ -219,7 +220,7 @@ impl UnetGemmOnly {
         let mut start = 0;
         while start < samples {
             let n = self.block.min(samples - start);
-            for &(t, k, o, _) in &self.convs {
+            for &(t, k, o) in &self.convs {
                 let rows = n * t;
                 gemm(
                     rm_mut(&mut self.y, rows, o),

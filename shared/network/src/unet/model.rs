@@ -20,6 +20,7 @@ pub const BLOCK_STEP_ROWS: usize = 256;
 ///
 /// Like [`crate::MlpDenoiser`], [`Denoiser::predict_eps`] works in normalised units (statistics
 /// in the model). Safe to call concurrently: each call takes a tape from a pool.
+#[derive(Clone)]
 pub struct UnetDenoiser {
     arch: UnetArchitecture,
     layout: Layout,
@@ -37,19 +38,6 @@ impl std::fmt::Debug for UnetDenoiser {
             .field("parameters", &self.params.len())
             .field("train_steps", &self.schedule.train_steps())
             .finish_non_exhaustive()
-    }
-}
-
-impl Clone for UnetDenoiser {
-    fn clone(&self) -> Self {
-        Self {
-            arch: self.arch.clone(),
-            layout: self.layout.clone(),
-            params: self.params.clone(),
-            norm: self.norm.clone(),
-            schedule: self.schedule.clone(),
-            pool: ScratchPool::default(),
-        }
     }
 }
 

@@ -370,6 +370,8 @@ struct Scratch {
 pub struct Tape {
     capacity: usize,
     samples: usize,
+    /// Whether the last forward kept what a backward pass reads (training forwards only).
+    keep: bool,
     film_rows: usize,
     enc_rows: usize,
     temb: Vec<f32>,
@@ -407,6 +409,7 @@ impl Tape {
         Self {
             capacity: cap,
             samples: 0,
+            keep: false,
             film_rows: 0,
             enc_rows: 0,
             temb: buf(cap * e),
@@ -532,13 +535,17 @@ pub fn forward(
         row[e..].copy_from_slice(&cond[r * cd..(r + 1) * cd]);
     }
     mish_into(&tape.gfeat[..film_rows * gd], &mut tape.gmish);
-    tape.input[..samples * arch.x_dim()].copy_from_slice(&x[..samples * arch.x_dim()]);
+    // Only a training forward (per-sample timesteps) is ever followed by a backward pass, which
+    // reads the network input and the activations marked `keep`.
+    let keep = matches!(ts, Timesteps::PerSample(_));
+    if keep {
+        tape.input[..samples * arch.x_dim()].copy_from_slice(&x[..samples * arch.x_dim()]);
+    }
     tape.samples = samples;
+    tape.keep = keep;
     tape.film_rows = film_rows;
     tape.enc_rows = enc_rows;
 
-    // Only a training forward (per-sample timesteps) is ever followed by a backward pass.
-    let keep = matches!(ts, Timesteps::PerSample(_));
     let gf = GlobalFeature {
         gmish: &tape.gmish,
         film_rows,
@@ -614,9 +621,9 @@ pub fn backward(
     grads: &mut [f32],
 ) {
     let samples = tape.samples;
-    assert_eq!(
-        tape.film_rows, samples,
-        "backward needs per-sample timesteps in the forward"
+    assert!(
+        tape.keep && tape.film_rows == samples,
+        "backward needs a forward with per-sample timesteps"
     );
     tape.ensure_scratch(arch, lay);
     let mut s = std::mem::take(&mut tape.scratch);

@@ -27,10 +27,7 @@ pub fn im2col(conv: &Conv, x: &[f32], samples: usize, cols: &mut [f32]) {
         let cs = &mut cols[s * conv.t_out * w..(s + 1) * conv.t_out * w];
         for (row, runs) in cs.chunks_exact_mut(w).zip(&conv.runs) {
             for &(q, src, n) in runs {
-                copy_short(
-                    &mut row[q * ci..(q + n) * ci],
-                    &xs[src * ci..(src + n) * ci],
-                );
+                row[q * ci..(q + n) * ci].copy_from_slice(&xs[src * ci..(src + n) * ci]);
             }
         }
     }
@@ -86,15 +83,6 @@ pub fn conv_forward(
         conv.out,
     );
     add_bias(y, &p[conv.b..conv.b + conv.out]);
-}
-
-/// `dst = src` for short slices: an inlined loop (a `memmove` call per run of a few dozen values
-/// cost more than the copy).
-#[inline(always)]
-fn copy_short(dst: &mut [f32], src: &[f32]) {
-    for (d, s) in dst.iter_mut().zip(src) {
-        *d = *s;
-    }
 }
 
 /// Backward of [`conv_forward`]: parameter gradients into `grads` (overwritten), and the input
