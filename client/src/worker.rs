@@ -528,6 +528,7 @@ impl<D: Denoiser + ?Sized> DenoiserWorker<D> {
                         eta: h.eta,
                         stride: h.stride as usize,
                         clip: None,
+                        noise_scale: 1.0,
                     });
                 }
                 Err(e) => return fail(ReplyStatus::Rejected, e.to_string()),
@@ -539,6 +540,13 @@ impl<D: Denoiser + ?Sized> DenoiserWorker<D> {
         spec.estimator = estimator;
         spec.substeps = h.substeps as usize;
         spec.eta = h.eta;
+        if !(h.noise_scale.is_finite() && h.noise_scale > 0.0 && h.noise_scale <= 1.0) {
+            return fail(
+                ReplyStatus::Rejected,
+                format!("`noise_scale` {} is outside (0, 1]", h.noise_scale),
+            );
+        }
+        spec.noise_scale = h.noise_scale;
         spec.stride = h.stride as usize;
         spec.clip = (h.has_clip != 0).then_some(h.clip);
         if h.n_chains == 0 || h.chain_begin >= h.n_chains || h.n_chains > max_values {

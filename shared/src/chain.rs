@@ -53,6 +53,8 @@ pub struct ChainSpec {
     pub stride: usize,
     /// Clip clean estimates to [−c, c] (the planner's data is min-max normalised to [−1, 1]).
     pub clip: Option<f32>,
+    /// Scale s of each step's noise: x ← mean + s σ z ([`crate::Jm2dConfig::noise_scale`]).
+    pub noise_scale: f64,
 }
 
 /// A block of chains of one particle at one outer step: chains `chain_begin .. chain_begin + chain_count`.
@@ -247,6 +249,13 @@ pub fn run_chain_rows<D: Denoiser + ?Sized>(
     Ok(())
 }
 
+/// z ← s z (a no-op for the textbook s = 1, so those plans stay bit-identical).
+pub(crate) fn scale_noise(z: &mut [f32], s: f64) {
+    if s != 1.0 {
+        z.iter_mut().for_each(|v| *v = (*v as f64 * s) as f32);
+    }
+}
+
 /// Steps rows `x` (rows × x_dim) from level `from` down to level `to` with stride `stride`
 /// (the last step lands exactly on `to`), row r drawing its noise from `rngs[r]`.
 /// `after_step(level, x)` runs after every step (projection baselines hook in here).
@@ -291,6 +300,7 @@ pub fn denoise_rows<D: Denoiser + ?Sized>(
             let span = r * dim..(r + 1) * dim;
             if sigma > 0.0 {
                 fill_normal(rng, &mut scratch.z);
+                scale_noise(&mut scratch.z, spec.noise_scale);
             } else {
                 scratch.z.iter_mut().for_each(|v| *v = 0.0);
             }

@@ -185,6 +185,7 @@ fn unconstrained_planner_keeps_both_modes_equal() {
             steps: 25,
             eta: 1.0,
             clip: None,
+            noise_scale: 1.0,
         },
         5,
         PARTICLES,

@@ -1,89 +1,18 @@
-//! Avoiding through the JM2D service: JM2D's potential travels as an [`AvoidingContext`]; the
+//! Avoiding through the JM2D service: JM2D's potential travels as an `AvoidingContext`; the
 //! planner's inpainting runs inside a denoiser worker (`jm2d-sim denoiser-worker --inpaint-avoiding`),
 //! and [`ServicePlanner`] plugs into the episode loop (`jm2d_avoiding::eval::run_episode_with`).
 
 use std::time::{Duration, Instant};
 
+use jm2d_avoiding::context::AvoidingContext;
 use jm2d_avoiding::env::State;
 use jm2d_avoiding::eval::EvalError;
-use jm2d_avoiding::methods::{AvoidingPotential, MethodPlan};
+use jm2d_avoiding::methods::MethodPlan;
 use jm2d_avoiding::plan::{PlanCodec, X_DIM};
-use jm2d_avoiding::scenario::Scenario;
 use jm2d_client::{Client, PlanOrder};
-use jm2d_shared::{Jm2dConfig, PlanRequest, Potential, PotentialError};
-use serde::{Deserialize, Serialize};
+use jm2d_shared::{Jm2dConfig, PlanRequest};
 
 use crate::service_ctx::SimContext;
-
-/// JM2D's Avoiding potential as plain data: the constraints, the plan normalisation, λ.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct AvoidingContext {
-    pub scenario: Scenario,
-    /// Per-dimension raw limits of the plan normalisation (48 values each).
-    pub codec_min: Vec<f32>,
-    pub codec_max: Vec<f32>,
-    /// Temperature of the progress objective (m).
-    pub lambda: f64,
-}
-
-impl AvoidingContext {
-    pub fn potential(self) -> Result<OwnedAvoidingPotential, PotentialError> {
-        for (field, v) in [
-            ("codec_min", &self.codec_min),
-            ("codec_max", &self.codec_max),
-        ] {
-            if v.len() != X_DIM {
-                return Err(PotentialError::Context(format!(
-                    "avoiding {field} has {} values, expected {X_DIM}",
-                    v.len()
-                )));
-            }
-        }
-        if !(self.lambda.is_finite() && self.lambda > 0.0) {
-            return Err(PotentialError::Context(format!(
-                "avoiding lambda must be > 0, got {}",
-                self.lambda
-            )));
-        }
-        Ok(OwnedAvoidingPotential {
-            codec: PlanCodec::from_min_max(&self.codec_min, &self.codec_max),
-            scenario: self.scenario,
-            lambda: self.lambda,
-        })
-    }
-}
-
-/// The Avoiding potential owning its scenario and codec (what an evaluator holds per request).
-#[derive(Debug)]
-pub struct OwnedAvoidingPotential {
-    pub scenario: Scenario,
-    pub codec: PlanCodec,
-    pub lambda: f64,
-}
-
-impl Potential for OwnedAvoidingPotential {
-    fn x_dim(&self) -> usize {
-        X_DIM
-    }
-    fn k_dim(&self) -> usize {
-        0
-    }
-    fn log_weights(
-        &self,
-        xs: &[f32],
-        nx: usize,
-        ks: &[f32],
-        nk: usize,
-        out: &mut [f64],
-    ) -> Result<(), PotentialError> {
-        AvoidingPotential {
-            scenario: &self.scenario,
-            codec: &self.codec,
-            lambda: self.lambda,
-        }
-        .log_weights(xs, nx, ks, nk, out)
-    }
-}
 
 /// JM2D plans for Avoiding from the service (connects on first use).
 #[derive(Debug)]

@@ -8,11 +8,11 @@ use jm2d_client::{decode_context, encode_context};
 use jm2d_shared::{Potential, PotentialError};
 use serde::{Deserialize, Serialize};
 
-use crate::avoiding_service::AvoidingContext;
 use crate::donut::constrained::FeasiblePotential;
 use crate::donut::geometry::FeasibleSet;
 use crate::donut::joint::JointPotential;
 use crate::maze_service::MazeContext;
+use jm2d_avoiding::context::AvoidingContext;
 
 /// Schema version of [`SimContext`]; bump on any change of its encoding.
 pub const CONTEXT_VERSION: u32 = 2;

@@ -70,6 +70,8 @@ pub struct ChainJobHeader {
     /// Inner levels per outer level ([`ChainSpec::substeps`]).
     pub substeps: u64,
     pub eta: f64,
+    /// Scale of each step's noise ([`ChainSpec::noise_scale`]; 1 = textbook).
+    pub noise_scale: f64,
     /// 1 if `clip` applies.
     pub has_clip: u32,
     pub clip: f32,
@@ -88,6 +90,7 @@ impl ChainJobHeader {
         self.stride = spec.stride as u64;
         self.substeps = spec.substeps as u64;
         self.eta = spec.eta;
+        self.noise_scale = spec.noise_scale;
         self.has_clip = spec.clip.is_some() as u32;
         self.clip = spec.clip.unwrap_or(0.0);
         self.levels = (spec.schedule.steps() + 1) as u64;

@@ -61,7 +61,7 @@ pub fn gibbs_per_step<D: Denoiser + ?Sized, P: Potential + ?Sized>(
     let (bsz, n, steps) = (req.particles, config.n_chains, config.steps);
     let clip = config.clip_k;
 
-    let mut y = JointState::initialise(req.seed, steps, bsz, xd, kd);
+    let mut y = JointState::initialise(req.seed, steps, bsz, (xd, kd), config.noise_scale);
     let mut x_hat = vec![0.0f32; bsz * n * xd];
     let mut log_w = vec![0.0f64; bsz * n];
     let mut k_fixed = vec![0.0f32; bsz * kd];
@@ -121,7 +121,14 @@ pub fn gibbs_per_step<D: Denoiser + ?Sized, P: Potential + ?Sized>(
             alpha: x_schedule.alpha(i),
             alpha_prev: x_schedule.alpha(i - 1),
         };
-        step_x(at, x_levels, config.eta, xd, &mut y.x, &x_bar);
+        step_x(
+            at,
+            x_levels,
+            (config.eta, config.noise_scale),
+            xd,
+            &mut y.x,
+            &x_bar,
+        );
         // (2) k | x̄0: candidates around k̄, weighted against the weighted clean plan.
         draw_k_candidates(at, ak, clip, &y.k, kd, &mut k_hat);
         k_log_w

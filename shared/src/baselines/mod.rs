@@ -16,7 +16,7 @@ pub use projection::{Projection, projected};
 use rayon::prelude::*;
 
 use crate::backend::InProcessBackend;
-use crate::chain::{ChainScratch, ChainSpec, CleanEstimator, denoise_rows};
+use crate::chain::{ChainScratch, ChainSpec, CleanEstimator, denoise_rows, scale_noise};
 use crate::denoiser::{Denoiser, NoPlanner};
 use crate::error::{ConfigError, SampleError, check_finite};
 use crate::potential::{FixedK, FixedX, Potential};
@@ -29,6 +29,8 @@ pub struct PlainSettings {
     pub steps: usize,
     pub eta: f64,
     pub clip: Option<f32>,
+    /// Scale of the initial noise and of each step's noise ([`Jm2dConfig::noise_scale`]).
+    pub noise_scale: f64,
 }
 
 impl From<&Jm2dConfig> for PlainSettings {
@@ -37,6 +39,7 @@ impl From<&Jm2dConfig> for PlainSettings {
             steps: c.steps,
             eta: c.inner_eta,
             clip: c.clip_x,
+            noise_scale: c.noise_scale,
         }
     }
 }
@@ -52,6 +55,7 @@ pub(crate) fn plain_spec<D: Denoiser + ?Sized>(
         eta: s.eta,
         stride: 1,
         clip: s.clip,
+        noise_scale: s.noise_scale,
     })
 }
 
@@ -257,6 +261,7 @@ pub(crate) fn reverse_particles<D: Denoiser + ?Sized>(
         |scratch, (b, row)| {
             let mut rngs = vec![stream(seed, steps + 1, b, Lane::Baseline(0))];
             fill_normal(&mut rngs[0], row);
+            scale_noise(row, spec.noise_scale);
             denoise_rows(
                 denoiser,
                 spec,

@@ -29,6 +29,11 @@ pub struct Jm2dConfig {
     pub inner_substeps: usize,
     /// Clip clean plan estimates to [−clip_x, clip_x] (None: no clipping).
     pub clip_x: Option<f32>,
+    /// Scale of every Gaussian draw in x: the initial x_I ~ N(0, s² I) and each step's σ z (outer
+    /// update and nested chains) become s σ z, while the step's mean is unchanged (1 = the
+    /// textbook sampler; DPCC and the released Avoiding code sample with 0.5, a low-temperature
+    /// sampler that trades diversity for plans nearer the data's modes).
+    pub noise_scale: f64,
     /// Model-based schedule: β linear from `k_beta_start` to `k_beta_end`, over the I outer levels
     /// (`k_levels` absent) or over a fixed grid of `k_levels` levels indexed by noise level.
     pub k_beta_start: f64,
@@ -72,6 +77,7 @@ impl Default for Jm2dConfig {
             inner_stride: 1,
             inner_substeps: 1,
             clip_x: Some(1.0),
+            noise_scale: 1.0,
             k_beta_start: 1e-4,
             k_beta_end: 0.2,
             k_levels: None,
@@ -128,6 +134,7 @@ impl Jm2dConfig {
         check_range("n_k", self.n_k as f64, 1.0, MAX_CANDIDATES as f64)?;
         check_range("eta", self.eta, 0.0, 1.0)?;
         check_range("inner_eta", self.inner_eta, 0.0, 1.0)?;
+        check_range("noise_scale", self.noise_scale, f64::MIN_POSITIVE, 1.0)?;
         check_range("k_beta_start", self.k_beta_start, 0.0, 0.999)?;
         check_range("k_beta_end", self.k_beta_end, 0.0, 0.999)?;
         if let Some(c) = self.clip_x {

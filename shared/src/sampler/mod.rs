@@ -74,7 +74,7 @@ use serde::{Deserialize, Serialize};
 use tracing::{debug, info_span};
 
 use crate::backend::{StepBackend, StepInput};
-use crate::chain::ChainSpec;
+use crate::chain::{ChainSpec, scale_noise};
 use crate::error::{ConfigError, SampleError, check_finite, check_range};
 use crate::reverse::{ddim_sigma, ddim_update};
 use crate::rng::{Lane, fill_normal, stream};
@@ -202,8 +202,15 @@ pub(crate) struct JointState {
 }
 
 impl JointState {
-    /// Step 1: y_I ~ N(0, I), particle b from streams (seed, I + 1, b, Init / InitK).
-    pub fn initialise(seed: u64, steps: usize, bsz: usize, xd: usize, kd: usize) -> Self {
+    /// Step 1: x_I ~ N(0, s² I) (s = `noise_scale`), k_I ~ N(0, I), particle b from streams
+    /// (seed, I + 1, b, Init / InitK).
+    pub fn initialise(
+        seed: u64,
+        steps: usize,
+        bsz: usize,
+        (xd, kd): (usize, usize),
+        noise_scale: f64,
+    ) -> Self {
         let mut x = vec![0.0f32; bsz * xd];
         let mut k = vec![0.0f32; bsz * kd];
         for (b, (xb, kb)) in rows_mut(&mut x, xd, bsz)
@@ -211,6 +218,7 @@ impl JointState {
             .enumerate()
         {
             fill_normal(&mut stream(seed, steps + 1, b, Lane::Init), xb);
+            scale_noise(xb, noise_scale);
             fill_normal(&mut stream(seed, steps + 1, b, Lane::InitK), kb);
         }
         Self { x, k }
@@ -315,7 +323,16 @@ pub(crate) fn draw_k_candidates(
 /// Step 3: x_i → x_{i−1} for every particle by the DDIM form of Eq. (2) (module docs), from the
 /// weighted clean estimates x̄0; x: B × x_dim, x_bar: B × x_dim; the noise σ_i z of particle b comes
 /// from stream (seed, level, b, OuterNoise).
-pub(crate) fn step_x(at: StepAt, lv: Levels, eta: f64, xd: usize, x: &mut [f32], x_bar: &[f64]) {
+/// `noise = (η, s)`: the step's σ is DDIM's σ(η) and its noise s σ z ([`Jm2dConfig::noise_scale`]).
+pub(crate) fn step_x(
+    at: StepAt,
+    lv: Levels,
+    noise: (f64, f64),
+    xd: usize,
+    x: &mut [f32],
+    x_bar: &[f64],
+) {
+    let (eta, noise_scale) = noise;
     if xd == 0 {
         return;
     }
@@ -337,6 +354,7 @@ pub(crate) fn step_x(at: StepAt, lv: Levels, eta: f64, xd: usize, x: &mut [f32],
         }
         if sigma > 0.0 {
             fill_normal(&mut stream(at.seed, at.level, b, Lane::OuterNoise), &mut z);
+            scale_noise(&mut z, noise_scale);
         } else {
             z.iter_mut().for_each(|v| *v = 0.0);
         }
@@ -470,6 +488,7 @@ impl<B: StepBackend> Jm2dSampler<B> {
             eta: self.config.inner_eta,
             stride: self.config.inner_stride,
             clip: self.config.clip_x,
+            noise_scale: self.config.noise_scale,
         }
     }
 
@@ -515,7 +534,13 @@ impl<B: StepBackend> Jm2dSampler<B> {
         let spec = self.chain_spec();
 
         // 1. y_I ~ N(0, I).
-        let mut y = JointState::initialise(req.seed, self.config.steps, bsz, xd, kd);
+        let mut y = JointState::initialise(
+            req.seed,
+            self.config.steps,
+            bsz,
+            (xd, kd),
+            self.config.noise_scale,
+        );
         let mut bufs = StepBuffers::new(&self.config, bsz, xd, kd);
         let mut est = Estimates::new(bsz, xd, kd);
         let mut diagnostics = Vec::with_capacity(self.config.steps);
@@ -531,7 +556,8 @@ impl<B: StepBackend> Jm2dSampler<B> {
                 alpha: self.x_schedule.alpha(i),
                 alpha_prev: self.x_schedule.alpha(i - 1),
             };
-            step_x(at, x_levels, self.config.eta, xd, &mut y.x, &est.x_bar);
+            let noise = (self.config.eta, self.config.noise_scale);
+            step_x(at, x_levels, noise, xd, &mut y.x, &est.x_bar);
             step_k(self.k_schedule.alpha(i - 1), &mut y.k, &est.k_bar);
             diagnostics.push(StepDiagnostics::of(i, &est.reduced));
         }

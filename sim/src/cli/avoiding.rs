@@ -10,6 +10,7 @@ use std::time::Instant;
 use anyhow::{Context, bail};
 use clap::{Args, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
+use jm2d_avoiding::context::AvoidingContext;
 use jm2d_avoiding::env::{self, OBSTACLES};
 use jm2d_avoiding::eval::{EpisodeResult, Summary, run_episode, run_episode_with, summarize};
 use jm2d_avoiding::expert::{Demo, demonstrations};
@@ -25,7 +26,7 @@ use jm2d_network::train::{
 };
 use jm2d_shared::rng::derive_seed;
 use jm2d_shared::{CleanEstimator, Denoiser, Jm2dConfig, NoiseSchedule};
-use jm2d_sim::avoiding_service::{AvoidingContext, ServicePlanner};
+use jm2d_sim::avoiding_service::ServicePlanner;
 use plotters::prelude::*;
 use rand::SeedableRng;
 use rayon::prelude::*;
@@ -129,10 +130,12 @@ enum PlannerKind {
 /// Evaluation protocol.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 enum Protocol {
-    /// A short protocol that fits the 30-minute budget on a 2-core machine (`--seeds`/`--episodes`
-    /// default to 2 × 10).
+    /// The released settings (N = 100) with 1 seed × 5 episodes per scenario, so that `avoiding
+    /// eval` fits 30 minutes on a 2-core machine (`--n`, `--seeds` and `--episodes` override each;
+    /// `ablation-u` runs N = 16, 1 seed × 8 episodes: its six variants cost 3× the chains).
     Default,
-    /// The paper's 5 seeds × 100 trials (hours on this machine).
+    /// The released settings: N = 100, 5 seeds × 100 trials (days on this machine: one JM2D plan
+    /// at N = 100, K = 20 runs 21 000 planner rows).
     Paper,
 }
 
@@ -166,11 +169,12 @@ struct EvalArgs {
     /// Outer diffusion steps K (overrides the settings file).
     #[arg(long)]
     steps: Option<usize>,
-    /// JM2D's clean candidates per step N (overrides the settings file).
+    /// JM2D's nested chains per plan N (overrides the settings file; default: the protocol's,
+    /// 16 or 100).
     #[arg(long)]
     n: Option<usize>,
-    /// Execute this many actions of each plan before replanning (1..=8).
-    #[arg(long, default_value_t = 4)]
+    /// Execute this many actions of each plan before replanning (1..=8; the released code: 1).
+    #[arg(long, default_value_t = 1)]
     replan_every: usize,
     /// Base seed.
     #[arg(long, default_value_t = 0)]
@@ -542,13 +546,16 @@ fn load_settings(a: &EvalArgs) -> anyhow::Result<MethodSettings> {
     if let Some(k) = a.steps {
         s.jm2d.steps = k;
     }
-    if let Some(n) = a.n {
-        s.jm2d.n_chains = n;
+    // The protocol's N unless given (a settings file's N counts as given).
+    match (a.n, &a.config) {
+        (Some(n), _) => s.jm2d.n_chains = n,
+        (None, None) => s.jm2d.n_chains = protocol_chains(a.protocol),
+        (None, Some(_)) => {}
     }
     s.jm2d.validate()?;
-    if !(s.lambda.is_finite() && s.lambda > 0.0) {
-        bail!("`lambda` = {} must be > 0", s.lambda);
-    }
+    s.weights
+        .validate()
+        .map_err(|e| anyhow::anyhow!("settings `weights`: {e}"))?;
     Ok(s)
 }
 
@@ -570,9 +577,16 @@ fn load_scenarios(a: &EvalArgs) -> anyhow::Result<Vec<Scenario>> {
         .collect()
 }
 
+/// JM2D's nested chains per plan N under `protocol`.
+fn protocol_chains(protocol: Protocol) -> usize {
+    match protocol {
+        Protocol::Default | Protocol::Paper => 100,
+    }
+}
+
 fn protocol(a: &EvalArgs) -> anyhow::Result<(usize, usize)> {
     let (s, e) = match a.protocol {
-        Protocol::Default => (2, 10),
+        Protocol::Default => (1, 5),
         Protocol::Paper => (5, 100),
     };
     let (s, e) = (a.seeds.unwrap_or(s), a.episodes.unwrap_or(e));
@@ -629,7 +643,7 @@ fn run_grid(
                         scenario: scenarios[s].clone(),
                         codec_min: lo.clone(),
                         codec_max: hi.clone(),
-                        lambda: settings.lambda,
+                        weights: settings.weights,
                     };
                     ServicePlanner::new(
                         name,
@@ -752,7 +766,9 @@ fn cells_json(cells: &[Cell], key: &str) -> serde_json::Value {
                 json!({key: c.variant, "scenario": c.scenario,
                     "safe_success": c.summary.safe_success,
                     "safe_success_std": c.summary.safe_success_std,
-                    "violations": c.summary.violations, "episodes": c.summary.episodes})
+                    "violations": c.summary.violations, "episodes": c.summary.episodes,
+                    "success": c.summary.success, "collisions": c.summary.collisions,
+                    "plan_ms": c.summary.plan_ms})
             })
             .collect(),
     )
@@ -852,6 +868,16 @@ fn ablation_cmd(a: &EvalArgs) -> anyhow::Result<()> {
     let settings = load_settings(a)?;
     let scenarios = load_scenarios(a)?;
     let (seeds, episodes) = protocol(a)?;
+    // Six JM2D variants cost 3× the nested chains of `eval`'s one: the default protocol runs
+    // N = 16 and 8 episodes per scenario (flags still override).
+    let mut settings = settings;
+    let (episodes, n) = match a.protocol {
+        Protocol::Default => (a.episodes.unwrap_or(8), a.n.unwrap_or(16)),
+        Protocol::Paper => (episodes, settings.jm2d.n_chains),
+    };
+    if a.config.is_none() || a.n.is_some() {
+        settings.jm2d.n_chains = n;
+    }
     let mut variants: Vec<(String, Method, MethodSettings)> = [0usize, 1, 2, 5, 10]
         .iter()
         .map(|u| {
@@ -876,10 +902,23 @@ fn ablation_cmd(a: &EvalArgs) -> anyhow::Result<()> {
     std::fs::create_dir_all(&a.out_dir)?;
     plot_cells(&png, &cells, &scenarios, variants.len())?;
     let wall = started.elapsed().as_secs_f64();
+    // The paper's Table 3 / Fig. 8 (b, c): OA = safe success, CA = violating steps per episode,
+    // each the mean over the scenarios.
+    let summary: Vec<serde_json::Value> = variants
+        .iter()
+        .map(|(name, _, _)| {
+            let own: Vec<&Cell> = cells.iter().filter(|c| &c.variant == name).collect();
+            let n = own.len().max(1) as f64;
+            json!({"estimator": name,
+                "oa": own.iter().map(|c| c.summary.safe_success).sum::<f64>() / n,
+                "ca_violations": own.iter().map(|c| c.summary.violations).sum::<f64>() / n,
+                "plan_ms": own.iter().map(|c| c.summary.plan_ms).sum::<f64>() / n})
+        })
+        .collect();
     if a.json {
         println!(
             "{}",
-            json!({"results": cells_json(&cells, "estimator"),
+            json!({"results": cells_json(&cells, "estimator"), "summary": summary,
                 "config": eval_config(a, &planner, &settings, seeds, episodes,
                     extras_json(&cells, "estimator"), &png),
                 "wall_s": wall})
@@ -893,6 +932,18 @@ fn ablation_cmd(a: &EvalArgs) -> anyhow::Result<()> {
             &cells,
             &scenarios,
         );
+        println!(
+            "\nmean over the scenarios: OA (safe success) / CA (violating steps per episode) / ms per plan"
+        );
+        for row in &summary {
+            println!(
+                "{:<14} {:.3} / {:.2} / {:.0}",
+                row["estimator"].as_str().unwrap_or("?"),
+                row["oa"].as_f64().unwrap_or(f64::NAN),
+                row["ca_violations"].as_f64().unwrap_or(f64::NAN),
+                row["plan_ms"].as_f64().unwrap_or(f64::NAN)
+            );
+        }
         println!(
             "\nplanner {}; wall {wall:.1} s; figure {}",
             planner.label,

@@ -42,6 +42,8 @@ pub struct EpisodeResult {
     pub failed_repairs: usize,
     /// DPCC QPs that did not solve.
     pub projection_failures: usize,
+    /// Wall time spent planning (s; with other episodes running on the same cores).
+    pub plan_s: f64,
     /// Current positions visited.
     pub path: Vec<[f64; 2]>,
     #[serde(skip)]
@@ -80,8 +82,11 @@ pub fn run_episode_with(
     }
     let mut ep = Episode::new(scenario, OutOfBounds::ClipAndCount);
     let (mut plans, mut repaired, mut failed, mut proj_fail) = (0, 0, 0, 0);
+    let mut plan_s = 0.0;
     while !ep.done() {
+        let t0 = std::time::Instant::now();
         let p = planner(&ep.state, derive_seed(seed, ep.step as u64))?;
+        plan_s += t0.elapsed().as_secs_f64();
         plans += 1;
         match p.repair {
             RepairKind::None => {}
@@ -109,6 +114,7 @@ pub fn run_episode_with(
         repaired_plans: repaired,
         failed_repairs: failed,
         projection_failures: proj_fail,
+        plan_s,
         mode: mode_of(&ep.path),
         path: ep.path,
     })
@@ -133,6 +139,8 @@ pub struct Summary {
     pub projection_failures: usize,
     /// D3IL behaviour entropy of the modes of the successful episodes.
     pub mode_entropy: f64,
+    /// Mean wall time per plan (ms; episodes run in parallel, so this includes their contention).
+    pub plan_ms: f64,
 }
 
 /// Summarises `per_seed[s]` = the episodes of seed s.
@@ -170,5 +178,7 @@ pub fn summarize(per_seed: &[Vec<EpisodeResult>]) -> Summary {
         failed_repairs: all.iter().map(|e| e.failed_repairs).sum(),
         projection_failures: all.iter().map(|e| e.projection_failures).sum(),
         mode_entropy: crate::modes::mode_entropy(&modes),
+        plan_ms: 1e3 * all.iter().map(|e| e.plan_s).sum::<f64>()
+            / all.iter().map(|e| e.plans).sum::<usize>().max(1) as f64,
     }
 }

@@ -148,6 +148,21 @@ impl Constraint {
     }
 }
 
+impl Constraint {
+    /// How deep `p` lies inside the constraint's forbidden region enlarged by `padding` metres
+    /// (0 outside it), in the released code's units: for a half-plane the residual
+    /// (y − m·x) − d' of the boundary shifted by `padding` towards the allowed side (i.e.
+    /// √(1 + m²) × the Euclidean depth, so steep lines weigh more), for a circle
+    /// r + padding − ‖p − c‖.
+    pub fn violation_depth(&self, p: [f64; 2], padding: f64) -> f64 {
+        let depth = match self {
+            Constraint::HalfPlane(_) => self.linearise(p, padding).residual(p),
+            Constraint::Circle(c) => c.r + padding - c.dist(p),
+        };
+        depth.max(0.0)
+    }
+}
+
 impl LinearIneq {
     /// aᵀp − b (≤ 0 satisfied).
     pub fn residual(&self, p: [f64; 2]) -> f64 {
@@ -200,6 +215,33 @@ mod tests {
                 let gy =
                     (con.barrier([p[0], p[1] + e]) - con.barrier([p[0], p[1] - e])) / (2.0 * e);
                 assert!((g[0] - gx).abs() < 1e-5 && (g[1] - gy).abs() < 1e-5);
+            }
+        }
+    }
+
+    #[test]
+    fn violation_depth_is_zero_outside_and_the_released_residual_inside() {
+        let hp = Constraint::HalfPlane(TOP_LEFT); // y = −2.5 x + 1.5, allowed below
+        // 1 cm below the line (Euclidean) is outside the unpadded region, inside the 2 cm one.
+        let n = (1.0f64 + 2.5 * 2.5).sqrt();
+        let p = [0.5 - 0.01 * 2.5 / n, 0.25 - 0.01 / n];
+        assert_eq!(hp.violation_depth(p, 0.0), 0.0);
+        assert!((hp.violation_depth(p, 0.02) - 0.01 * n).abs() < 1e-12);
+        // Above the line by Δy = 0.1: residual 0.1 (not the Euclidean 0.1/n).
+        assert!((hp.violation_depth([0.5, 0.35], 0.0) - 0.1).abs() < 1e-12);
+        let c = Constraint::Circle(Circle {
+            x: 0.4,
+            y: 0.08,
+            r: 0.08,
+        });
+        assert!((c.violation_depth([0.4, 0.05], 0.01) - 0.06).abs() < 1e-12);
+        assert_eq!(c.violation_depth([0.4, 0.175], 0.01), 0.0);
+        for p in [[0.3, 0.1], [0.45, 0.08], [0.7, 0.3], [0.5, -0.2]] {
+            for con in [hp, c] {
+                assert_eq!(
+                    con.violated(p),
+                    con.violation_depth(p, 0.0) > 0.0 || con.barrier(p) == 0.0
+                );
             }
         }
     }

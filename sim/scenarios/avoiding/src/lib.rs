@@ -6,8 +6,10 @@
 //! - [`plan`]: the Diffuser-style plan layout (H = 8 (s, a) pairs, x ∈ R^48), normalisation and
 //!   the inpainting wrapper that conditions a denoiser on the current state;
 //! - [`methods`]: planner alone, JM2D (conditional generation), DPCC, SafeDiffuser, MPD;
-//! - [`eval`]: closed-loop episodes and the metrics of Table 2.
+//! - [`eval`]: closed-loop episodes and the metrics of Table 2;
+//! - [`context`]: JM2D's potential as plain data for an evaluator process.
 
+pub mod context;
 pub mod env;
 pub mod eval;
 pub mod expert;

@@ -40,7 +40,7 @@ pub enum ScenarioError {
         reason: String,
     },
     #[error(
-        "unknown built-in scenario `{0}` (expected one of top_left, top_right, both, cluttered)"
+        "unknown built-in scenario `{0}` (expected one of top_left, top_right, both, cluttered, eight_circles)"
     )]
     UnknownBuiltin(String),
 }
@@ -67,6 +67,8 @@ pub struct Scenario {
 
 /// The four scenarios of Table 2, in table order.
 pub const BUILTIN: [&str; 4] = ["top_left", "top_right", "both", "cluttered"];
+/// Further shipped scenarios (not in Table 2): this project's earlier Cluttered stand-in.
+pub const EXTRA: [&str; 1] = ["eight_circles"];
 
 /// Directory of the shipped scenario files.
 pub fn builtin_dir() -> PathBuf {
@@ -131,7 +133,7 @@ impl Scenario {
 
     /// Loads one of the shipped scenarios by name (see [`BUILTIN`]).
     pub fn builtin(name: &str) -> Result<Self, ScenarioError> {
-        if !BUILTIN.contains(&name) {
+        if !BUILTIN.contains(&name) && !EXTRA.contains(&name) {
             return Err(ScenarioError::UnknownBuiltin(name.to_string()));
         }
         Self::load(&builtin_dir().join(format!("{name}.toml")))
@@ -164,7 +166,7 @@ mod tests {
 
     #[test]
     fn builtins_load() {
-        for name in BUILTIN {
+        for name in BUILTIN.into_iter().chain(EXTRA) {
             let s = Scenario::builtin(name).expect("shipped scenario loads");
             assert_eq!(s.name, name);
             assert!(!s.constraints.is_empty());

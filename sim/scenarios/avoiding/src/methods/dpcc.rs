@@ -5,15 +5,17 @@
 //! The projection is the QP (solved with clarabel)
 //!
 //!   min_z Σ_i w_i (z_i − ẑ_i)²  (w_i = scale_i², the squared distance in normalised units)
-//!   s.t.  s_0 = the current state;  s_{t+1} = A s_t + B a_t (t < H−1);
+//!   s.t.  s_0 = the current state;  s_{t+1} = s_t + [a_t; a_t] (t < H−1): DPCC's own model, a
+//!         pure integrator of the action for the desired *and* the current position;
 //!         |a_x| ≤ 0.012, 0 ≤ a_y ≤ 0.012;
 //!         c_t ∈ tightened constraint set for t ≥ 1, each constraint linearised at ĉ_t
 //!         (exact for half-planes, the tangent half-plane of the inflated circle for circles),
 //!
 //! with ẑ the denormalised sample (noisy for t > 0, as in DPCC; see [`DpccProjection::project_raw`]
-//! for the linearisation points). The linear model here is the
-//! simulator's own (it is linear), so DPCC's model error is zero in this planar stand-in; the
-//! tightening stays. A QP that fails (e.g. the tightened set is empty from the current state)
+//! for the linearisation points). DPCC's model is deliberately not the plant: the simulator's
+//! current position lags the desired one (`env::LAG`), the model assumes it follows at once — the
+//! model error that DPCC's 0.025 m tightening is meant to absorb on the real robot, kept here as
+//! the released code runs it. A QP that fails (e.g. the tightened set is empty from the current state)
 //! leaves the sample unchanged and is counted.
 
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -25,7 +27,7 @@ use clarabel::solver::{
 };
 use jm2d_shared::baselines::Projection;
 
-use crate::env::{LAG, MAX_DX, MAX_DY, State};
+use crate::env::{MAX_DX, MAX_DY, State};
 use crate::plan::{H, PlanCodec, X_DIM, a_idx, current_xy, s_idx};
 use crate::scenario::Scenario;
 
@@ -111,12 +113,12 @@ impl<'a> DpccProjection<'a> {
                     ],
                     0.0,
                 );
-                // current' = (1 − κ) current + κ desired'
+                // current' = current + a (the integrator model, not the lagged plant)
                 row(
                     &[
                         (s_idx(t + 1, 2 + c), 1.0),
-                        (s_idx(t, 2 + c), -(1.0 - LAG)),
-                        (s_idx(t + 1, c), -LAG),
+                        (s_idx(t, 2 + c), -1.0),
+                        (a_idx(t, c), -1.0),
                     ],
                     0.0,
                 );

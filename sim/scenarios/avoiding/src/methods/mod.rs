@@ -19,7 +19,7 @@ use crate::plan::{PlanCodec, X_DIM};
 use crate::scenario::Scenario;
 pub use dpcc::DpccProjection;
 pub use mpd::MpdGuidance;
-pub use potential::AvoidingPotential;
+pub use potential::{AvoidingPotential, ViolationWeights};
 pub use safediffuser::SafeDiffuserProjection;
 
 /// A method of Table 2.
@@ -60,10 +60,11 @@ impl Method {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct MethodSettings {
-    /// JM2D's sampler; its `steps` (K) and `clip_x` are also used by the baselines.
+    /// JM2D's sampler; its `steps` (K), `clip_x`, `inner_eta` and `noise_scale` are also the
+    /// baselines' sampler.
     pub jm2d: Jm2dConfig,
-    /// Temperature λ of JM2D's progress objective (m).
-    pub lambda: f64,
+    /// JM2D's violation weights (penalty, temperature, padding).
+    pub weights: ViolationWeights,
     /// DPCC's constraint tightening (m).
     pub dpcc_tighten: f64,
     /// MPD's step size η, gradient steps per denoising step and hinge margin (m).
@@ -77,14 +78,16 @@ pub struct MethodSettings {
 impl Default for MethodSettings {
     fn default() -> Self {
         Self {
+            // The released settings: K = 20 DDPM steps (η = 1, clipped x̂0) with every draw
+            // scaled by 0.5, N = 100 full nested chains.
             jm2d: Jm2dConfig {
-                steps: 25,
-                n_chains: 32,
+                steps: 20,
+                n_chains: 100,
                 n_k: 1,
-                chain_block: 8,
+                noise_scale: 0.5,
                 ..Jm2dConfig::default()
             },
-            lambda: 0.05,
+            weights: ViolationWeights::default(),
             dpcc_tighten: 0.025,
             mpd_step: 0.25,
             mpd_iters: 1,
@@ -119,6 +122,7 @@ pub fn plan<D: Denoiser + ?Sized>(
         steps: settings.jm2d.steps,
         eta: settings.jm2d.inner_eta,
         clip: settings.jm2d.clip_x,
+        noise_scale: settings.jm2d.noise_scale,
     };
     let k = settings.jm2d.steps;
     let run = |proj: &dyn Projection| -> Result<Vec<f32>, SampleError> {
@@ -132,7 +136,7 @@ pub fn plan<D: Denoiser + ?Sized>(
             let pot = AvoidingPotential {
                 scenario,
                 codec,
-                lambda: settings.lambda,
+                weights: settings.weights,
             };
             let req = PlanRequest {
                 seed,
