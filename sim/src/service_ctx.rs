@@ -15,7 +15,7 @@ use crate::maze_service::MazeContext;
 use jm2d_avoiding::context::AvoidingContext;
 
 /// Schema version of [`SimContext`]; bump on any change of its encoding.
-pub const CONTEXT_VERSION: u32 = 2;
+pub const CONTEXT_VERSION: u32 = 3;
 
 /// The scenario a request is for, with everything its potential needs.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -65,6 +65,76 @@ pub fn build_potential(ctx: &[u8]) -> Result<Box<dyn Potential>, PotentialError>
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// One context of every variant, with shipped defaults (only used to write the pins).
+    fn canonical() -> Vec<(&'static str, SimContext)> {
+        use jm2d_maze::{ActionScale, FilterConfig};
+        let joint = crate::donut::scenario::JointScenario::default_scenario().joint;
+        let scenario = jm2d_avoiding::scenario::Scenario::builtin("top_left").expect("shipped");
+        vec![
+            ("donut_joint", SimContext::DonutJoint(joint)),
+            (
+                "donut_constrained",
+                SimContext::DonutConstrained(FeasibleSet::Boxes(vec![])),
+            ),
+            (
+                "maze",
+                SimContext::Maze(Box::new(MazeContext {
+                    name: "umaze".into(),
+                    max_steps: 300,
+                    rows: vec!["###".into(), "#G#".into(), "###".into()],
+                    padding: 0.1,
+                    config: FilterConfig::default(),
+                    scale: ActionScale::identity(),
+                    pos: [1.0, 1.0],
+                    vel: [0.0, 0.0],
+                })),
+            ),
+            (
+                "avoiding",
+                SimContext::Avoiding(Box::new(AvoidingContext {
+                    scenario,
+                    codec_min: vec![-1.0; jm2d_avoiding::plan::X_DIM],
+                    codec_max: vec![1.0; jm2d_avoiding::plan::X_DIM],
+                    weights: jm2d_avoiding::methods::ViolationWeights::default(),
+                })),
+            ),
+        ]
+    }
+
+    /// The FNV-1a hashes of [`canonical`]'s encodings at [`CONTEXT_VERSION`] (the encoding starts
+    /// with the version, so a bump changes every hash).
+    const PINS: [(&str, u64); 4] = [
+        ("donut_joint", 0xb58421ae139fa875),
+        ("donut_constrained", 0xa24f5f12cf3e851f),
+        ("maze", 0x5bc436a0e57298d8),
+        ("avoiding", 0xda1d84f7312fcb64),
+    ];
+
+    /// Any change of a context struct (a field added, removed or retyped, here or in a scenario
+    /// crate) changes its encoding, and an evaluator of the old build would misread it: this test
+    /// fails until CONTEXT_VERSION is bumped and the pins are rewritten
+    /// (`cargo test --release -p jm2d-sim --lib service_ctx -- --nocapture` prints them).
+    #[test]
+    fn a_changed_context_encoding_needs_a_version_bump() {
+        let got: Vec<(&str, u64)> = canonical()
+            .into_iter()
+            .map(|(name, ctx)| {
+                (
+                    name,
+                    jm2d_client::ipc::fnv1a(&ctx.encode().expect("encodes")),
+                )
+            })
+            .collect();
+        for (name, hash) in &got {
+            println!("        (\"{name}\", {hash:#018x}),");
+        }
+        assert_eq!(
+            got,
+            PINS.to_vec(),
+            "the context encoding changed: bump CONTEXT_VERSION (now {CONTEXT_VERSION}) and paste the printed pins into PINS"
+        );
+    }
 
     #[test]
     fn contexts_round_trip_and_garbage_is_refused() {

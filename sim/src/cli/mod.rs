@@ -8,4 +8,5 @@ pub mod donut;
 pub mod evaluator;
 pub mod maze;
 pub mod net_flags;
+pub mod report;
 pub mod train;

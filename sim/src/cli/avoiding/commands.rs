@@ -1,0 +1,237 @@
+//! `avoiding eval` (Table 2), `avoiding ablation-u` (Table 3), `avoiding modes`.
+
+use std::time::Instant;
+
+use anyhow::Context;
+use jm2d_avoiding::env::{self};
+use jm2d_avoiding::methods::{Method, MethodSettings};
+use jm2d_avoiding::modes::{Mode, N_MODES};
+use jm2d_avoiding::scenario::Scenario;
+use jm2d_shared::CleanEstimator;
+use serde_json::json;
+
+use super::grid::{Cell, run_grid};
+use super::planner::load_planner;
+use super::plot::plot_cells;
+use super::report::{VariantKey, eval_config, extras_json, print_table, result_rows};
+use super::setup::{EvalArgs, Protocol, load_scenarios, load_settings, protocol};
+use crate::cli::report::{MeanStd, Table};
+
+pub(super) fn eval_cmd(a: &EvalArgs) -> anyhow::Result<()> {
+    let started = Instant::now();
+    let planner = load_planner(a)?;
+    let settings = load_settings(a)?;
+    let scenarios = load_scenarios(a)?;
+    let (seeds, episodes) = protocol(a)?;
+    let methods: Vec<Method> = if a.methods.is_empty() {
+        Method::ALL.to_vec()
+    } else {
+        a.methods
+            .iter()
+            .map(|m| {
+                Method::parse(m).with_context(|| {
+                    format!("unknown method `{m}` (planner, jm2d, dpcc, safediffuser, mpd)")
+                })
+            })
+            .collect::<anyhow::Result<_>>()?
+    };
+    let variants: Vec<(String, Method, MethodSettings)> = methods
+        .iter()
+        .map(|m| (m.name().to_string(), *m, settings.clone()))
+        .collect();
+    let cells = run_grid(
+        &planner,
+        &variants,
+        &scenarios,
+        seeds,
+        episodes,
+        a.replan_every,
+        a.seed,
+    )?;
+    let png = a.out_dir.join("eval.png");
+    std::fs::create_dir_all(&a.out_dir)?;
+    plot_cells(&png, &cells, &scenarios, variants.len())?;
+    let wall = started.elapsed().as_secs_f64();
+    if a.json {
+        println!(
+            "{}",
+            json!({"results": result_rows(&cells, VariantKey::Method),
+                "config": eval_config(a, &planner, &settings, seeds, episodes,
+                    extras_json(&cells, "method"), &png),
+                "wall_s": wall})
+        );
+    } else {
+        print_table(
+            &format!(
+                "Table 2 (Avoiding): safe success (mean ± std over {seeds} seeds × {episodes} episodes) and violating steps per episode"
+            ),
+            "method",
+            &cells,
+            &scenarios,
+        );
+        println!(
+            "\nplanner {}; wall {wall:.1} s; figure {}",
+            planner.label,
+            png.display()
+        );
+    }
+    Ok(())
+}
+
+pub(super) fn ablation_cmd(a: &EvalArgs) -> anyhow::Result<()> {
+    let started = Instant::now();
+    let planner = load_planner(a)?;
+    let settings = load_settings(a)?;
+    let scenarios = load_scenarios(a)?;
+    let (seeds, episodes) = protocol(a)?;
+    // Six JM2D variants cost 3× the nested chains of `eval`'s one: the default protocol runs
+    // N = 16 and 8 episodes per scenario (flags still override).
+    let mut settings = settings;
+    let (episodes, n) = match a.protocol {
+        Protocol::Default => (a.episodes.unwrap_or(8), a.n.unwrap_or(16)),
+        Protocol::Paper => (episodes, settings.jm2d.n_chains),
+    };
+    if a.config.is_none() || a.n.is_some() {
+        settings.jm2d.n_chains = n;
+    }
+    let mut variants: Vec<(String, Method, MethodSettings)> = [0usize, 1, 2, 5, 10]
+        .iter()
+        .map(|u| {
+            let mut s = settings.clone();
+            s.jm2d.estimator = CleanEstimator::UStepTweedie { u: *u };
+            (format!("u={u}"), Method::Jm2d, s)
+        })
+        .collect();
+    let mut full = settings.clone();
+    full.jm2d.estimator = CleanEstimator::FullChain;
+    variants.push(("full".into(), Method::Jm2d, full));
+    let cells = run_grid(
+        &planner,
+        &variants,
+        &scenarios,
+        seeds,
+        episodes,
+        a.replan_every,
+        a.seed,
+    )?;
+    let png = a.out_dir.join("ablation_u.png");
+    std::fs::create_dir_all(&a.out_dir)?;
+    plot_cells(&png, &cells, &scenarios, variants.len())?;
+    let wall = started.elapsed().as_secs_f64();
+    // The paper's Table 3 / Fig. 8 (b, c): OA = safe success, CA = violating steps per episode,
+    // each the mean (± std) over the scenarios.
+    let summary: Vec<AblationRow> = variants
+        .iter()
+        .map(|(name, _, _)| {
+            let own: Vec<&Cell> = cells.iter().filter(|c| &c.variant == name).collect();
+            let of =
+                |f: fn(&Cell) -> f64| MeanStd::of(&own.iter().map(|c| f(c)).collect::<Vec<_>>());
+            AblationRow {
+                estimator: name.clone(),
+                oa: of(|c| c.summary.safe_success),
+                ca_violations: of(|c| c.summary.violations),
+                plan_ms: of(|c| c.summary.plan_ms).mean,
+            }
+        })
+        .collect();
+    if a.json {
+        println!(
+            "{}",
+            json!({"results": result_rows(&cells, VariantKey::Estimator), "summary": summary,
+                "config": eval_config(a, &planner, &settings, seeds, episodes,
+                    extras_json(&cells, "estimator"), &png),
+                "wall_s": wall})
+        );
+    } else {
+        print_table(
+            &format!(
+                "Table 3 (Avoiding): JM2D by clean-sample estimator ({seeds} seeds × {episodes} episodes)"
+            ),
+            "estimator",
+            &cells,
+            &scenarios,
+        );
+        let mut t = Table::new(&["estimator", "OA (safe success)", "CA (#Vio)", "ms/plan"]);
+        for r in &summary {
+            t.row(vec![
+                r.estimator.clone(),
+                format!("{:.3}", r.oa),
+                format!("{:.2}", r.ca_violations),
+                format!("{:.0}", r.plan_ms),
+            ]);
+        }
+        print!("\nmean ± std over the scenarios\n{t}");
+        println!(
+            "\nplanner {}; wall {wall:.1} s; figure {}",
+            planner.label,
+            png.display()
+        );
+    }
+    Ok(())
+}
+
+pub(super) fn modes_cmd(a: &EvalArgs) -> anyhow::Result<()> {
+    let started = Instant::now();
+    let planner = load_planner(a)?;
+    let settings = load_settings(a)?;
+    let (seeds, episodes) = protocol(a)?;
+    let scenarios = vec![Scenario::unconstrained()];
+    let variants = vec![("planner".to_string(), Method::Planner, settings.clone())];
+    let cells = run_grid(
+        &planner,
+        &variants,
+        &scenarios,
+        seeds,
+        episodes,
+        a.replan_every,
+        a.seed,
+    )?;
+    let png = a.out_dir.join("planner_unconstrained.png");
+    std::fs::create_dir_all(&a.out_dir)?;
+    plot_cells(&png, &cells, &scenarios, 1)?;
+    let s = &cells[0].summary;
+    let modes: Vec<Mode> = cells[0]
+        .episodes
+        .iter()
+        .flatten()
+        .filter(|e| e.termination == env::Termination::Success)
+        .filter_map(|e| e.mode)
+        .collect();
+    let mut ids: Vec<usize> = modes.iter().map(|m| m.id()).collect();
+    ids.sort_unstable();
+    ids.dedup();
+    let wall = started.elapsed().as_secs_f64();
+    if a.json {
+        println!(
+            "{}",
+            json!({"success": s.success, "collisions": s.collisions, "episodes": s.episodes,
+                "mode_entropy": s.mode_entropy, "modes_seen": ids.len(),
+                "config": eval_config(a, &planner, &settings, seeds, episodes,
+                    extras_json(&cells, "method"), &png), "wall_s": wall})
+        );
+    } else {
+        println!(
+            "planner alone, no test-time constraint: success {:.2} ({} episodes, {} collisions), D3IL mode entropy {:.3}, {} / {N_MODES} modes seen",
+            s.success,
+            s.episodes,
+            s.collisions,
+            s.mode_entropy,
+            ids.len()
+        );
+        println!(
+            "planner {}; wall {wall:.1} s; figure {}",
+            planner.label,
+            png.display()
+        );
+    }
+    Ok(())
+}
+
+/// A row of Table 3: one clean-sample estimator, its OA and CA over the scenarios.
+#[derive(Debug, serde::Serialize)]
+struct AblationRow {
+    estimator: String,
+    oa: MeanStd,
+    ca_violations: MeanStd,
+    plan_ms: f64,
+}

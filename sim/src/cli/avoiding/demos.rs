@@ -1,0 +1,111 @@
+//! `avoiding demos`: the scripted demonstrations in all 24 modes and their statistics.
+
+use std::path::PathBuf;
+
+use anyhow::bail;
+use clap::Args;
+use jm2d_avoiding::env::{self};
+use jm2d_avoiding::expert::{Demo, demonstrations};
+use jm2d_avoiding::kde::demo_windows;
+use jm2d_avoiding::modes::{Mode, N_MODES, mode_entropy};
+use jm2d_avoiding::plan::X_DIM;
+use jm2d_avoiding::scenario::Scenario;
+use rand::SeedableRng;
+use serde_json::json;
+
+use super::plot::{PanelData, draw_panels};
+
+/// Options of the demonstrations.
+#[derive(Debug, Args, Clone)]
+pub(super) struct DemoArgs {
+    /// Demonstrations per mode (24 modes).
+    #[arg(long, default_value_t = 20)]
+    pub(super) per_mode: usize,
+    /// Seed of the expert's random choices (pass-through x and speed).
+    #[arg(long, default_value_t = 0)]
+    pub(super) seed: u64,
+    /// Print one JSON object instead of the table.
+    #[arg(long)]
+    pub(super) json: bool,
+    /// Directory for the PNG of the demonstrations.
+    #[arg(long, default_value = "out/avoiding")]
+    pub(super) out_dir: PathBuf,
+}
+
+pub(super) fn make_demos(a: &DemoArgs) -> anyhow::Result<Vec<Demo>> {
+    if a.per_mode == 0 {
+        bail!("`--per-mode` must be at least 1");
+    }
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(a.seed);
+    Ok(demonstrations(a.per_mode, &mut rng)?)
+}
+
+pub(super) fn demos_cmd(a: &DemoArgs) -> anyhow::Result<()> {
+    let demos = make_demos(a)?;
+    let lens: Vec<usize> = demos.iter().map(|d| d.actions.len()).collect();
+    let modes: Vec<Mode> = demos
+        .iter()
+        .filter_map(|d| jm2d_avoiding::modes::mode_of(&d.path))
+        .collect();
+    let covered = {
+        let mut ids: Vec<usize> = modes.iter().map(|m| m.id()).collect();
+        ids.sort_unstable();
+        ids.dedup();
+        ids.len()
+    };
+    let in_bounds = demos
+        .iter()
+        .all(|d| d.actions.iter().all(env::action_in_bounds));
+    let collision_free = demos
+        .iter()
+        .all(|d| d.path.iter().all(|p| !env::collides(*p)));
+    let max_dx = demos
+        .iter()
+        .flat_map(|d| d.actions.iter().map(|a| a[0].abs()))
+        .fold(0.0, f64::max);
+    let max_dy = demos
+        .iter()
+        .flat_map(|d| d.actions.iter().map(|a| a[1]))
+        .fold(0.0, f64::max);
+    let windows = demo_windows(&demos, 1).len() / X_DIM;
+    std::fs::create_dir_all(&a.out_dir)?;
+    let png = a.out_dir.join("demos.png");
+    let paths: Vec<(Vec<[f64; 2]>, bool)> = demos.iter().map(|d| (d.path.clone(), true)).collect();
+    draw_panels(
+        &png,
+        &[PanelData {
+            title: format!("{} demonstrations", demos.len()),
+            scenario: Scenario::unconstrained(),
+            paths,
+        }],
+        1,
+    )?;
+    let entropy = mode_entropy(&modes);
+    if a.json {
+        println!(
+            "{}",
+            json!({"demos": demos.len(), "windows": windows, "modes_covered": covered,
+                "mode_entropy": entropy, "steps_min": lens.iter().min(), "steps_max": lens.iter().max(),
+                "max_abs_dx": max_dx, "max_dy": max_dy, "in_bounds": in_bounds,
+                "collision_free": collision_free, "png": png})
+        );
+    } else {
+        println!("demonstrations      {}", demos.len());
+        println!("(s, a) windows H=8  {windows}");
+        println!("modes covered       {covered} / {N_MODES}  (D3IL entropy {entropy:.3})");
+        println!(
+            "steps per demo      {} .. {}",
+            lens.iter().min().unwrap_or(&0),
+            lens.iter().max().unwrap_or(&0)
+        );
+        println!(
+            "max |dx|, max dy    {max_dx:.4}, {max_dy:.4}  (bounds {}, {})",
+            env::MAX_DX,
+            env::MAX_DY
+        );
+        println!("in bounds           {in_bounds}");
+        println!("collision-free      {collision_free}");
+        println!("figure              {}", png.display());
+    }
+    Ok(())
+}

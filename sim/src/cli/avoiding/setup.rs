@@ -1,0 +1,151 @@
+//! What an experiment runs with: its options, protocol, method settings and scenarios.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, bail};
+use clap::{Args, ValueEnum};
+use jm2d_avoiding::methods::MethodSettings;
+use jm2d_avoiding::scenario::{BUILTIN, Scenario};
+
+/// Which planner the methods share.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub(super) enum PlannerKind {
+    /// The trained MLP ε-network (`--model`).
+    Model,
+    /// The exact denoiser of a kernel density estimate of the demonstrations (no training).
+    Kde,
+}
+
+/// Evaluation protocol.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub(super) enum Protocol {
+    /// The released settings (N = 100) with 1 seed × 5 episodes per scenario, so that `avoiding
+    /// eval` fits 30 minutes on a 2-core machine (`--n`, `--seeds` and `--episodes` override each;
+    /// `ablation-u` runs N = 16, 1 seed × 8 episodes: its six variants cost 3× the chains).
+    Default,
+    /// The released settings: N = 100, 5 seeds × 100 trials (days on this machine: one JM2D plan
+    /// at N = 100, K = 20 runs 21 000 planner rows).
+    Paper,
+}
+
+/// Options of the closed-loop experiments.
+#[derive(Debug, Args)]
+pub(super) struct EvalArgs {
+    /// Planner model file.
+    #[arg(long, default_value = "models/avoiding.safetensors")]
+    pub(super) model: PathBuf,
+    /// Planner used by every method.
+    #[arg(long, value_enum, default_value_t = PlannerKind::Model)]
+    pub(super) planner: PlannerKind,
+    /// Method settings (TOML, `MethodSettings`: JM2D sampler, λ, DPCC tightening, MPD step, …).
+    #[arg(long)]
+    pub(super) config: Option<PathBuf>,
+    /// Protocol: sets the seeds and episodes unless given explicitly.
+    #[arg(long, value_enum, default_value_t = Protocol::Default)]
+    pub(super) protocol: Protocol,
+    /// Evaluation seeds (mean ± std of the safe success rate is over these).
+    #[arg(long)]
+    pub(super) seeds: Option<usize>,
+    /// Episodes per seed, method and scenario.
+    #[arg(long)]
+    pub(super) episodes: Option<usize>,
+    /// Scenario names (built-in) or paths of scenario TOML files; default: all four of Table 2.
+    #[arg(long, value_delimiter = ',')]
+    pub(super) scenarios: Vec<String>,
+    /// Methods (planner, jm2d, dpcc, safediffuser, mpd); default: all (eval only).
+    #[arg(long, value_delimiter = ',')]
+    pub(super) methods: Vec<String>,
+    /// Outer diffusion steps K (overrides the settings file).
+    #[arg(long)]
+    pub(super) steps: Option<usize>,
+    /// JM2D's nested chains per plan N (overrides the settings file; default: the protocol's,
+    /// 16 or 100).
+    #[arg(long)]
+    pub(super) n: Option<usize>,
+    /// Execute this many actions of each plan before replanning (1..=8; the released code: 1).
+    #[arg(long, default_value_t = 1)]
+    pub(super) replan_every: usize,
+    /// Base seed.
+    #[arg(long, default_value_t = 0)]
+    pub(super) seed: u64,
+    /// Demonstrations per mode for `--planner kde` (same expert seed as `demos`).
+    #[arg(long, default_value_t = 4)]
+    pub(super) kde_per_mode: usize,
+    /// Print one JSON object instead of the table.
+    #[arg(long)]
+    pub(super) json: bool,
+    /// Directory for the PNG of the trajectories.
+    #[arg(long, default_value = "out/avoiding")]
+    pub(super) out_dir: PathBuf,
+    /// Run JM2D through the IPC service (started here: `jm2d-sim denoiser-worker
+    /// --inpaint-avoiding` and `jm2d-sim evaluator` workers); the other methods stay in-process.
+    #[arg(long)]
+    pub(super) via_service: bool,
+    /// Denoiser workers of the service started by `--via-service`.
+    #[arg(long, default_value_t = 1)]
+    pub(super) denoisers: usize,
+    /// Potential evaluators of the service started by `--via-service`.
+    #[arg(long, default_value_t = 1)]
+    pub(super) evaluators: usize,
+}
+
+pub(super) fn load_settings(a: &EvalArgs) -> anyhow::Result<MethodSettings> {
+    let mut s = match &a.config {
+        Some(p) => toml::from_str::<MethodSettings>(
+            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+        )
+        .with_context(|| format!("parsing {}", p.display()))?,
+        None => MethodSettings::default(),
+    };
+    if let Some(k) = a.steps {
+        s.jm2d.steps = k;
+    }
+    // The protocol's N unless given (a settings file's N counts as given).
+    match (a.n, &a.config) {
+        (Some(n), _) => s.jm2d.n_chains = n,
+        (None, None) => s.jm2d.n_chains = protocol_chains(a.protocol),
+        (None, Some(_)) => {}
+    }
+    s.jm2d.validate()?;
+    s.weights
+        .validate()
+        .map_err(|e| anyhow::anyhow!("settings `weights`: {e}"))?;
+    Ok(s)
+}
+
+pub(super) fn load_scenarios(a: &EvalArgs) -> anyhow::Result<Vec<Scenario>> {
+    let names: Vec<String> = if a.scenarios.is_empty() {
+        BUILTIN.iter().map(|s| s.to_string()).collect()
+    } else {
+        a.scenarios.clone()
+    };
+    names
+        .iter()
+        .map(|n| {
+            if BUILTIN.contains(&n.as_str()) {
+                Ok(Scenario::builtin(n)?)
+            } else {
+                Ok(Scenario::load(Path::new(n))?)
+            }
+        })
+        .collect()
+}
+
+/// JM2D's nested chains per plan N under `protocol`.
+pub(super) fn protocol_chains(protocol: Protocol) -> usize {
+    match protocol {
+        Protocol::Default | Protocol::Paper => 100,
+    }
+}
+
+pub(super) fn protocol(a: &EvalArgs) -> anyhow::Result<(usize, usize)> {
+    let (s, e) = match a.protocol {
+        Protocol::Default => (1, 5),
+        Protocol::Paper => (5, 100),
+    };
+    let (s, e) = (a.seeds.unwrap_or(s), a.episodes.unwrap_or(e));
+    if s == 0 || e == 0 {
+        bail!("`--seeds` and `--episodes` must be at least 1 (got {s} and {e})");
+    }
+    Ok((s, e))
+}

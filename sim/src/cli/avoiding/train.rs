@@ -1,0 +1,249 @@
+//! `avoiding train` / `train avoiding`: the Diffuser-style planner on the demonstrations, with
+//! closed-loop checkpoint selection.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Context;
+use clap::Args;
+use jm2d_avoiding::kde::demo_windows;
+use jm2d_avoiding::methods::{Method, MethodSettings};
+use jm2d_avoiding::plan::{COND_COORDS, H, Inpainting, PlanCodec, X_DIM};
+use jm2d_avoiding::scenario::Scenario;
+use jm2d_network::PlannerNet;
+use jm2d_network::train::{
+    Dataset, NetKind, RunOptions, Selector, TrainConfig, UnetShape, train_planner,
+};
+use serde_json::json;
+
+use crate::cli::net_flags::{ArchFlag, UnetFlags};
+
+use super::demos::{DemoArgs, make_demos};
+use super::grid::run_grid;
+use super::planner::LoadedPlanner;
+
+/// Options of planner training.
+#[derive(Debug, Args)]
+pub struct TrainArgs {
+    #[command(flatten)]
+    pub(super) demos: DemoArgs,
+    /// Trainer configuration (TOML, `jm2d_network::train::TrainConfig`); flags below override it.
+    #[arg(long)]
+    pub(super) config: Option<PathBuf>,
+    /// Optimiser steps.
+    #[arg(long)]
+    pub(super) steps: Option<usize>,
+    /// Network architecture (default: the `--config` file's, else the U-Net of the shipped
+    /// planner).
+    #[arg(long, value_enum)]
+    pub(super) arch: Option<ArchFlag>,
+    /// Hidden width of the MLP (`--arch mlp`).
+    #[arg(long)]
+    pub(super) hidden: Option<usize>,
+    #[command(flatten)]
+    pub(super) unet: UnetFlags,
+    /// Rows per optimiser step.
+    #[arg(long)]
+    pub(super) batch_size: Option<usize>,
+    /// Where to write the model (safetensors).
+    #[arg(long, default_value = "models/avoiding.safetensors")]
+    pub(super) model: PathBuf,
+    /// Training checkpoint, written every `--checkpoint-every` steps; an existing one from the
+    /// same settings is resumed (delete it to start over).
+    #[arg(long)]
+    pub(super) checkpoint: Option<PathBuf>,
+    /// Steps between checkpoints.
+    #[arg(long, default_value_t = 2000)]
+    pub(super) checkpoint_every: usize,
+    /// End this session after this many steps in total (resume later with the same command).
+    #[arg(long)]
+    pub(super) stop_after: Option<usize>,
+    /// Closed-loop checkpoint selection: every this many steps, roll the EMA planner out
+    /// unconstrained and keep the snapshot with the best success + 0.25 × mode entropy (0: off,
+    /// keep the best validation loss).
+    #[arg(long, default_value_t = 5000)]
+    pub(super) select_every: usize,
+    /// Episodes of each selection check.
+    #[arg(long, default_value_t = 24)]
+    pub(super) select_episodes: usize,
+}
+
+/// The Avoiding planner's default training settings for `arch` (measured on the 2-core machine:
+/// see the crate README for wall time and result).
+pub(super) fn default_train_config(arch: ArchFlag) -> TrainConfig {
+    match arch {
+        ArchFlag::Mlp => TrainConfig {
+            steps: 90_000,
+            batch_size: 256,
+            hidden: 256,
+            blocks: 3,
+            val_fraction: 0.05,
+            eval_every: 1000,
+            ..TrainConfig::default()
+        },
+        ArchFlag::Unet => TrainConfig {
+            arch: NetKind::Unet,
+            unet: UnetShape {
+                horizon: H,
+                down_dims: vec![32, 64, 128],
+                kernel_size: 5,
+                n_groups: 8,
+                film_scale: true,
+            },
+            time_embed_dim: 32,
+            steps: 80_000,
+            batch_size: 128,
+            lr: 1e-3,
+            warmup_steps: 500,
+            val_fraction: 0.05,
+            eval_every: 1000,
+            ..TrainConfig::default()
+        },
+    }
+}
+
+/// `jm2d-sim train avoiding` / `jm2d-sim avoiding train`.
+pub fn train(a: &TrainArgs) -> anyhow::Result<()> {
+    let started = Instant::now();
+    let demos = make_demos(&a.demos)?;
+    let rows = demo_windows(&demos, 1);
+    let n = rows.len() / X_DIM;
+    let mut config = match &a.config {
+        Some(p) => toml::from_str::<TrainConfig>(
+            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+        )
+        .with_context(|| format!("parsing {}", p.display()))?,
+        None => default_train_config(a.arch.unwrap_or(ArchFlag::Unet)),
+    };
+    if let Some(arch) = a.arch {
+        config.arch = arch.into();
+    }
+    if let Some(s) = a.steps {
+        config.steps = s;
+    }
+    if let Some(h) = a.hidden {
+        config.hidden = h;
+    }
+    if let Some(b) = a.batch_size {
+        config.batch_size = b;
+    }
+    a.unet.apply(&mut config, H);
+    config.inpaint = COND_COORDS.to_vec();
+    config.seed = a.demos.seed;
+    let data = Dataset::new(rows, X_DIM, Vec::new(), 0)?;
+    tracing::info!(
+        rows = n,
+        steps = config.steps,
+        arch = ?config.arch,
+        "training the Avoiding planner"
+    );
+    let settings = MethodSettings::default();
+    let select_episodes = a.select_episodes;
+    let selector = (a.select_every > 0 && select_episodes > 0).then(|| Selector {
+        every: a.select_every,
+        score: Box::new(move |m: &PlannerNet| selection_score(m, &settings, select_episodes)),
+    });
+    let opts = RunOptions {
+        checkpoint: a.checkpoint.clone(),
+        checkpoint_every: a.checkpoint_every,
+        resume: a.checkpoint.is_some(),
+        stop_after: a.stop_after,
+        selector,
+    };
+    let (model, report) = train_planner(&config, &data, opts)?;
+    if let Some(step) = report.paused_at {
+        println!(
+            "paused at step {step} of {}: checkpoint {} (run the same command again to continue)",
+            config.steps,
+            a.checkpoint
+                .as_ref()
+                .map(|p| p.display().to_string())
+                .unwrap_or_default()
+        );
+        return Ok(());
+    }
+    if let Some(dir) = a.model.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    let meta = json!({"scenario": "avoiding", "demos": demos.len(), "per_mode": a.demos.per_mode,
+        "expert_seed": a.demos.seed, "windows": n, "config": config, "report": report,
+        "selection": {"every": a.select_every, "episodes": a.select_episodes,
+                      "score": "success + 0.25 × D3IL mode entropy, unconstrained, planner alone"}});
+    model.save(&a.model, Some(&meta))?;
+    let bytes = std::fs::metadata(&a.model)?.len();
+    let out = json!({"model": a.model, "bytes": bytes, "windows": n, "report": report,
+        "arch": model.arch_name(), "parameters": model.parameter_count(),
+        "wall_s": started.elapsed().as_secs_f64()});
+    if a.demos.json {
+        println!("{out}");
+    } else {
+        println!(
+            "trained a {} ({} parameters) on {n} windows: {} steps ({:.1}/s, {:.1} GFLOP/s), final train loss {:.4}, best val loss {:?}, selection {:?}",
+            model.arch_name(),
+            model.parameter_count(),
+            report.steps_run,
+            report.steps_per_s,
+            report.gflops_per_s,
+            report.final_train_loss,
+            report.best_val_loss,
+            report.selection_history
+        );
+        println!(
+            "wrote {} ({bytes} bytes) in {:.0} s",
+            a.model.display(),
+            started.elapsed().as_secs_f64()
+        );
+    }
+    Ok(())
+}
+
+/// The closed-loop selection score of a training snapshot: unconstrained rollouts of the planner
+/// alone (fixed seeds, so snapshots are compared on the same episodes), success rate + 0.25 ×
+/// the D3IL mode entropy of the successful ones (a collapsed planner that always takes one gap
+/// scores lower than one that covers the modes).
+pub(super) fn selection_score(
+    model: &PlannerNet,
+    settings: &MethodSettings,
+    episodes: usize,
+) -> f64 {
+    let norm = model.normalization().x.clone();
+    let codec = PlanCodec::from_min_max(&norm.min, &norm.max);
+    let den = match Inpainting::new(model.clone(), COND_COORDS.to_vec()) {
+        Ok(d) => d,
+        Err(e) => {
+            tracing::warn!(error = %e, "selection check: cannot wrap the planner");
+            return f64::NEG_INFINITY;
+        }
+    };
+    let planner = LoadedPlanner {
+        den: Box::new(den),
+        codec,
+        label: "selection".into(),
+        norm: None,
+        service: None,
+    };
+    let variants = vec![("planner".to_string(), Method::Planner, settings.clone())];
+    match run_grid(
+        &planner,
+        &variants,
+        &[Scenario::unconstrained()],
+        1,
+        episodes,
+        4,
+        12_345,
+    ) {
+        Ok(cells) => {
+            let s = &cells[0].summary;
+            tracing::info!(
+                success = s.success,
+                mode_entropy = s.mode_entropy,
+                "selection check"
+            );
+            s.success + 0.25 * s.mode_entropy
+        }
+        Err(e) => {
+            tracing::warn!(error = %e, "selection check failed");
+            f64::NEG_INFINITY
+        }
+    }
+}
