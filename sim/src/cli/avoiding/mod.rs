@@ -5,6 +5,7 @@
 //! executed trajectories, one panel per method (and scenario).
 
 mod commands;
+mod cost;
 mod demos;
 mod grid;
 mod planner;
@@ -16,6 +17,7 @@ mod train;
 use clap::{Args, Subcommand};
 
 use commands::{ablation_cmd, eval_cmd, modes_cmd};
+use cost::{CostArgs, plan_cost_cmd};
 use demos::{DemoArgs, demos_cmd};
 use setup::EvalArgs;
 pub use train::{TrainArgs, train};
@@ -39,6 +41,8 @@ enum AvoidingCommand {
     Eval(EvalArgs),
     /// Table 3: JM2D with u-step + Tweedie clean estimates (u ∈ {0, 1, 2, 5, 10}) and full chains.
     AblationU(EvalArgs),
+    /// What one JM2D plan costs (plans/s, planner rows, batch per forward) and where its time goes.
+    PlanCost(CostArgs),
 }
 
 pub fn run(args: AvoidingArgs) -> anyhow::Result<()> {
@@ -48,5 +52,6 @@ pub fn run(args: AvoidingArgs) -> anyhow::Result<()> {
         AvoidingCommand::Modes(a) => modes_cmd(&a),
         AvoidingCommand::Eval(a) => eval_cmd(&a),
         AvoidingCommand::AblationU(a) => ablation_cmd(&a),
+        AvoidingCommand::PlanCost(a) => plan_cost_cmd(&a),
     }
 }
