@@ -11,11 +11,35 @@ use jm2d_shared::CleanEstimator;
 use serde_json::json;
 
 use super::grid::{Cell, run_grid};
-use super::planner::load_planner;
+use super::planner::{LoadedPlanner, load_planner};
 use super::plot::plot_cells;
 use super::report::{VariantKey, eval_config, extras_json, print_table, result_rows};
 use super::setup::{EvalArgs, Protocol, load_scenarios, load_settings, protocol};
 use crate::cli::report::{MeanStd, Table};
+
+/// Runs the grid and writes its trajectory PNG `out_dir/png_name`.
+fn grid_and_plot(
+    a: &EvalArgs,
+    planner: &LoadedPlanner,
+    variants: &[(String, Method, MethodSettings)],
+    scenarios: &[Scenario],
+    (seeds, episodes): (usize, usize),
+    png_name: &str,
+) -> anyhow::Result<(Vec<Cell>, std::path::PathBuf)> {
+    let cells = run_grid(
+        planner,
+        variants,
+        scenarios,
+        seeds,
+        episodes,
+        a.replan_every,
+        a.seed,
+    )?;
+    let png = a.out_dir.join(png_name);
+    std::fs::create_dir_all(&a.out_dir)?;
+    plot_cells(&png, &cells, scenarios, variants.len())?;
+    Ok((cells, png))
+}
 
 pub(super) fn eval_cmd(a: &EvalArgs) -> anyhow::Result<()> {
     let started = Instant::now();
@@ -39,18 +63,14 @@ pub(super) fn eval_cmd(a: &EvalArgs) -> anyhow::Result<()> {
         .iter()
         .map(|m| (m.name().to_string(), *m, settings.clone()))
         .collect();
-    let cells = run_grid(
+    let (cells, png) = grid_and_plot(
+        a,
         &planner,
         &variants,
         &scenarios,
-        seeds,
-        episodes,
-        a.replan_every,
-        a.seed,
+        (seeds, episodes),
+        "eval.png",
     )?;
-    let png = a.out_dir.join("eval.png");
-    std::fs::create_dir_all(&a.out_dir)?;
-    plot_cells(&png, &cells, &scenarios, variants.len())?;
     let wall = started.elapsed().as_secs_f64();
     if a.json {
         println!(
@@ -105,18 +125,14 @@ pub(super) fn ablation_cmd(a: &EvalArgs) -> anyhow::Result<()> {
     let mut full = settings.clone();
     full.jm2d.estimator = CleanEstimator::FullChain;
     variants.push(("full".into(), Method::Jm2d, full));
-    let cells = run_grid(
+    let (cells, png) = grid_and_plot(
+        a,
         &planner,
         &variants,
         &scenarios,
-        seeds,
-        episodes,
-        a.replan_every,
-        a.seed,
+        (seeds, episodes),
+        "ablation_u.png",
     )?;
-    let png = a.out_dir.join("ablation_u.png");
-    std::fs::create_dir_all(&a.out_dir)?;
-    plot_cells(&png, &cells, &scenarios, variants.len())?;
     let wall = started.elapsed().as_secs_f64();
     // The paper's Table 3 / Fig. 8 (b, c): OA = safe success, CA = violating steps per episode,
     // each the mean (± std) over the scenarios.
