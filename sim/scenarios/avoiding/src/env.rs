@@ -211,6 +211,7 @@ impl<'a> Episode<'a> {
         self.path.push(p);
         if self.scenario.violated(p) {
             self.violations += 1;
+            tracing::debug!(step = self.step, x = p[0], y = p[1], scenario = %self.scenario.name, "violating step");
         }
         self.termination = if collides(p) {
             Termination::Collision
