@@ -10,9 +10,11 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
 use jm2d_shared::Plan;
 use thiserror::Error;
-use tracing::debug;
+use tracing::{debug, error, warn};
 
-use crate::ipc::{EVENT_WAKE, IpcError, Names, PlanClient, event_open, ipc_err, plan_service};
+use crate::ipc::{
+    EVENT_WAKE, IpcError, Names, PlanClient, RequestTag, event_open, ipc_err, plan_service,
+};
 use crate::proto::{
     ClientMessage, PlanOrder, ServiceReply, StatusReport, WireError, decode, encode,
 };
@@ -51,10 +53,18 @@ pub enum ClientError {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct Ticket(pub u64);
 
-type PlanPending = PendingResponse<ipc::Service, [u8], (), [u8], ()>;
+/// How many times one request is sent again after losing its response channel.
+const MAX_RESENDS: u32 = 8;
+
+type PlanPending = PendingResponse<ipc::Service, [u8], RequestTag, [u8], RequestTag>;
 
 struct Outstanding {
     response: PlanPending,
+    /// What the reply's header must echo.
+    tag: RequestTag,
+    /// The encoded message, kept to send it again (see [`Client::resend`]).
+    bytes: Vec<u8>,
+    resends: u32,
     deadline: Option<Instant>,
 }
 
@@ -67,8 +77,14 @@ pub struct Client {
     wake: Notifier<ipc::Service>,
     done: Listener<ipc::Service>,
     outstanding: HashMap<u64, Outstanding>,
+    /// This client's iceoryx2 node id: the system-wide unique half of every [`RequestTag`].
+    node_id: u128,
     next_ticket: u64,
+    /// Counter of [`RequestTag::seq`]: one per message sent (a resend gets a new one).
+    next_seq: u64,
     duplicate_replies: u64,
+    mismatched_replies: u64,
+    resent_requests: u64,
 }
 
 impl std::fmt::Debug for Client {
@@ -125,6 +141,7 @@ impl Client {
             .listener_builder()
             .create()
             .map_err(ipc_err("create plan-done listener"))?;
+        let node_id = node.id().value();
         Ok(Self {
             name: name.to_string(),
             _node: node,
@@ -132,8 +149,12 @@ impl Client {
             wake,
             done,
             outstanding: HashMap::new(),
+            node_id,
             next_ticket: 1,
+            next_seq: 1,
             duplicate_replies: 0,
+            mismatched_replies: 0,
+            resent_requests: 0,
         })
     }
 
@@ -142,17 +163,17 @@ impl Client {
         &self.name
     }
 
-    fn send(
-        &mut self,
-        msg: &ClientMessage,
-        deadline: Option<Instant>,
-    ) -> Result<Ticket, ClientError> {
-        let bytes = encode(msg)?;
-        let request = self
+    /// Writes `bytes` into a loaned request tagged with a fresh [`RequestTag`], sends it and
+    /// wakes the sampler.
+    fn send_bytes(&mut self, bytes: &[u8]) -> Result<(PlanPending, RequestTag), ClientError> {
+        let tag = RequestTag::new(self.node_id, self.next_seq);
+        self.next_seq += 1;
+        let mut request = self
             .port
             .loan_slice_uninit(bytes.len())
             .map_err(ipc_err("loan plan request"))?;
-        let request = request.write_from_slice(&bytes);
+        *request.user_header_mut() = tag;
+        let request = request.write_from_slice(bytes);
         let response = request.send().map_err(ipc_err("send plan request"))?;
         if response.number_of_server_connections() == 0 {
             return Err(ClientError::NoService {
@@ -162,11 +183,61 @@ impl Client {
         self.wake
             .notify_with_custom_event_id(EventId::new(EVENT_WAKE))
             .map_err(ipc_err("wake the sampler"))?;
+        Ok((response, tag))
+    }
+
+    fn send(
+        &mut self,
+        msg: &ClientMessage,
+        deadline: Option<Instant>,
+    ) -> Result<Ticket, ClientError> {
+        let bytes = encode(msg)?;
+        let (response, tag) = self.send_bytes(&bytes)?;
         let t = self.next_ticket;
         self.next_ticket += 1;
-        self.outstanding
-            .insert(t, Outstanding { response, deadline });
+        self.outstanding.insert(
+            t,
+            Outstanding {
+                response,
+                tag,
+                deadline,
+                bytes,
+                resends: 0,
+            },
+        );
         Ok(Ticket(t))
+    }
+
+    /// The request of `ticket` lost its response channel while the service still runs: sends it
+    /// again (the service's answer to an order depends on the order only, so the plan is the
+    /// same). Why this happens: in iceoryx2 0.10 a server-side request of a client that died
+    /// shares its connection slot, channel and request id with a new client's request; when the
+    /// service drops the dead client's request, iceoryx2 closes the new client's channel too.
+    /// Each such stale request closes at most one channel, so a few resends always suffice.
+    fn resend(&mut self, ticket: Ticket) -> Result<(), ClientError> {
+        let Some(out) = self.outstanding.get(&ticket.0) else {
+            return Err(ClientError::UnknownTicket(ticket.0));
+        };
+        if out.resends >= MAX_RESENDS {
+            return Err(ClientError::ServiceGone);
+        }
+        let bytes = out.bytes.clone();
+        let (response, tag) = match self.send_bytes(&bytes) {
+            Ok(r) => r,
+            Err(ClientError::NoService { .. }) => return Err(ClientError::ServiceGone),
+            Err(e) => return Err(e),
+        };
+        self.resent_requests += 1;
+        warn!(
+            ticket = ticket.0,
+            "the request lost its response channel while the service runs: sent again"
+        );
+        if let Some(out) = self.outstanding.get_mut(&ticket.0) {
+            out.response = response;
+            out.tag = tag;
+            out.resends += 1;
+        }
+        Ok(())
     }
 
     /// Submits a plan order without waiting. The deadline (if any) travels with the order and
@@ -187,30 +258,41 @@ impl Client {
         let Some(out) = self.outstanding.get(&ticket.0) else {
             return Err(ClientError::UnknownTicket(ticket.0));
         };
-        if let Some(resp) = out.response.receive().map_err(ipc_err("receive reply"))? {
-            let reply: ServiceReply = decode(resp.payload())?;
-            drop(resp);
-            // The service answers a request once; a second response already here is counted.
-            let mut extra = 0;
-            while out
-                .response
-                .receive()
-                .map_err(ipc_err("receive reply"))?
-                .is_some()
-            {
-                extra += 1;
+        // Only a reply that echoes this request's tag is this request's answer. Another one (a
+        // dead client's reply routed into its reused connection) is counted and dropped, and the
+        // request keeps waiting for its own.
+        let mut reply = None;
+        while let Some(resp) = out.response.receive().map_err(ipc_err("receive reply"))? {
+            let got = *resp.user_header();
+            if got != out.tag {
+                self.mismatched_replies += 1;
+                error!(
+                    expected = ?out.tag,
+                    ?got,
+                    "dropped a reply that belongs to another request"
+                );
+                continue;
             }
-            self.duplicate_replies += extra;
+            if reply.is_some() {
+                // The service answers a request once; a second response is counted.
+                self.duplicate_replies += 1;
+                continue;
+            }
+            reply = Some(decode::<ServiceReply>(resp.payload()));
+        }
+        if let Some(reply) = reply {
             self.outstanding.remove(&ticket.0);
-            return Ok(Some(reply));
+            return Ok(Some(reply?));
         }
         if out.deadline.is_some_and(|d| Instant::now() >= d) {
             self.outstanding.remove(&ticket.0);
             return Err(ClientError::DeadlinePassed);
         }
-        if !out.response.is_connected() {
+        if !out.response.is_connected()
+            && let Err(e) = self.resend(ticket)
+        {
             self.outstanding.remove(&ticket.0);
-            return Err(ClientError::ServiceGone);
+            return Err(e);
         }
         Ok(None)
     }
@@ -270,6 +352,18 @@ impl Client {
     /// Responses received beyond the first of their request (the service answers once: 0).
     pub fn duplicate_replies(&self) -> u64 {
         self.duplicate_replies
+    }
+
+    /// Replies dropped because their tag named another request (a reply routed to the wrong
+    /// client by a reused connection; with the service's cancellation of dead clients: 0).
+    pub fn mismatched_replies(&self) -> u64 {
+        self.mismatched_replies
+    }
+
+    /// Requests sent again because their response channel was closed under them while the
+    /// service ran (see [`Client::resend`]).
+    pub fn resent_requests(&self) -> u64 {
+        self.resent_requests
     }
 
     /// Requests outstanding (submitted, not yet answered or given up).

@@ -202,3 +202,29 @@ pub fn alive(pid: u32) -> bool {
             .map(|s| s.contains(") Z "))
             .unwrap_or(true)
 }
+
+/// Sampler settings heavy enough that a plan runs for seconds on one denoiser (the requests the
+/// fault tests' victim clients leave behind).
+pub fn heavy_config() -> jm2d_shared::Jm2dConfig {
+    jm2d_shared::Jm2dConfig {
+        steps: 25,
+        n_chains: 256,
+        n_k: 64,
+        chain_block: 8,
+        ..jm2d_shared::Jm2dConfig::default()
+    }
+}
+
+/// A plan order of [`heavy_config`] with 4 particles.
+pub fn heavy_order(seed: u64) -> jm2d_client::PlanOrder {
+    jm2d_client::PlanOrder::new(
+        jm2d_shared::PlanRequest {
+            seed,
+            particles: 4,
+            cond: vec![],
+        },
+        2,
+        test_context().encode(),
+    )
+    .with_config(heavy_config())
+}

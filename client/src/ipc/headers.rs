@@ -185,6 +185,37 @@ impl ReplyHeader {
     }
 }
 
+/// Identity of one plan request, set by the client in the request's user header and echoed by
+/// the service in the reply's. Why: iceoryx2 routes a reply by the client's connection slot and a
+/// per-port request counter that starts again at 0, so a reply to a request of a client that died
+/// can land in the pending request of a new client that took its slot. The client's node id is
+/// unique system-wide and `seq` never repeats within a client, so a reply whose tag is not the
+/// request's is recognised (and dropped) by the client.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, ZeroCopySend)]
+#[repr(C)]
+pub struct RequestTag {
+    /// High and low 64 bits of the client's iceoryx2 node id.
+    pub node_hi: u64,
+    pub node_lo: u64,
+    /// The client's request counter (its ticket number; starts at 1, never reused).
+    pub seq: u64,
+}
+
+impl RequestTag {
+    pub fn new(node_id: u128, seq: u64) -> Self {
+        Self {
+            node_hi: (node_id >> 64) as u64,
+            node_lo: node_id as u64,
+            seq,
+        }
+    }
+
+    /// The client node id the tag names.
+    pub fn node_id(&self) -> u128 {
+        ((self.node_hi as u128) << 64) | self.node_lo as u128
+    }
+}
+
 /// FNV-1a over `bytes` (the context cache key; equality is still checked byte for byte).
 pub fn fnv1a(bytes: &[u8]) -> u64 {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
@@ -221,5 +252,14 @@ mod tests {
             assert_eq!(EstimatorCode::decode(c, u), Some(e));
         }
         assert_eq!(EstimatorCode::decode(9, 0), None);
+    }
+
+    #[test]
+    fn request_tags_keep_the_whole_node_id() {
+        let id = (7u128 << 64) | 0xdead_beef;
+        let t = RequestTag::new(id, 3);
+        assert_eq!(t.node_id(), id);
+        assert_ne!(t, RequestTag::new(id, 4));
+        assert_ne!(t, RequestTag::new(id + 1, 3));
     }
 }

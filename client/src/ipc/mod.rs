@@ -15,7 +15,8 @@ mod layout;
 mod services;
 
 pub use headers::{
-    ChainJobHeader, EstimatorCode, JobKind, MSG_CAP, PairJobHeader, ReplyHeader, ReplyStatus, fnv1a,
+    ChainJobHeader, EstimatorCode, JobKind, MSG_CAP, PairJobHeader, ReplyHeader, ReplyStatus,
+    RequestTag, fnv1a,
 };
 pub use layout::{ChainLayout, PairLayout, PayloadError, cast, cast_mut, pad8};
 pub use services::{

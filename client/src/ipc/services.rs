@@ -8,7 +8,7 @@ use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event, request_response};
 use thiserror::Error;
 
-use super::headers::{ChainJobHeader, PairJobHeader, ReplyHeader};
+use super::headers::{ChainJobHeader, PairJobHeader, ReplyHeader, RequestTag};
 
 /// An iceoryx2 call failed (iceoryx2's error enums are flattened to text with the context).
 #[derive(Debug, Clone, PartialEq, Eq, Error)]
@@ -36,10 +36,12 @@ pub type PairService =
     request_response::PortFactory<ipc::Service, [u8], PairJobHeader, [f64], ReplyHeader>;
 pub type PairClient = Client<ipc::Service, [u8], PairJobHeader, [f64], ReplyHeader>;
 pub type PairServer = Server<ipc::Service, [u8], PairJobHeader, [f64], ReplyHeader>;
-/// Controller-facing service: bincode [`crate::proto::ClientMessage`] → [`crate::proto::ServiceReply`].
-pub type PlanService = request_response::PortFactory<ipc::Service, [u8], (), [u8], ()>;
-pub type PlanClient = Client<ipc::Service, [u8], (), [u8], ()>;
-pub type PlanServer = Server<ipc::Service, [u8], (), [u8], ()>;
+/// Controller-facing service: bincode [`crate::proto::ClientMessage`] → [`crate::proto::ServiceReply`],
+/// the request's [`RequestTag`] in both user headers (the reply echoes the request's).
+pub type PlanService =
+    request_response::PortFactory<ipc::Service, [u8], RequestTag, [u8], RequestTag>;
+pub type PlanClient = Client<ipc::Service, [u8], RequestTag, [u8], RequestTag>;
+pub type PlanServer = Server<ipc::Service, [u8], RequestTag, [u8], RequestTag>;
 pub type EventService = event::PortFactory<ipc::Service>;
 
 /// Event id on a worker's wake service: a job is waiting.
@@ -158,7 +160,11 @@ pub fn plan_service(
     name: &ServiceName,
     create: Option<(usize, usize)>,
 ) -> Result<Option<PlanService>, IpcError> {
-    let b = node.service_builder(name).request_response::<[u8], [u8]>();
+    let b = node
+        .service_builder(name)
+        .request_response::<[u8], [u8]>()
+        .request_user_header::<RequestTag>()
+        .response_user_header::<RequestTag>();
     match create {
         Some((clients, per_client)) => b
             .max_clients(clients)

@@ -23,7 +23,7 @@ use iceoryx2::node::Node;
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 use jm2d_client::ServiceConfig;
-use jm2d_client::ipc::{ChainJobHeader, IpcError, Names, PairJobHeader, ipc_err};
+use jm2d_client::ipc::{ChainJobHeader, IpcError, Names, PairJobHeader, RequestTag, ipc_err};
 use jm2d_client::proto::{
     ClientMessage, InFlightStatus, PlanOrder, ServiceReply, StageTotals, StatusReport, decode,
     encode,
@@ -39,7 +39,7 @@ use ports::Ports;
 
 use crate::sampler_thread::sampler_thread;
 
-type PlanActive = ActiveRequest<ipc::Service, [u8], (), [u8], ()>;
+type PlanActive = ActiveRequest<ipc::Service, [u8], RequestTag, [u8], RequestTag>;
 
 /// A work the dispatcher is running: its buffers and how many tasks are still out.
 enum WorkBody {
@@ -348,10 +348,13 @@ impl Dispatcher {
         if !active.is_connected() {
             return;
         }
+        // The reply echoes the request's tag: the client drops any reply that does not.
+        let tag = *active.user_header();
         let sent = encode(reply).map_err(|e| e.to_string()).and_then(|bytes| {
-            let r = active
+            let mut r = active
                 .loan_slice_uninit(bytes.len())
                 .map_err(|e| format!("{e:?}"))?;
+            *r.user_header_mut() = tag;
             r.write_from_slice(&bytes)
                 .send()
                 .map_err(|e| format!("{e:?}"))

@@ -1,0 +1,30 @@
+//! A controller process the fault tests can SIGKILL mid-request: it connects to the service
+//! named by its first argument, submits `requests` (second argument) plan orders of the heavy
+//! test config with seeds from `seed` (third argument) on, prints `submitted` and then waits for
+//! the replies (or to be killed). Exits by itself after 120 s so that a failed test leaks nothing.
+use std::io::Write;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use jm2d_client::Client;
+use jm2d_tests::heavy_order;
+
+fn main() -> anyhow::Result<()> {
+    let args: Vec<String> = std::env::args().collect();
+    let name = args
+        .get(1)
+        .context("usage: jm2d-test-client NAME REQUESTS SEED")?;
+    let requests: u64 = args.get(2).context("REQUESTS missing")?.parse()?;
+    let seed: u64 = args.get(3).context("SEED missing")?.parse()?;
+    let mut client = Client::connect(name)?;
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let tickets = (0..requests)
+        .map(|i| client.submit(heavy_order(seed + i), Some(deadline)))
+        .collect::<Result<Vec<_>, _>>()?;
+    println!("submitted");
+    std::io::stdout().flush()?;
+    for t in tickets {
+        let _ = client.wait(t);
+    }
+    Ok(())
+}
