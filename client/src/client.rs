@@ -366,6 +366,15 @@ impl Client {
         self.resent_requests
     }
 
+    /// Gives up on `ticket`: its reply is no longer read, and the service, which sees the
+    /// request's response channel closed, stops working on it at its next job boundary.
+    pub fn cancel(&mut self, ticket: Ticket) -> Result<(), ClientError> {
+        self.outstanding
+            .remove(&ticket.0)
+            .map(drop)
+            .ok_or(ClientError::UnknownTicket(ticket.0))
+    }
+
     /// Requests outstanding (submitted, not yet answered or given up).
     pub fn outstanding(&self) -> usize {
         self.outstanding.len()

@@ -94,6 +94,9 @@ pub struct StatusReport {
     pub plans_answered: u64,
     /// Jobs sent again because their worker died (or hung) while running them.
     pub jobs_redispatched: u64,
+    /// Requests stopped unanswered because their client was gone: its process died, or it
+    /// dropped the request (gave up or cancelled). A passed deadline is answered instead.
+    pub requests_cancelled: u64,
     /// The `[sampler]` defaults a request with `config: None` runs with.
     #[serde(with = "json_inside")]
     pub default_config: Option<Jm2dConfig>,

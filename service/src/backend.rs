@@ -29,6 +29,8 @@ pub enum BackendError {
     Failed(String),
     #[error("the dispatcher is gone (service shutting down)")]
     Disconnected,
+    #[error("the request was cancelled (its client is gone)")]
+    Cancelled,
 }
 
 /// The channel to the dispatcher plus the event that wakes it.
@@ -143,6 +145,7 @@ impl<'a> ServiceBackend<'a> {
         match &outcome.result {
             Ok(()) => Ok(outcome),
             Err(JobFailure::Deadline) => Err(backend_err(BackendError::Deadline)),
+            Err(JobFailure::Cancelled) => Err(backend_err(BackendError::Cancelled)),
             Err(JobFailure::Rejected(m)) => Err(backend_err(BackendError::Rejected(m.clone()))),
             Err(JobFailure::Failed(m)) => Err(backend_err(BackendError::Failed(m.clone()))),
         }

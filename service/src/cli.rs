@@ -119,10 +119,11 @@ where
                     );
                 }
                 println!(
-                    "queued: {} chain jobs, {} pair jobs; {} requests in flight",
+                    "queued: {} chain jobs, {} pair jobs; {} requests in flight, {} cancelled",
                     s.queued_chain_jobs,
                     s.queued_pair_jobs,
-                    s.in_flight.len()
+                    s.in_flight.len(),
+                    s.requests_cancelled
                 );
                 for r in &s.in_flight {
                     println!(

@@ -166,7 +166,10 @@ pub fn sampler_thread(
                     .unwrap_or("(no message)")
             ),
         });
-        if let ServiceReply::Failed { reason } = &reply {
+        // A cancelled request (its client is gone) is logged by the dispatcher.
+        if let ServiceReply::Failed { reason } = &reply
+            && *reason != BackendError::Cancelled.to_string()
+        {
             warn!(request_id, %reason, "plan failed");
         }
         if link

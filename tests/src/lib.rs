@@ -215,12 +215,12 @@ pub fn heavy_config() -> jm2d_shared::Jm2dConfig {
     }
 }
 
-/// A plan order of [`heavy_config`] with 4 particles.
-pub fn heavy_order(seed: u64) -> jm2d_client::PlanOrder {
+/// A plan order of [`heavy_config`] (4 particles: about 0.3 s on one denoiser).
+pub fn heavy_order(seed: u64, particles: usize) -> jm2d_client::PlanOrder {
     jm2d_client::PlanOrder::new(
         jm2d_shared::PlanRequest {
             seed,
-            particles: 4,
+            particles,
             cond: vec![],
         },
         2,

@@ -19,6 +19,8 @@ pub enum JobFailure {
     Failed(String),
     /// The request's deadline passed while its jobs were queued.
     Deadline,
+    /// The request was cancelled (its client is gone or dropped it): its works are dropped.
+    Cancelled,
 }
 
 impl JobFailure {

@@ -11,7 +11,7 @@ mod pool;
 mod ports;
 mod send;
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::path::PathBuf;
 use std::sync::mpsc::{self, Receiver, Sender};
 use std::sync::{Arc, Mutex};
@@ -21,6 +21,7 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use iceoryx2::active_request::ActiveRequest;
 use iceoryx2::node::Node;
 use iceoryx2::prelude::*;
+use iceoryx2::service::header::payload_header::PayloadHeader;
 use iceoryx2::waitset::WaitSetRunResult;
 use jm2d_client::ServiceConfig;
 use jm2d_client::ipc::{ChainJobHeader, IpcError, Names, PairJobHeader, RequestTag, ipc_err};
@@ -61,6 +62,12 @@ impl Work {
         match &self.body {
             WorkBody::Step(s) => s.deadline,
             WorkBody::Eval(e) => e.deadline,
+        }
+    }
+    fn request_id(&self) -> u64 {
+        match &self.body {
+            WorkBody::Step(s) => s.request_id,
+            WorkBody::Eval(e) => e.request_id,
         }
     }
     fn new(body: WorkBody, pending: usize) -> Self {
@@ -119,9 +126,12 @@ impl Work {
 /// A controller request being answered.
 struct Held {
     active: PlanActive,
+    /// The iceoryx2 node of the client that sent it (from iceoryx2's own request header).
+    client_node: u128,
     seed: u64,
     particles: usize,
     since: Instant,
+    deadline: Option<Instant>,
 }
 
 /// Errors that stop the service.
@@ -168,6 +178,9 @@ pub struct Dispatcher {
     next_work: u64,
     next_job: u64,
     held: HashMap<u64, Held>,
+    /// Requests cancelled whose sampler thread has not reported yet: their new works fail at once.
+    cancelled: HashSet<u64>,
+    requests_cancelled: u64,
     backlog: Vec<PlanJob>,
     next_request: u64,
     info: Option<ModelInfo>,
@@ -247,6 +260,8 @@ pub fn serve(cfg: ServiceConfig) -> Result<(), ServeError> {
         next_work: 1,
         next_job: 1,
         held: HashMap::new(),
+        cancelled: HashSet::new(),
+        requests_cancelled: 0,
         backlog: Vec::new(),
         next_request: 1,
         info: None,
@@ -390,6 +405,7 @@ impl Dispatcher {
             queued_pair_jobs: self.eval.queue.len(),
             plans_answered: self.plans_answered,
             jobs_redispatched: self.redispatched,
+            requests_cancelled: self.requests_cancelled,
             default_config: Some(self.cfg.sampler.clone()),
             stages: self.stages,
         }
@@ -428,13 +444,16 @@ impl Dispatcher {
         self.next_request += 1;
         let deadline = order.deadline_unix_ms.map(instant_of_unix_ms);
         debug!(request = id, seed = order.request.seed, "plan request");
+        let client_node = active.header().node_id().value();
         self.held.insert(
             id,
             Held {
                 active,
+                client_node,
                 seed: order.request.seed,
                 particles: order.request.particles,
                 since: Instant::now(),
+                deadline,
             },
         );
         let job = PlanJob {
@@ -469,6 +488,12 @@ impl Dispatcher {
     fn drain_threads(&mut self) -> Result<(), IpcError> {
         while let Ok(msg) = self.rx.try_recv() {
             match msg {
+                ToDispatcher::Step(s) if self.cancelled.contains(&s.request_id) => {
+                    Work::new(WorkBody::Step(s), 0).finish(Err(JobFailure::Cancelled));
+                }
+                ToDispatcher::Eval(e) if self.cancelled.contains(&e.request_id) => {
+                    Work::new(WorkBody::Eval(e), 0).finish(Err(JobFailure::Cancelled));
+                }
                 ToDispatcher::Step(s) => self.add_step(s),
                 ToDispatcher::Eval(e) => {
                     let id = self.next_work;
@@ -485,6 +510,10 @@ impl Dispatcher {
                     reply,
                     stages,
                 } => {
+                    if self.cancelled.remove(&request_id) {
+                        // Its client is gone: nobody to answer.
+                        continue;
+                    }
                     self.plans_answered += 1;
                     if matches!(*reply, ServiceReply::Plan(_)) {
                         self.add_stages(&stages);
@@ -773,9 +802,86 @@ impl Dispatcher {
         }
     }
 
+    /// Cancels the requests nobody waits for any more: the client's node is dead or gone (its
+    /// process died: iceoryx2 keeps the request's connection open until the node is cleaned
+    /// up, and then hands its slot to the next client) or the client dropped its pending
+    /// request (it gave up or cancelled). Requests whose deadline passed lose their queued jobs
+    /// the same way but are still answered (`DeadlinePassed`: a client may wait for it).
+    /// Queued jobs are dropped and the works in flight fail, so the sampler threads stop at the
+    /// next job boundary; jobs already running on a worker finish (their replies are ignored).
+    fn cancel_abandoned(&mut self, now: Instant) {
+        if self.held.is_empty() {
+            return;
+        }
+        // Nodes that are alive or whose state cannot be told (not ours to judge) count as
+        // present; a node that is listed dead or not at all has no process behind it.
+        let mut present = HashSet::new();
+        let listed = Node::<ipc::Service>::list(self.ports.node.config(), |state| {
+            if !matches!(state, NodeState::Dead(_)) {
+                present.insert(state.node_id().value());
+            }
+            CallbackProgression::Continue
+        });
+        let (mut gone, mut expired) = (Vec::new(), Vec::new());
+        for (id, h) in &self.held {
+            if listed.is_ok() && !present.contains(&h.client_node) {
+                gone.push((*id, "client process gone"));
+            } else if !h.active.is_connected() {
+                gone.push((*id, "client dropped the request"));
+            } else if h.deadline.is_some_and(|d| now >= d) {
+                expired.push(*id);
+            }
+        }
+        for (id, why) in gone {
+            self.cancel(id, why);
+        }
+        for id in expired {
+            self.drop_works(id, JobFailure::Deadline);
+        }
+    }
+
+    /// Stops request `id` without answering it (see [`Dispatcher::cancel_abandoned`]).
+    fn cancel(&mut self, id: u64, why: &str) {
+        let Some(h) = self.held.remove(&id) else {
+            return;
+        };
+        info!(
+            request = id,
+            why,
+            ms = h.since.elapsed().as_secs_f64() * 1e3,
+            "request cancelled"
+        );
+        self.requests_cancelled += 1;
+        // Dropping the request without a response (the client does not read it).
+        drop(h);
+        self.backlog.retain(|j| j.request_id != id);
+        self.cancelled.insert(id);
+        self.drop_works(id, JobFailure::Cancelled);
+    }
+
+    /// Fails every work of request `id` with `why` and drops their queued jobs.
+    fn drop_works(&mut self, id: u64, why: JobFailure) {
+        let works: Vec<u64> = self
+            .works
+            .iter()
+            .filter(|(_, w)| w.request_id() == id)
+            .map(|(k, _)| *k)
+            .collect();
+        if works.is_empty() {
+            return;
+        }
+        for w in works {
+            self.fail(w, why.clone());
+        }
+        let works = &self.works;
+        self.den.queue.retain(|t| works.contains_key(&t.work));
+        self.eval.queue.retain(|t| works.contains_key(&t.work));
+    }
+
     /// Restarts dead workers, re-dispatching their jobs; kills hung or never-ready ones.
     fn supervise(&mut self) {
         let now = Instant::now();
+        self.cancel_abandoned(now);
         let job_timeout = Duration::from_millis(self.cfg.job_timeout_ms);
         let start_timeout = Duration::from_millis(self.cfg.worker_start_timeout_ms);
         let (mut den_orphans, mut eval_orphans) = (Vec::new(), Vec::new());
