@@ -81,6 +81,11 @@ pub struct ServiceConfig {
     pub max_job_attempts: u32,
     /// Time a worker may take from spawn to ready before it is killed and started again.
     pub worker_start_timeout_ms: u64,
+    /// A worker that fails to start (exits or times out before it is ready) this many times in
+    /// a row marks its pool failed: requests then fail at once with the worker's command and
+    /// last stderr line instead of waiting for a worker that never comes. Restarts in between
+    /// back off exponentially (100 ms, 200 ms, … up to 5 s).
+    pub max_start_failures: u32,
 }
 
 impl Default for ServiceConfig {
@@ -103,6 +108,7 @@ impl Default for ServiceConfig {
             job_timeout_ms: 120_000,
             max_job_attempts: 3,
             worker_start_timeout_ms: 30_000,
+            max_start_failures: 5,
         }
     }
 }
@@ -206,6 +212,9 @@ impl ServiceConfig {
         }
         if self.max_job_attempts == 0 {
             return bad("max_job_attempts", "must be at least 1".into());
+        }
+        if self.max_start_failures == 0 {
+            return bad("max_start_failures", "must be at least 1".into());
         }
         if self.job_timeout_ms == 0 {
             return bad("job_timeout_ms", "must be at least 1".into());

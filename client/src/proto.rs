@@ -65,7 +65,8 @@ pub struct WorkerStatus {
     pub pool: String,
     pub index: usize,
     pub pid: Option<u32>,
-    /// "starting", "idle", "busy", "restarting".
+    /// "starting", "idle", "busy", "restarting", "failed" (gave up: see
+    /// [`StatusReport::failures`]).
     pub state: String,
     pub restarts: u64,
     pub jobs_done: u64,
@@ -97,6 +98,9 @@ pub struct StatusReport {
     /// Requests stopped unanswered because their client was gone: its process died, or it
     /// dropped the request (gave up or cancelled). A passed deadline is answered instead.
     pub requests_cancelled: u64,
+    /// Pools that gave up on a worker that never started (command and last stderr line): while
+    /// any is listed, every request fails at once with it.
+    pub failures: Vec<String>,
     /// The `[sampler]` defaults a request with `config: None` runs with.
     #[serde(with = "json_inside")]
     pub default_config: Option<Jm2dConfig>,

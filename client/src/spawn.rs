@@ -32,6 +32,10 @@ pub enum SpawnError {
     Timeout(Duration, String),
     #[error("a service named `{0}` is already running")]
     NameInUse(String),
+    /// A worker pool gave up: its worker never started (the message names the command and its
+    /// last stderr line). The service is shut down.
+    #[error("{0}")]
+    WorkerFailed(String),
 }
 
 /// Finds a binary of the workspace: `$JM2D_SERVICE_BIN` (for `jm2d-service`), then next to the
@@ -117,6 +121,9 @@ impl ServiceProcess {
                 return Err(SpawnError::Exited(status));
             }
             match Client::connect(&me.name).and_then(|mut c| c.status(Duration::from_secs(2))) {
+                Ok(s) if !s.failures.is_empty() => {
+                    return Err(SpawnError::WorkerFailed(s.failures.join("; ")));
+                }
                 Ok(s) => {
                     let ready = s
                         .workers

@@ -125,6 +125,9 @@ where
                     s.in_flight.len(),
                     s.requests_cancelled
                 );
+                for f in &s.failures {
+                    println!("FAILED: {f}");
+                }
                 for r in &s.in_flight {
                     println!(
                         "  request {} seed {} particles {} for {} ms",

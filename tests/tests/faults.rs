@@ -2,11 +2,12 @@
 //! service binary, the tests' evaluator and the tests' client binary (the process that is killed).
 
 use std::io::{BufRead, BufReader};
+use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use jm2d_client::StatusReport;
 use jm2d_client::{Client, PlanOrder};
+use jm2d_client::{ClientError, ServiceConfig, ServiceProcess, SpawnError, StatusReport};
 use jm2d_shared::{InProcessBackend, Jm2dConfig, Jm2dSampler, Plan, PlanRequest};
 use jm2d_tests::{
     TestPotential, heavy_order, start, test_config, test_context, test_model, unique_name,
@@ -176,4 +177,167 @@ fn requests_of_dead_or_cancelling_clients_stop_within_one_job() {
     let sc = small_config();
     let plan = client.plan(order(1, &sc), deadline()).expect("plan");
     assert_eq!(plan, in_process(1, &sc));
+}
+
+/// The service binary on `cfg`, started without waiting for its workers ([`ServiceProcess`]
+/// waits for them, and gives up on a failed pool), and a client connected to it.
+struct RawService {
+    child: Child,
+    config: PathBuf,
+}
+
+impl RawService {
+    fn start(cfg: &ServiceConfig) -> (Self, Client) {
+        let config = std::env::temp_dir().join(format!("jm2d-test-{}.toml", cfg.service_name));
+        std::fs::write(&config, cfg.to_toml().expect("config toml")).expect("write config");
+        let child = Command::new(SERVICE)
+            .args(["serve", "--config"])
+            .arg(&config)
+            .env("JM2D_LOG", "warn,iceoryx2_bb_loggers=error")
+            .stdin(Stdio::null())
+            // A leaked worker process must not hold the test's own stdout open.
+            .stdout(Stdio::null())
+            .spawn()
+            .expect("start the service");
+        let me = Self { child, config };
+        let t0 = Instant::now();
+        let client = loop {
+            match Client::connect(&cfg.service_name) {
+                Ok(c) => break c,
+                Err(e) => assert!(t0.elapsed() < Duration::from_secs(20), "connect: {e}"),
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        };
+        (me, client)
+    }
+
+    fn stop(mut self, mut client: Client) {
+        client
+            .request_shutdown(Duration::from_secs(5))
+            .expect("shutdown request");
+        drop(client);
+        let t0 = Instant::now();
+        while !matches!(self.child.try_wait(), Ok(Some(_))) {
+            assert!(
+                t0.elapsed() < Duration::from_secs(10),
+                "service did not exit"
+            );
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+}
+
+impl Drop for RawService {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+        let _ = std::fs::remove_file(&self.config);
+    }
+}
+
+#[test]
+fn a_worker_that_never_starts_fails_requests_fast_naming_its_command_and_stderr() {
+    let name = unique_name("never-starts");
+    let mut cfg = test_config(&name, EVALUATOR, 1, 1);
+    cfg.denoiser.command = vec![
+        "sh".into(),
+        "-c".into(),
+        "echo 'no such model: /nonexistent.safetensors' >&2; exit 3".into(),
+    ];
+    cfg.max_start_failures = 3;
+    let t0 = Instant::now();
+    let (service, mut client) = RawService::start(&cfg);
+    let sc = small_config();
+    let expect_failed = |r: Result<Plan, ClientError>| match r {
+        Err(ClientError::Failed { reason }) => {
+            assert!(
+                reason.contains("no such model: /nonexistent.safetensors")
+                    && reason.contains("sh -c")
+                    && reason.contains("denoiser"),
+                "{reason}"
+            );
+        }
+        other => panic!("expected a failed plan, got {other:?}"),
+    };
+    // Waits for the give-up (3 starts with 100 + 200 ms backoff), not for the deadline.
+    expect_failed(client.plan(order(1, &sc), Instant::now() + Duration::from_secs(20)));
+    assert!(
+        t0.elapsed() < Duration::from_secs(8),
+        "failed after {:?}",
+        t0.elapsed()
+    );
+    // From then on at once.
+    let t1 = Instant::now();
+    expect_failed(client.plan(order(2, &sc), Instant::now() + Duration::from_secs(20)));
+    assert!(t1.elapsed() < Duration::from_secs(1), "{:?}", t1.elapsed());
+    let s = client.status(Duration::from_secs(5)).expect("status");
+    assert_eq!(s.failures.len(), 1, "{:?}", s.failures);
+    let den = s
+        .workers
+        .iter()
+        .find(|w| w.pool == "denoiser")
+        .expect("denoiser");
+    assert_eq!(den.state, "failed");
+    assert_eq!(den.restarts, 3, "no restarts after the give-up");
+    service.stop(client);
+
+    // Starting it from a controller reports the failure instead of a start-up timeout.
+    let t2 = Instant::now();
+    let cfg = ServiceConfig {
+        service_name: unique_name("never-starts-spawn"),
+        ..cfg
+    };
+    match ServiceProcess::spawn(std::path::Path::new(SERVICE), &cfg, Duration::from_secs(20)) {
+        Err(SpawnError::WorkerFailed(m)) => assert!(m.contains("no such model"), "{m}"),
+        other => panic!("expected WorkerFailed, got {other:?}"),
+    }
+    assert!(t2.elapsed() < Duration::from_secs(8), "{:?}", t2.elapsed());
+}
+
+/// Processes alive now whose command line contains `marker`.
+fn processes_with(marker: &str) -> Vec<String> {
+    let mut found = Vec::new();
+    let Ok(dir) = std::fs::read_dir("/proc") else {
+        return found;
+    };
+    for e in dir.flatten() {
+        let p = e.path();
+        let Ok(cmd) = std::fs::read(p.join("cmdline")) else {
+            continue;
+        };
+        let cmd = String::from_utf8_lossy(&cmd).replace('\0', " ");
+        let zombie = std::fs::read_to_string(p.join("stat")).is_ok_and(|s| s.contains(") Z "));
+        if cmd.contains(marker) && !zombie {
+            found.push(format!("{}: {cmd}", p.display()));
+        }
+    }
+    found
+}
+
+#[test]
+fn a_start_timeout_kills_the_workers_whole_process_group() {
+    let name = unique_name("start-timeout");
+    // A fraction no other process uses; `; :` keeps the shell as the sleep's parent (dash would
+    // exec a lone command).
+    let marker = format!("1000.{}", std::process::id());
+    let mut cfg = test_config(&name, EVALUATOR, 1, 1);
+    cfg.evaluator.command = vec!["sh".into(), "-c".into(), format!("sleep {marker}; :")];
+    cfg.worker_start_timeout_ms = 300;
+    cfg.max_start_failures = 2;
+    let (service, mut client) = RawService::start(&cfg);
+    let t0 = Instant::now();
+    loop {
+        let s = client.status(Duration::from_secs(5)).expect("status");
+        if !s.failures.is_empty() {
+            assert!(s.failures[0].contains("evaluator"), "{:?}", s.failures);
+            break;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(10), "never gave up");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    // Both timed-out starts were killed with their group: no sleep is left, even before the
+    // service stops.
+    assert_eq!(processes_with(&marker), Vec::<String>::new());
+    service.stop(client);
+    assert_eq!(processes_with(&marker), Vec::<String>::new());
 }

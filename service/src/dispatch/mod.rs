@@ -35,7 +35,7 @@ use jm2d_shared::{ChainRows, NoiseSchedule};
 use tracing::{debug, error, info, info_span, warn};
 
 use messages::{JobFailure, ModelInfo, PlanJob, PlanStages, StepOutcome, ToDispatcher, WorkStages};
-use pool::{Offer, Orphan, Pool, SpawnEnv, Task, TaskKind};
+use pool::{Offer, Orphan, Pool, SpawnEnv, Task, TaskKind, kill_group};
 use ports::Ports;
 
 use crate::sampler_thread::sampler_thread;
@@ -406,6 +406,13 @@ impl Dispatcher {
             plans_answered: self.plans_answered,
             jobs_redispatched: self.redispatched,
             requests_cancelled: self.requests_cancelled,
+            failures: self
+                .den
+                .failure
+                .iter()
+                .chain(&self.eval.failure)
+                .cloned()
+                .collect(),
             default_config: Some(self.cfg.sampler.clone()),
             stages: self.stages,
         }
@@ -440,6 +447,13 @@ impl Dispatcher {
     }
 
     fn accept(&mut self, active: PlanActive, order: Box<PlanOrder>) {
+        if let Some(why) = self.pool_failure() {
+            let reply = ServiceReply::Failed {
+                reason: why.to_string(),
+            };
+            self.respond(active, &reply);
+            return;
+        }
         let id = self.next_request;
         self.next_request += 1;
         let deadline = order.deadline_unix_ms.map(instant_of_unix_ms);
@@ -488,6 +502,14 @@ impl Dispatcher {
     fn drain_threads(&mut self) -> Result<(), IpcError> {
         while let Ok(msg) = self.rx.try_recv() {
             match msg {
+                ToDispatcher::Step(s) if self.pool_failure().is_some() => {
+                    let why = self.pool_failure().unwrap_or_default().to_string();
+                    Work::new(WorkBody::Step(s), 0).finish(Err(JobFailure::Failed(why)));
+                }
+                ToDispatcher::Eval(e) if self.pool_failure().is_some() => {
+                    let why = self.pool_failure().unwrap_or_default().to_string();
+                    Work::new(WorkBody::Eval(e), 0).finish(Err(JobFailure::Failed(why)));
+                }
                 ToDispatcher::Step(s) if self.cancelled.contains(&s.request_id) => {
                     Work::new(WorkBody::Step(s), 0).finish(Err(JobFailure::Cancelled));
                 }
@@ -898,9 +920,40 @@ impl Dispatcher {
         }
         self.requeue(true, den_orphans);
         self.requeue(false, eval_orphans);
-        let pause = Duration::from_millis(500);
-        self.den.respawn_down(&self.spawn_env, now, pause);
-        self.eval.respawn_down(&self.spawn_env, now, pause);
+        let max = self.cfg.max_start_failures;
+        let gave_up = [
+            self.den.give_up_on_failed_starts(max),
+            self.eval.give_up_on_failed_starts(max),
+        ];
+        for why in gave_up.into_iter().flatten() {
+            self.fail_everything(&why);
+        }
+        self.den.respawn_down(&self.spawn_env, now);
+        self.eval.respawn_down(&self.spawn_env, now);
+    }
+
+    /// Why the service cannot plan: a pool gave up on a worker that never started.
+    fn pool_failure(&self) -> Option<&str> {
+        self.den.failure.as_deref().or(self.eval.failure.as_deref())
+    }
+
+    /// A pool failed: every request fails with `why` now (the ones waiting for the model's
+    /// info are answered here, the sampling ones through their failed works).
+    fn fail_everything(&mut self, why: &str) {
+        let ids: Vec<u64> = self.works.keys().copied().collect();
+        for id in ids {
+            self.fail(id, JobFailure::Failed(why.to_string()));
+        }
+        for job in std::mem::take(&mut self.backlog) {
+            if let Some(h) = self.held.remove(&job.request_id) {
+                self.respond(
+                    h.active,
+                    &ServiceReply::Failed {
+                        reason: why.to_string(),
+                    },
+                );
+            }
+        }
     }
 
     /// Puts a dead worker's task back at the head of its pool's queue, or fails its work when it
@@ -962,12 +1015,22 @@ impl Dispatcher {
         let mut children: Vec<_> = self.den.take_children().collect();
         children.extend(self.eval.take_children());
         while !children.is_empty() && start.elapsed() < Duration::from_secs(3) {
-            children.retain_mut(|c| !matches!(c.try_wait(), Ok(Some(_))));
+            children.retain_mut(|c| match c.try_wait() {
+                Ok(Some(_)) => {
+                    // Whatever the worker left running in its group goes with it.
+                    kill_group(c.id());
+                    false
+                }
+                _ => true,
+            });
             std::thread::sleep(Duration::from_millis(10));
         }
         for mut c in children {
-            warn!(pid = c.id(), "worker did not exit: killing it");
-            let _ = c.kill();
+            warn!(
+                pid = c.id(),
+                "worker did not exit: killing its process group"
+            );
+            kill_group(c.id());
             let _ = c.wait();
         }
         clean_dead_nodes(&self.ports.node);

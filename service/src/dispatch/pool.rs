@@ -1,9 +1,11 @@
 //! Worker slots: one child process, its job client port, its wake notifier and its state.
 
+use std::io::{BufRead, BufReader};
 use std::os::unix::process::CommandExt;
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
-use std::time::Instant;
+use std::process::{Child, ChildStderr, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
 
 use iceoryx2::pending_response::PendingResponse;
 use iceoryx2::port::client::Client;
@@ -48,10 +50,70 @@ pub enum SlotState {
     Busy {
         since: Instant,
     },
-    /// Not running (spawn failed); retried after a pause.
+    /// Not running (it died, or the spawn failed); started again after its backoff.
     Down {
         since: Instant,
     },
+    /// Gave up: it failed to start `max_start_failures` times in a row.
+    Failed,
+}
+
+/// Pause before starting a worker again after `failed_starts` failed starts in a row: none
+/// after a worker that was ready died (a crash mid-job is restarted at once), then 100 ms,
+/// doubling up to 5 s, so a worker that can never start costs a few spawns, not ten a second.
+pub fn start_backoff(failed_starts: u32) -> Duration {
+    match failed_starts {
+        0 => Duration::ZERO,
+        n => Duration::from_millis(100u64 << (n - 1).min(6)).min(Duration::from_secs(5)),
+    }
+}
+
+/// Longest stderr line kept for a failure message, in bytes.
+const STDERR_LINE_CAP: usize = 300;
+
+/// SIGKILLs the whole process group of worker `pid` (every worker leads its own group): a
+/// worker that is a shell script, or that forked helpers, leaves no process behind. Called
+/// before the worker is reaped (its group id cannot have been reused then) and after it died
+/// (the group id stays reserved while any member lives; with none left this is a no-op).
+pub fn kill_group(pid: u32) {
+    let Ok(pgid) = libc::pid_t::try_from(pid) else {
+        return;
+    };
+    // Never 0 or 1 (own group, every process): only a real worker's group.
+    if pgid <= 1 {
+        return;
+    }
+    // SAFETY: kill(2) has no memory-safety preconditions; a negative pid names a process group.
+    let _ = unsafe { libc::kill(-pgid, libc::SIGKILL) };
+}
+
+/// Copies a worker's stderr to the service's stderr line by line and keeps the last non-empty
+/// line (what a failure message quotes). The thread ends when every process of the worker's
+/// group has closed the pipe.
+fn forward_stderr(pool: &'static str, index: usize, err: ChildStderr, last: Arc<Mutex<String>>) {
+    let spawned = std::thread::Builder::new()
+        .name(format!("jm2d-{pool}-{index}-stderr"))
+        .spawn(move || {
+            for line in BufReader::new(err).lines() {
+                let Ok(line) = line else { break };
+                eprintln!("{line}");
+                let t = line.trim();
+                if t.is_empty() {
+                    continue;
+                }
+                let mut end = t.len().min(STDERR_LINE_CAP);
+                while !t.is_char_boundary(end) {
+                    end -= 1;
+                }
+                if let Ok(mut l) = last.lock() {
+                    l.clear();
+                    l.push_str(&t[..end]);
+                }
+            }
+        });
+    if let Err(e) = spawned {
+        warn!(pool, index, "cannot start the stderr thread: {e}");
+    }
 }
 
 /// One worker of a pool. `H` is the job header type, `T` the reply element type.
@@ -67,6 +129,10 @@ pub struct Slot<H: std::fmt::Debug + ZeroCopySend, T: std::fmt::Debug + ZeroCopy
     pub job: Option<(Task, u64, Pending<H, T>)>,
     pub restarts: u64,
     pub jobs_done: u64,
+    /// Starts in a row that did not reach ready (reset when the worker is ready).
+    pub failed_starts: u32,
+    /// The last non-empty line the worker wrote to stderr.
+    pub last_stderr: Arc<Mutex<String>>,
 }
 
 impl<H: std::fmt::Debug + ZeroCopySend, T: std::fmt::Debug + ZeroCopySend + 'static> std::fmt::Debug
@@ -113,11 +179,15 @@ impl<H: std::fmt::Debug + ZeroCopySend, T: std::fmt::Debug + ZeroCopySend + 'sta
             .arg("--max-request-bytes")
             .arg(spec.max_request_bytes.to_string())
             .stdin(Stdio::null())
+            .stderr(Stdio::piped())
             // Own process group: a Ctrl-C in the terminal reaches the sampler only, which then
             // stops its workers in order (no restart race, no orphaned shared memory).
             .process_group(0);
         match cmd.spawn() {
-            Ok(child) => {
+            Ok(mut child) => {
+                if let Some(err) = child.stderr.take() {
+                    forward_stderr(self.pool, self.index, err, self.last_stderr.clone());
+                }
                 info!(
                     pool = self.pool,
                     index = self.index,
@@ -129,6 +199,10 @@ impl<H: std::fmt::Debug + ZeroCopySend, T: std::fmt::Debug + ZeroCopySend + 'sta
             }
             Err(e) => {
                 error!(pool = self.pool, index = self.index, %program, "cannot start worker: {e}");
+                if let Ok(mut l) = self.last_stderr.lock() {
+                    *l = format!("cannot start `{program}`: {e}");
+                }
+                self.failed_starts += 1;
                 self.state = SlotState::Down { since: now };
             }
         }
@@ -155,6 +229,7 @@ impl<H: std::fmt::Debug + ZeroCopySend, T: std::fmt::Debug + ZeroCopySend + 'sta
                 SlotState::Idle => "idle",
                 SlotState::Busy { .. } => "busy",
                 SlotState::Down { .. } => "restarting",
+                SlotState::Failed => "failed",
             }
             .to_string(),
             restarts: self.restarts,
@@ -203,6 +278,9 @@ pub struct Pool<H: std::fmt::Debug + ZeroCopySend, T: std::fmt::Debug + ZeroCopy
     pub queue: std::collections::VecDeque<Task>,
     /// Program and leading arguments of each worker.
     pub command: Vec<String>,
+    /// Set when a worker failed to start too often: why the pool gave up (see
+    /// [`Pool::give_up_on_failed_starts`]).
+    pub failure: Option<String>,
 }
 
 impl<H: std::fmt::Debug + ZeroCopySend, T: std::fmt::Debug + ZeroCopySend + 'static> std::fmt::Debug
@@ -224,6 +302,7 @@ impl<H: std::fmt::Debug + ZeroCopySend, T: std::fmt::Debug + ZeroCopySend + 'sta
             slots,
             queue: std::collections::VecDeque::new(),
             command,
+            failure: None,
         }
     }
 
@@ -240,8 +319,8 @@ impl<H: std::fmt::Debug + ZeroCopySend, T: std::fmt::Debug + ZeroCopySend + 'sta
         }
     }
 
-    /// Starts again the workers that have been down for at least `pause`.
-    pub fn respawn_down(&mut self, env: &SpawnEnv, now: Instant, pause: std::time::Duration) {
+    /// Starts again the workers that have been down for their backoff ([`start_backoff`]).
+    pub fn respawn_down(&mut self, env: &SpawnEnv, now: Instant) {
         let spec = SpawnSpec {
             command: &self.command,
             exe: &env.exe,
@@ -250,7 +329,7 @@ impl<H: std::fmt::Debug + ZeroCopySend, T: std::fmt::Debug + ZeroCopySend + 'sta
         };
         for s in &mut self.slots {
             if let SlotState::Down { since } = s.state
-                && now - since >= pause
+                && now - since >= start_backoff(s.failed_starts)
             {
                 s.spawn(&spec);
             }
@@ -263,6 +342,7 @@ impl<H: std::fmt::Debug + ZeroCopySend, T: std::fmt::Debug + ZeroCopySend + 'sta
             if s.event_id == id && matches!(s.state, SlotState::Starting { .. }) {
                 info!(pool = s.pool, index = s.index, "worker ready");
                 s.state = SlotState::Idle;
+                s.failed_starts = 0;
             }
         }
     }
@@ -376,6 +456,11 @@ impl<H: std::fmt::Debug + ZeroCopySend, T: std::fmt::Debug + ZeroCopySend + 'sta
             match c.try_wait() {
                 Ok(Some(status)) => {
                     warn!(pool = s.pool, index = s.index, %status, "worker died");
+                    // What the worker started and left running dies with it.
+                    kill_group(c.id());
+                    if matches!(s.state, SlotState::Starting { .. }) {
+                        s.failed_starts += 1;
+                    }
                     s.child = None;
                     s.restarts += 1;
                     any_dead = true;
@@ -385,12 +470,8 @@ impl<H: std::fmt::Debug + ZeroCopySend, T: std::fmt::Debug + ZeroCopySend + 'sta
                             index: s.index,
                         });
                     }
-                    // Restart at once (the pause applies to failed spawns only).
-                    s.state = SlotState::Down {
-                        since: now
-                            .checked_sub(std::time::Duration::from_secs(1))
-                            .unwrap_or(now),
-                    };
+                    // Restarted after its backoff: at once if it had been ready.
+                    s.state = SlotState::Down { since: now };
                 }
                 Ok(None) => {
                     let hung =
@@ -404,13 +485,52 @@ impl<H: std::fmt::Debug + ZeroCopySend, T: std::fmt::Debug + ZeroCopySend + 'sta
                             stuck,
                             "killing worker"
                         );
-                        let _ = c.kill();
+                        // The whole group: a shell's children too (not yet reaped: the
+                        // group id is still the worker's).
+                        kill_group(c.id());
                     }
                 }
                 Err(e) => warn!(pool = s.pool, index = s.index, "try_wait: {e}"),
             }
         }
         any_dead
+    }
+
+    /// Marks the pool failed when one of its workers failed to start `max` times in a row (all
+    /// workers run the same command, so the next ones would fail the same way). Returns the
+    /// failure message when the pool just failed.
+    pub fn give_up_on_failed_starts(&mut self, max: u32) -> Option<String> {
+        if self.failure.is_some() {
+            return None;
+        }
+        let s = self.slots.iter().find(|s| s.failed_starts >= max)?;
+        let line = s.last_stderr.lock().map(|l| l.clone()).unwrap_or_default();
+        let line = if line.is_empty() {
+            "(it wrote nothing to stderr)".to_string()
+        } else {
+            line
+        };
+        let why = format!(
+            "{} worker {} failed to start {} times in a row (command: `{}`); its last stderr \
+             line: {line}",
+            self.name,
+            s.index,
+            s.failed_starts,
+            self.command.join(" ")
+        );
+        error!(pool = self.name, "giving up: {why}");
+        for s in &mut self.slots {
+            if let Some(c) = s.child.take() {
+                kill_group(c.id());
+                let mut c = c;
+                let _ = c.wait();
+            }
+            s.job = None;
+            s.state = SlotState::Failed;
+        }
+        self.queue.clear();
+        self.failure = Some(why.clone());
+        Some(why)
     }
 
     /// Asks every worker to exit after its current job.

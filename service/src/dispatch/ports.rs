@@ -64,6 +64,8 @@ fn slot<H: std::fmt::Debug + ZeroCopySend, T: std::fmt::Debug + ZeroCopySend + '
         job: None,
         restarts: 0,
         jobs_done: 0,
+        failed_starts: 0,
+        last_stderr: Default::default(),
     }
 }
 
