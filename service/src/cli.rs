@@ -1,12 +1,16 @@
 //! The `jm2d-service` command line.
 
 use std::ffi::OsString;
+use std::fmt::Write as _;
+use std::io::Write as _;
 use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
-use jm2d_client::{Client, DenoiserWorker, EvaluatorWorker, ServiceConfig, WorkerArgs};
+use jm2d_client::{
+    Client, DenoiserWorker, EvaluatorWorker, ServiceConfig, StatusReport, WorkerArgs,
+};
 use tracing_subscriber::EnvFilter;
 
 use crate::bench::{BenchArgs, run_bench};
@@ -100,44 +104,68 @@ where
         Command::Status { name, json } => {
             let mut c = Client::connect(&name)?;
             let s = c.status(Duration::from_secs(5)).context("status request")?;
-            if json {
-                println!("{}", serde_json::to_string_pretty(&s)?);
-            } else {
-                println!(
-                    "service `{}` (pid {}), model x_dim {} cond_dim {}, {} plans answered",
-                    s.service_name, s.pid, s.x_dim, s.cond_dim, s.plans_answered
-                );
-                println!(
-                    "{:<10} {:>5} {:>8} {:<11} {:>8} {:>10}",
-                    "pool", "index", "pid", "state", "restarts", "jobs"
-                );
-                for w in &s.workers {
-                    let pid = w.pid.map_or("-".to_string(), |p| p.to_string());
-                    println!(
-                        "{:<10} {:>5} {:>8} {:<11} {:>8} {:>10}",
-                        w.pool, w.index, pid, w.state, w.restarts, w.jobs_done
-                    );
-                }
-                println!(
-                    "queued: {} chain jobs, {} pair jobs; {} requests in flight, {} cancelled",
-                    s.queued_chain_jobs,
-                    s.queued_pair_jobs,
-                    s.in_flight.len(),
-                    s.requests_cancelled
-                );
-                for f in &s.failures {
-                    println!("FAILED: {f}");
-                }
-                for r in &s.in_flight {
-                    println!(
-                        "  request {} seed {} particles {} for {} ms",
-                        r.request_id, r.seed, r.particles, r.age_ms
-                    );
-                }
-            }
+            print_stdout(&status_text(&s, json)?)?;
         }
         Command::Bench(args) => run_bench(&args)?,
         Command::IpcEcho { service_name } => crate::ipc_bench::echo_worker(&service_name)?,
     }
     Ok(())
+}
+
+/// The status report as `jm2d-service status` prints it (a table, or JSON).
+fn status_text(s: &StatusReport, json: bool) -> anyhow::Result<String> {
+    if json {
+        return Ok(serde_json::to_string_pretty(s)? + "\n");
+    }
+    let mut out = String::new();
+    writeln!(
+        out,
+        "service `{}` (pid {}), model x_dim {} cond_dim {}, {} plans answered",
+        s.service_name, s.pid, s.x_dim, s.cond_dim, s.plans_answered
+    )?;
+    writeln!(
+        out,
+        "{:<10} {:>5} {:>8} {:<11} {:>8} {:>10}",
+        "pool", "index", "pid", "state", "restarts", "jobs"
+    )?;
+    for w in &s.workers {
+        let pid = w.pid.map_or("-".to_string(), |p| p.to_string());
+        writeln!(
+            out,
+            "{:<10} {:>5} {:>8} {:<11} {:>8} {:>10}",
+            w.pool, w.index, pid, w.state, w.restarts, w.jobs_done
+        )?;
+    }
+    writeln!(
+        out,
+        "queued: {} chain jobs, {} pair jobs; {} requests in flight, {} cancelled",
+        s.queued_chain_jobs,
+        s.queued_pair_jobs,
+        s.in_flight.len(),
+        s.requests_cancelled
+    )?;
+    for f in &s.failures {
+        writeln!(out, "FAILED: {f}")?;
+    }
+    for r in &s.in_flight {
+        writeln!(
+            out,
+            "  request {} seed {} particles {} for {} ms",
+            r.request_id, r.seed, r.particles, r.age_ms
+        )?;
+    }
+    Ok(out)
+}
+
+/// Writes `text` to stdout. A reader that closed the pipe early (`jm2d-service status | head
+/// -1`) is not an error: `println!` would panic there, as Rust ignores SIGPIPE.
+fn print_stdout(text: &str) -> anyhow::Result<()> {
+    let mut stdout = std::io::stdout().lock();
+    match stdout
+        .write_all(text.as_bytes())
+        .and_then(|()| stdout.flush())
+    {
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
+        r => r.context("writing to stdout"),
+    }
 }

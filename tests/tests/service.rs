@@ -416,3 +416,26 @@ fn the_ipc_sweep_measures_every_payload_size_through_an_echo_worker() {
     // Writing 4 MiB costs more than writing 64 B (the fill is measured apart from the trip).
     assert!(rows[1].fill_p50_us > rows[0].fill_p50_us, "{rows:?}");
 }
+
+#[test]
+fn status_into_a_closed_pipe_exits_cleanly() {
+    let name = unique_name("status-pipe");
+    let service = start(SERVICE, &test_config(&name, EVALUATOR, 1, 1));
+    // The reading end is closed before the command writes (like `status | head -0`).
+    let mut child = Command::new(SERVICE)
+        .args(["status", "--name", &name])
+        .env("JM2D_LOG", "error")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take());
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        out.status.success() && !stderr.contains("panicked"),
+        "{}: {stderr}",
+        out.status
+    );
+    drop(service);
+}
