@@ -153,9 +153,15 @@ pub enum ServiceConfigError {
 }
 
 impl ServiceConfig {
-    /// Reads and validates a TOML file.
+    /// Reads and validates a TOML file; `-` reads the TOML from stdin (how [`crate::ServiceProcess`]
+    /// passes it, so that no file is left behind when its parent dies).
     pub fn load(path: &Path) -> Result<Self, ServiceConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ServiceConfigError::Read {
+        let read = if path == Path::new("-") {
+            std::io::read_to_string(std::io::stdin())
+        } else {
+            std::fs::read_to_string(path)
+        };
+        let text = read.map_err(|source| ServiceConfigError::Read {
             path: path.to_path_buf(),
             source,
         })?;

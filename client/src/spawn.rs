@@ -1,6 +1,8 @@
-//! Starting a service from a controller: spawn `jm2d-service serve --config <file>` and wait until
-//! every worker is ready; shut it down cleanly on drop.
+//! Starting a service from a controller: spawn `jm2d-service serve --config -` (the config on
+//! its stdin) and wait until every worker is ready; shut it down cleanly on drop.
 
+use std::io::Write;
+use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
@@ -16,7 +18,7 @@ use crate::config::{ServiceConfig, ServiceConfigError};
 pub enum SpawnError {
     #[error(transparent)]
     Config(#[from] ServiceConfigError),
-    #[error("writing the config file {path}: {source}")]
+    #[error("writing the config to {path}: {source}")]
     Write {
         path: PathBuf,
         source: std::io::Error,
@@ -59,12 +61,11 @@ pub fn locate_binary(name: &str) -> Option<PathBuf> {
 pub struct ServiceProcess {
     child: Option<Child>,
     name: String,
-    config_path: PathBuf,
 }
 
 impl ServiceProcess {
-    /// Writes `config` to a temporary file, starts `program serve --config <file>` and waits
-    /// (polling the status at 20 ms during start-up only) until all workers are ready.
+    /// Starts `program serve --config -`, writes `config` to its stdin and waits (polling the
+    /// status at 20 ms during start-up only) until all workers are ready.
     pub fn spawn(
         program: &Path,
         config: &ServiceConfig,
@@ -81,35 +82,73 @@ impl ServiceProcess {
         ready_timeout: Duration,
         env: &[(&str, &str)],
     ) -> Result<Self, SpawnError> {
+        Self::start(program, config, ready_timeout, env, false)
+    }
+
+    /// [`ServiceProcess::spawn_with_env`] for a service that must not outlive its parent: the
+    /// service gets SIGTERM (and shuts down cleanly: workers stopped, shared memory removed)
+    /// when the parent dies, even by SIGKILL, when no `Drop` runs (Linux `PR_SET_PDEATHSIG`).
+    /// The signal follows the *thread* that spawned the service: call this from a thread that
+    /// lives as long as the service should (e.g. `main`).
+    pub fn spawn_tied_to_parent(
+        program: &Path,
+        config: &ServiceConfig,
+        ready_timeout: Duration,
+        env: &[(&str, &str)],
+    ) -> Result<Self, SpawnError> {
+        Self::start(program, config, ready_timeout, env, true)
+    }
+
+    fn start(
+        program: &Path,
+        config: &ServiceConfig,
+        ready_timeout: Duration,
+        env: &[(&str, &str)],
+        tied: bool,
+    ) -> Result<Self, SpawnError> {
         config.validate()?;
         if Client::connect(&config.service_name).is_ok() {
             return Err(SpawnError::NameInUse(config.service_name.clone()));
         }
-        let config_path = std::env::temp_dir().join(format!(
-            "jm2d-service-{}-{}.toml",
-            config.service_name,
-            std::process::id()
-        ));
-        std::fs::write(&config_path, config.to_toml()?).map_err(|source| SpawnError::Write {
-            path: config_path.clone(),
+        let text = config.to_toml()?;
+        let mut cmd = Command::new(program);
+        cmd.args(["serve", "--config", "-"])
+            .envs(env.iter().copied())
+            .stdin(Stdio::piped());
+        if tied {
+            let parent = std::process::id();
+            // SAFETY: the closure runs in the forked child before exec and calls only
+            // async-signal-safe functions (prctl, getppid); it allocates nothing.
+            unsafe {
+                cmd.pre_exec(move || {
+                    if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
+                        return Err(std::io::Error::last_os_error());
+                    }
+                    // The parent may have died before the prctl: then nobody would signal.
+                    if libc::getppid() as u32 != parent {
+                        return Err(std::io::Error::other("the parent exited during the spawn"));
+                    }
+                    Ok(())
+                });
+            }
+        }
+        let mut child = cmd.spawn().map_err(|source| SpawnError::Start {
+            program: program.to_path_buf(),
             source,
         })?;
-        let child = Command::new(program)
-            .arg("serve")
-            .arg("--config")
-            .arg(&config_path)
-            .envs(env.iter().copied())
-            .stdin(Stdio::null())
-            .spawn()
-            .map_err(|source| SpawnError::Start {
-                program: program.to_path_buf(),
-                source,
-            })?;
+        // The config is far smaller than a pipe buffer: this write does not wait on the child.
+        let written = match child.stdin.take() {
+            Some(mut stdin) => stdin.write_all(text.as_bytes()),
+            None => Err(std::io::Error::other("no stdin pipe")),
+        };
         let mut me = Self {
             child: Some(child),
             name: config.service_name.clone(),
-            config_path,
         };
+        written.map_err(|source| SpawnError::Write {
+            path: PathBuf::from("-"),
+            source,
+        })?;
         let expected = config.denoiser.workers + config.evaluator.workers;
         let start = Instant::now();
         let mut last;
@@ -201,6 +240,5 @@ impl ServiceProcess {
 impl Drop for ServiceProcess {
     fn drop(&mut self) {
         let _ = self.stop(Duration::from_secs(10));
-        let _ = std::fs::remove_file(&self.config_path);
     }
 }

@@ -57,7 +57,8 @@ impl SimService {
         };
         // The service logs at info by default; keep the sim's output readable unless asked.
         let log = std::env::var("JM2D_LOG").unwrap_or_else(|_| "error".into());
-        Ok(ServiceProcess::spawn_with_env(
+        // `--via-service`: the service and its workers must not outlive the sim, even killed.
+        Ok(ServiceProcess::spawn_tied_to_parent(
             &service,
             &config,
             Duration::from_secs(60),

@@ -10,7 +10,8 @@ use jm2d_client::{Client, PlanOrder};
 use jm2d_client::{ClientError, ServiceConfig, ServiceProcess, SpawnError, StatusReport};
 use jm2d_shared::{InProcessBackend, Jm2dConfig, Jm2dSampler, Plan, PlanRequest};
 use jm2d_tests::{
-    TestPotential, heavy_order, start, test_config, test_context, test_model, unique_name,
+    TestPotential, alive, heavy_order, services_of, start, test_config, test_context, test_model,
+    unique_name,
 };
 
 const SERVICE: &str = env!("CARGO_BIN_EXE_jm2d-test-service");
@@ -340,4 +341,45 @@ fn a_start_timeout_kills_the_workers_whole_process_group() {
     assert_eq!(processes_with(&marker), Vec::<String>::new());
     service.stop(client);
     assert_eq!(processes_with(&marker), Vec::<String>::new());
+}
+
+#[test]
+fn a_service_tied_to_its_parent_exits_with_it_and_leaves_nothing() {
+    let name = unique_name("tied");
+    let mut parent = Command::new(CLIENT)
+        .args(["--spawn-service", &name, SERVICE, EVALUATOR])
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("start the parent");
+    let mut line = String::new();
+    BufReader::new(parent.stdout.take().expect("piped stdout"))
+        .read_line(&mut line)
+        .expect("read the parent");
+    assert_eq!(line.trim(), "ready");
+    let mut client = Client::connect(&name).expect("connect");
+    let s = client.status(Duration::from_secs(5)).expect("status");
+    drop(client);
+    let mut pids: Vec<u32> = s.workers.iter().filter_map(|w| w.pid).collect();
+    pids.push(s.pid);
+    assert_eq!(pids.len(), 3);
+    // SIGKILL: no Drop of the parent's ServiceProcess runs.
+    sigkill(parent);
+    let t0 = Instant::now();
+    while pids.iter().any(|p| alive(*p)) {
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "still alive 10 s after the parent died: {:?}",
+            pids.iter().filter(|p| alive(**p)).collect::<Vec<_>>()
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert_eq!(services_of(&name), Vec::<String>::new());
+    let prefix = format!("jm2d-service-{name}");
+    let left: Vec<_> = std::fs::read_dir(std::env::temp_dir())
+        .expect("temp dir")
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
+        .map(|e| e.path())
+        .collect();
+    assert!(left.is_empty(), "left behind: {left:?}");
 }
