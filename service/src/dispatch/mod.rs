@@ -192,6 +192,8 @@ pub struct Dispatcher {
     stages: StageTotals,
     shutdown: bool,
     last_supervise: Instant,
+    /// When the node list was last read for [`Dispatcher::cancel_abandoned`].
+    last_liveness: Instant,
 }
 
 impl std::fmt::Debug for Dispatcher {
@@ -273,6 +275,7 @@ pub fn serve(cfg: ServiceConfig) -> Result<(), ServeError> {
         stages: StageTotals::default(),
         shutdown: false,
         last_supervise: Instant::now(),
+        last_liveness: Instant::now(),
     };
     disp.spawn_all();
     info!(service = %disp.cfg.service_name, denoisers = d, evaluators = e, "service up");
@@ -836,17 +839,25 @@ impl Dispatcher {
             return;
         }
         // Nodes that are alive or whose state cannot be told (not ours to judge) count as
-        // present; a node that is listed dead or not at all has no process behind it.
+        // present; a node that is listed dead or not at all has no process behind it. Listing
+        // reads every node's files: at most every `LIVENESS_PERIOD`, not every turn.
+        const LIVENESS_PERIOD: Duration = Duration::from_millis(200);
         let mut present = HashSet::new();
-        let listed = Node::<ipc::Service>::list(self.ports.node.config(), |state| {
-            if !matches!(state, NodeState::Dead(_)) {
-                present.insert(state.node_id().value());
-            }
-            CallbackProgression::Continue
-        });
+        let listed = if now - self.last_liveness >= LIVENESS_PERIOD {
+            self.last_liveness = now;
+            Node::<ipc::Service>::list(self.ports.node.config(), |state| {
+                if !matches!(state, NodeState::Dead(_)) {
+                    present.insert(state.node_id().value());
+                }
+                CallbackProgression::Continue
+            })
+            .is_ok()
+        } else {
+            false
+        };
         let (mut gone, mut expired) = (Vec::new(), Vec::new());
         for (id, h) in &self.held {
-            if listed.is_ok() && !present.contains(&h.client_node) {
+            if listed && !present.contains(&h.client_node) {
                 gone.push((*id, "client process gone"));
             } else if !h.active.is_connected() {
                 gone.push((*id, "client dropped the request"));

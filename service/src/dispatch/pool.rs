@@ -549,3 +549,27 @@ impl<H: std::fmt::Debug + ZeroCopySend, T: std::fmt::Debug + ZeroCopySend + 'sta
         self.slots.iter().map(|s| s.status())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn start_backoff_is_immediate_after_a_crash_then_doubles_to_a_cap() {
+        assert_eq!(start_backoff(0), Duration::ZERO);
+        assert_eq!(start_backoff(1), Duration::from_millis(100));
+        assert_eq!(start_backoff(2), Duration::from_millis(200));
+        assert_eq!(start_backoff(4), Duration::from_millis(800));
+        assert_eq!(start_backoff(7), Duration::from_secs(5));
+        assert_eq!(start_backoff(u32::MAX), Duration::from_secs(5));
+    }
+
+    #[test]
+    fn kill_group_never_signals_the_own_or_every_group() {
+        // pid 0 would be the caller's own group, 1 every process: both are refused (if not,
+        // this test process would die here).
+        kill_group(0);
+        kill_group(1);
+        kill_group(u32::MAX);
+    }
+}
