@@ -231,10 +231,10 @@ pub fn sweep(exe: &Path, sizes: &[usize], rounds: usize) -> Result<Vec<IpcRow>, 
             };
             let t2 = Instant::now();
             if reply.user_header().job_id != job_id {
-                return Err(IpcBenchError::Ipc(IpcError {
-                    context: "echo reply".into(),
-                    detail: format!("job id {} instead of {job_id}", reply.user_header().job_id),
-                }));
+                return Err(IpcBenchError::Ipc(IpcError::protocol(
+                    "echo reply",
+                    format!("job id {} instead of {job_id}", reply.user_header().job_id),
+                )));
             }
             drop(reply);
             // Consume the done event of this job so the next wait sleeps until the next reply.

@@ -133,10 +133,7 @@ pub fn sampler_thread(
         .create::<ipc::Service>()
         .map_err(ipc_err("create sampler-thread node"))?;
     let wake = event_open(&node, &names.sampler_events()?)?
-        .ok_or_else(|| IpcError {
-            context: "sampler thread".into(),
-            detail: "sampler event service missing".into(),
-        })?
+        .ok_or_else(|| IpcError::protocol("sampler thread", "sampler event service missing"))?
         .notifier_builder()
         .create()
         .map_err(ipc_err("create sampler-thread notifier"))?;

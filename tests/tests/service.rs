@@ -439,3 +439,38 @@ fn status_into_a_closed_pipe_exits_cleanly() {
     );
     drop(service);
 }
+
+#[test]
+fn a_second_service_of_the_same_name_is_refused_by_name() {
+    let name = unique_name("twice");
+    let cfg = test_config(&name, EVALUATOR, 1, 1);
+    let service = start(SERVICE, &cfg);
+    let mut child = Command::new(SERVICE)
+        .args(["serve", "--config", "-"])
+        .env("JM2D_LOG", "error")
+        .stdin(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    use std::io::Write;
+    child
+        .stdin
+        .take()
+        .unwrap()
+        .write_all(cfg.to_toml().unwrap().as_bytes())
+        .unwrap();
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        stderr.contains(&format!("a service named `{name}` is already running")),
+        "{stderr}"
+    );
+    // The first one still answers.
+    let mut client = service.connect().unwrap();
+    let cfg = small_config(4);
+    assert_eq!(
+        client.plan(order(2, 1, &cfg), deadline()).unwrap(),
+        in_process(2, 1, &cfg)
+    );
+}

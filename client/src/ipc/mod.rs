@@ -21,6 +21,6 @@ pub use headers::{
 pub use layout::{ChainLayout, PairLayout, PayloadError, cast, cast_mut, pad8};
 pub use services::{
     ChainClient, ChainServer, ChainService, EVENT_SHUTDOWN, EVENT_WAKE, EventService, IpcError,
-    Names, PairClient, PairServer, PairService, PlanClient, PlanServer, PlanService, chain_service,
-    event_create, event_open, ipc_err, pair_service, plan_service, worker_event_id,
+    IpcErrorKind, Names, PairClient, PairServer, PairService, PlanClient, PlanServer, PlanService,
+    chain_service, event_create, event_open, ipc_err, pair_service, plan_service, worker_event_id,
 };

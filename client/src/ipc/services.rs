@@ -10,19 +10,48 @@ use thiserror::Error;
 
 use super::headers::{ChainJobHeader, PairJobHeader, ReplyHeader, RequestTag};
 
-/// An iceoryx2 call failed (iceoryx2's error enums are flattened to text with the context).
-#[derive(Debug, Clone, PartialEq, Eq, Error)]
-#[error("iceoryx2: {context}: {detail}")]
+/// An iceoryx2 call (or a check of what it returned) failed: what was being done, and why.
+#[derive(Debug, Error)]
+#[error("iceoryx2: {context}: {kind}")]
 pub struct IpcError {
     pub context: String,
-    pub detail: String,
+    #[source]
+    pub kind: IpcErrorKind,
 }
 
-/// Builds an [`IpcError`] mapper: `.map_err(ipc_err("open plan service"))`.
-pub fn ipc_err<E: std::fmt::Debug>(context: &str) -> impl FnOnce(E) -> IpcError + '_ {
+/// Why an [`IpcError`] happened. Callers match on the variants they handle (a service name
+/// already taken); iceoryx2's own error stays the source of the rest.
+#[derive(Debug, Error)]
+pub enum IpcErrorKind {
+    /// A service to be created exists already (another instance of the same name runs).
+    #[error("the service exists already")]
+    AlreadyExists,
+    /// iceoryx2 reported this error.
+    #[error("{0:?}")]
+    Iceoryx(#[source] Box<dyn std::error::Error + Send + Sync>),
+    /// Something iceoryx2 returned was not what the protocol expects.
+    #[error("{0}")]
+    Protocol(String),
+}
+
+impl IpcError {
+    /// An error of our own protocol (not one iceoryx2 reported).
+    pub fn protocol(context: &str, detail: impl Into<String>) -> Self {
+        Self {
+            context: context.to_string(),
+            kind: IpcErrorKind::Protocol(detail.into()),
+        }
+    }
+}
+
+/// Builds an [`IpcError`] mapper keeping iceoryx2's error as the source:
+/// `.map_err(ipc_err("open plan service"))`.
+pub fn ipc_err<E: std::error::Error + Send + Sync + 'static>(
+    context: &str,
+) -> impl FnOnce(E) -> IpcError + '_ {
     move |e| IpcError {
         context: context.to_string(),
-        detail: format!("{e:?}"),
+        kind: IpcErrorKind::Iceoryx(Box::new(e)),
     }
 }
 
@@ -166,7 +195,7 @@ pub fn plan_service(
         .request_user_header::<RequestTag>()
         .response_user_header::<RequestTag>();
     match create {
-        Some((clients, per_client)) => b
+        Some((clients, per_client)) => match b
             .max_clients(clients)
             .max_servers(2)
             .max_nodes(clients + 4)
@@ -176,8 +205,16 @@ pub fn plan_service(
             .enable_safe_overflow_for_requests(false)
             .enable_safe_overflow_for_responses(false)
             .create()
-            .map(Some)
-            .map_err(ipc_err(&format!("create {name}"))),
+        {
+            Ok(s) => Ok(Some(s)),
+            Err(
+                iceoryx2::service::builder::request_response::RequestResponseCreateError::AlreadyExists,
+            ) => Err(IpcError {
+                context: format!("create {name}"),
+                kind: IpcErrorKind::AlreadyExists,
+            }),
+            Err(e) => Err(ipc_err(&format!("create {name}"))(e)),
+        },
         None => match b
             .enable_safe_overflow_for_requests(false)
             .enable_safe_overflow_for_responses(false)
@@ -219,5 +256,22 @@ pub fn event_open(
         Ok(s) => Ok(Some(s)),
         Err(iceoryx2::service::builder::event::EventOpenError::DoesNotExist) => Ok(None),
         Err(e) => Err(ipc_err(&format!("open {name}"))(e)),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ipc_errors_keep_the_iceoryx2_error_as_their_source() {
+        let e = ServiceName::new("")
+            .map_err(ipc_err("service name"))
+            .err()
+            .unwrap_or_else(|| IpcError::protocol("service name", "an empty name was accepted"));
+        assert!(matches!(e.kind, IpcErrorKind::Iceoryx(_)), "{e:?}");
+        let source = std::error::Error::source(&e).map(|s| s.to_string());
+        assert!(source.is_some(), "{e}");
+        assert!(e.to_string().starts_with("iceoryx2: service name: "), "{e}");
     }
 }

@@ -239,10 +239,7 @@ pub fn serve(cfg: ServiceConfig) -> Result<(), ServeError> {
                     error!(thread = t, "sampler thread failed: {e}");
                 }
             })
-            .map_err(|e| IpcError {
-                context: "spawn sampler thread".into(),
-                detail: e.to_string(),
-            })?;
+            .map_err(|e| IpcError::protocol("spawn sampler thread", e.to_string()))?;
         threads.push(h);
     }
     drop(tx);

@@ -9,8 +9,9 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
 use jm2d_client::ServiceConfig;
 use jm2d_client::ipc::{
-    ChainClient, ChainJobHeader, EventService, Names, PairClient, PairJobHeader, PlanServer,
-    PlanService, chain_service, event_create, ipc_err, pair_service, plan_service, worker_event_id,
+    ChainClient, ChainJobHeader, EventService, IpcError, IpcErrorKind, Names, PairClient,
+    PairJobHeader, PlanServer, PlanService, chain_service, event_create, ipc_err, pair_service,
+    plan_service, worker_event_id,
 };
 
 use super::ServeError;
@@ -87,7 +88,10 @@ impl Ports {
         ) {
             Ok(Some(p)) => p,
             Ok(None) => unreachable!("create never answers None"),
-            Err(err) if err.detail.contains("AlreadyExists") => {
+            Err(IpcError {
+                kind: IpcErrorKind::AlreadyExists,
+                ..
+            }) => {
                 return Err(ServeError::NameInUse(cfg.service_name.clone()));
             }
             Err(err) => return Err(err.into()),
