@@ -133,10 +133,7 @@ pub fn sampler_thread(
         .create::<ipc::Service>()
         .map_err(ipc_err("create sampler-thread node"))?;
     let wake = event_open(&node, &names.sampler_events()?)?
-        .ok_or_else(|| IpcError {
-            context: "sampler thread".into(),
-            detail: "sampler event service missing".into(),
-        })?
+        .ok_or_else(|| IpcError::protocol("sampler thread", "sampler event service missing"))?
         .notifier_builder()
         .create()
         .map_err(ipc_err("create sampler-thread notifier"))?;
@@ -166,7 +163,10 @@ pub fn sampler_thread(
                     .unwrap_or("(no message)")
             ),
         });
-        if let ServiceReply::Failed { reason } = &reply {
+        // A cancelled request (its client is gone) is logged by the dispatcher.
+        if let ServiceReply::Failed { reason } = &reply
+            && *reason != BackendError::Cancelled.to_string()
+        {
             warn!(request_id, %reason, "plan failed");
         }
         if link

@@ -15,11 +15,12 @@ mod layout;
 mod services;
 
 pub use headers::{
-    ChainJobHeader, EstimatorCode, JobKind, MSG_CAP, PairJobHeader, ReplyHeader, ReplyStatus, fnv1a,
+    ChainJobHeader, EstimatorCode, JobKind, MSG_CAP, PairJobHeader, ReplyHeader, ReplyStatus,
+    RequestTag, fnv1a,
 };
 pub use layout::{ChainLayout, PairLayout, PayloadError, cast, cast_mut, pad8};
 pub use services::{
     ChainClient, ChainServer, ChainService, EVENT_SHUTDOWN, EVENT_WAKE, EventService, IpcError,
-    Names, PairClient, PairServer, PairService, PlanClient, PlanServer, PlanService, chain_service,
-    event_create, event_open, ipc_err, pair_service, plan_service, worker_event_id,
+    IpcErrorKind, Names, PairClient, PairServer, PairService, PlanClient, PlanServer, PlanService,
+    chain_service, event_create, event_open, ipc_err, pair_service, plan_service, worker_event_id,
 };

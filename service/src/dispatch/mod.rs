@@ -11,7 +11,7 @@ mod pool;
 mod ports;
 mod send;
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::path::PathBuf;
 use std::sync::mpsc::{self, Receiver, Sender};
 use std::sync::{Arc, Mutex};
@@ -21,9 +21,10 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use iceoryx2::active_request::ActiveRequest;
 use iceoryx2::node::Node;
 use iceoryx2::prelude::*;
+use iceoryx2::service::header::payload_header::PayloadHeader;
 use iceoryx2::waitset::WaitSetRunResult;
 use jm2d_client::ServiceConfig;
-use jm2d_client::ipc::{ChainJobHeader, IpcError, Names, PairJobHeader, ipc_err};
+use jm2d_client::ipc::{ChainJobHeader, IpcError, Names, PairJobHeader, RequestTag, ipc_err};
 use jm2d_client::proto::{
     ClientMessage, InFlightStatus, PlanOrder, ServiceReply, StageTotals, StatusReport, decode,
     encode,
@@ -34,12 +35,12 @@ use jm2d_shared::{ChainRows, NoiseSchedule};
 use tracing::{debug, error, info, info_span, warn};
 
 use messages::{JobFailure, ModelInfo, PlanJob, PlanStages, StepOutcome, ToDispatcher, WorkStages};
-use pool::{Offer, Orphan, Pool, SpawnEnv, Task, TaskKind};
+use pool::{Offer, Orphan, Pool, SpawnEnv, Task, TaskKind, kill_group};
 use ports::Ports;
 
 use crate::sampler_thread::sampler_thread;
 
-type PlanActive = ActiveRequest<ipc::Service, [u8], (), [u8], ()>;
+type PlanActive = ActiveRequest<ipc::Service, [u8], RequestTag, [u8], RequestTag>;
 
 /// A work the dispatcher is running: its buffers and how many tasks are still out.
 enum WorkBody {
@@ -61,6 +62,12 @@ impl Work {
         match &self.body {
             WorkBody::Step(s) => s.deadline,
             WorkBody::Eval(e) => e.deadline,
+        }
+    }
+    fn request_id(&self) -> u64 {
+        match &self.body {
+            WorkBody::Step(s) => s.request_id,
+            WorkBody::Eval(e) => e.request_id,
         }
     }
     fn new(body: WorkBody, pending: usize) -> Self {
@@ -119,9 +126,12 @@ impl Work {
 /// A controller request being answered.
 struct Held {
     active: PlanActive,
+    /// The iceoryx2 node of the client that sent it (from iceoryx2's own request header).
+    client_node: u128,
     seed: u64,
     particles: usize,
     since: Instant,
+    deadline: Option<Instant>,
 }
 
 /// Errors that stop the service.
@@ -168,6 +178,9 @@ pub struct Dispatcher {
     next_work: u64,
     next_job: u64,
     held: HashMap<u64, Held>,
+    /// Requests cancelled whose sampler thread has not reported yet: their new works fail at once.
+    cancelled: HashSet<u64>,
+    requests_cancelled: u64,
     backlog: Vec<PlanJob>,
     next_request: u64,
     info: Option<ModelInfo>,
@@ -179,6 +192,8 @@ pub struct Dispatcher {
     stages: StageTotals,
     shutdown: bool,
     last_supervise: Instant,
+    /// When the node list was last read for [`Dispatcher::cancel_abandoned`].
+    last_liveness: Instant,
 }
 
 impl std::fmt::Debug for Dispatcher {
@@ -224,10 +239,7 @@ pub fn serve(cfg: ServiceConfig) -> Result<(), ServeError> {
                     error!(thread = t, "sampler thread failed: {e}");
                 }
             })
-            .map_err(|e| IpcError {
-                context: "spawn sampler thread".into(),
-                detail: e.to_string(),
-            })?;
+            .map_err(|e| IpcError::protocol("spawn sampler thread", e.to_string()))?;
         threads.push(h);
     }
     drop(tx);
@@ -247,6 +259,8 @@ pub fn serve(cfg: ServiceConfig) -> Result<(), ServeError> {
         next_work: 1,
         next_job: 1,
         held: HashMap::new(),
+        cancelled: HashSet::new(),
+        requests_cancelled: 0,
         backlog: Vec::new(),
         next_request: 1,
         info: None,
@@ -258,6 +272,7 @@ pub fn serve(cfg: ServiceConfig) -> Result<(), ServeError> {
         stages: StageTotals::default(),
         shutdown: false,
         last_supervise: Instant::now(),
+        last_liveness: Instant::now(),
     };
     disp.spawn_all();
     info!(service = %disp.cfg.service_name, denoisers = d, evaluators = e, "service up");
@@ -348,10 +363,13 @@ impl Dispatcher {
         if !active.is_connected() {
             return;
         }
+        // The reply echoes the request's tag: the client drops any reply that does not.
+        let tag = *active.user_header();
         let sent = encode(reply).map_err(|e| e.to_string()).and_then(|bytes| {
-            let r = active
+            let mut r = active
                 .loan_slice_uninit(bytes.len())
                 .map_err(|e| format!("{e:?}"))?;
+            *r.user_header_mut() = tag;
             r.write_from_slice(&bytes)
                 .send()
                 .map_err(|e| format!("{e:?}"))
@@ -387,6 +405,14 @@ impl Dispatcher {
             queued_pair_jobs: self.eval.queue.len(),
             plans_answered: self.plans_answered,
             jobs_redispatched: self.redispatched,
+            requests_cancelled: self.requests_cancelled,
+            failures: self
+                .den
+                .failure
+                .iter()
+                .chain(&self.eval.failure)
+                .cloned()
+                .collect(),
             default_config: Some(self.cfg.sampler.clone()),
             stages: self.stages,
         }
@@ -421,17 +447,27 @@ impl Dispatcher {
     }
 
     fn accept(&mut self, active: PlanActive, order: Box<PlanOrder>) {
+        if let Some(why) = self.pool_failure() {
+            let reply = ServiceReply::Failed {
+                reason: why.to_string(),
+            };
+            self.respond(active, &reply);
+            return;
+        }
         let id = self.next_request;
         self.next_request += 1;
         let deadline = order.deadline_unix_ms.map(instant_of_unix_ms);
         debug!(request = id, seed = order.request.seed, "plan request");
+        let client_node = active.header().node_id().value();
         self.held.insert(
             id,
             Held {
                 active,
+                client_node,
                 seed: order.request.seed,
                 particles: order.request.particles,
                 since: Instant::now(),
+                deadline,
             },
         );
         let job = PlanJob {
@@ -466,6 +502,20 @@ impl Dispatcher {
     fn drain_threads(&mut self) -> Result<(), IpcError> {
         while let Ok(msg) = self.rx.try_recv() {
             match msg {
+                ToDispatcher::Step(s) if self.pool_failure().is_some() => {
+                    let why = self.pool_failure().unwrap_or_default().to_string();
+                    Work::new(WorkBody::Step(s), 0).finish(Err(JobFailure::Failed(why)));
+                }
+                ToDispatcher::Eval(e) if self.pool_failure().is_some() => {
+                    let why = self.pool_failure().unwrap_or_default().to_string();
+                    Work::new(WorkBody::Eval(e), 0).finish(Err(JobFailure::Failed(why)));
+                }
+                ToDispatcher::Step(s) if self.cancelled.contains(&s.request_id) => {
+                    Work::new(WorkBody::Step(s), 0).finish(Err(JobFailure::Cancelled));
+                }
+                ToDispatcher::Eval(e) if self.cancelled.contains(&e.request_id) => {
+                    Work::new(WorkBody::Eval(e), 0).finish(Err(JobFailure::Cancelled));
+                }
                 ToDispatcher::Step(s) => self.add_step(s),
                 ToDispatcher::Eval(e) => {
                     let id = self.next_work;
@@ -482,6 +532,10 @@ impl Dispatcher {
                     reply,
                     stages,
                 } => {
+                    if self.cancelled.remove(&request_id) {
+                        // Its client is gone: nobody to answer.
+                        continue;
+                    }
                     self.plans_answered += 1;
                     if matches!(*reply, ServiceReply::Plan(_)) {
                         self.add_stages(&stages);
@@ -770,9 +824,94 @@ impl Dispatcher {
         }
     }
 
+    /// Cancels the requests nobody waits for any more: the client's node is dead or gone (its
+    /// process died: iceoryx2 keeps the request's connection open until the node is cleaned
+    /// up, and then hands its slot to the next client) or the client dropped its pending
+    /// request (it gave up or cancelled). Requests whose deadline passed lose their queued jobs
+    /// the same way but are still answered (`DeadlinePassed`: a client may wait for it).
+    /// Queued jobs are dropped and the works in flight fail, so the sampler threads stop at the
+    /// next job boundary; jobs already running on a worker finish (their replies are ignored).
+    fn cancel_abandoned(&mut self, now: Instant) {
+        if self.held.is_empty() {
+            return;
+        }
+        // Nodes that are alive or whose state cannot be told (not ours to judge) count as
+        // present; a node that is listed dead or not at all has no process behind it. Listing
+        // reads every node's files: at most every `LIVENESS_PERIOD`, not every turn.
+        const LIVENESS_PERIOD: Duration = Duration::from_millis(200);
+        let mut present = HashSet::new();
+        let listed = if now - self.last_liveness >= LIVENESS_PERIOD {
+            self.last_liveness = now;
+            Node::<ipc::Service>::list(self.ports.node.config(), |state| {
+                if !matches!(state, NodeState::Dead(_)) {
+                    present.insert(state.node_id().value());
+                }
+                CallbackProgression::Continue
+            })
+            .is_ok()
+        } else {
+            false
+        };
+        let (mut gone, mut expired) = (Vec::new(), Vec::new());
+        for (id, h) in &self.held {
+            if listed && !present.contains(&h.client_node) {
+                gone.push((*id, "client process gone"));
+            } else if !h.active.is_connected() {
+                gone.push((*id, "client dropped the request"));
+            } else if h.deadline.is_some_and(|d| now >= d) {
+                expired.push(*id);
+            }
+        }
+        for (id, why) in gone {
+            self.cancel(id, why);
+        }
+        for id in expired {
+            self.drop_works(id, JobFailure::Deadline);
+        }
+    }
+
+    /// Stops request `id` without answering it (see [`Dispatcher::cancel_abandoned`]).
+    fn cancel(&mut self, id: u64, why: &str) {
+        let Some(h) = self.held.remove(&id) else {
+            return;
+        };
+        info!(
+            request = id,
+            why,
+            ms = h.since.elapsed().as_secs_f64() * 1e3,
+            "request cancelled"
+        );
+        self.requests_cancelled += 1;
+        // Dropping the request without a response (the client does not read it).
+        drop(h);
+        self.backlog.retain(|j| j.request_id != id);
+        self.cancelled.insert(id);
+        self.drop_works(id, JobFailure::Cancelled);
+    }
+
+    /// Fails every work of request `id` with `why` and drops their queued jobs.
+    fn drop_works(&mut self, id: u64, why: JobFailure) {
+        let works: Vec<u64> = self
+            .works
+            .iter()
+            .filter(|(_, w)| w.request_id() == id)
+            .map(|(k, _)| *k)
+            .collect();
+        if works.is_empty() {
+            return;
+        }
+        for w in works {
+            self.fail(w, why.clone());
+        }
+        let works = &self.works;
+        self.den.queue.retain(|t| works.contains_key(&t.work));
+        self.eval.queue.retain(|t| works.contains_key(&t.work));
+    }
+
     /// Restarts dead workers, re-dispatching their jobs; kills hung or never-ready ones.
     fn supervise(&mut self) {
         let now = Instant::now();
+        self.cancel_abandoned(now);
         let job_timeout = Duration::from_millis(self.cfg.job_timeout_ms);
         let start_timeout = Duration::from_millis(self.cfg.worker_start_timeout_ms);
         let (mut den_orphans, mut eval_orphans) = (Vec::new(), Vec::new());
@@ -789,9 +928,40 @@ impl Dispatcher {
         }
         self.requeue(true, den_orphans);
         self.requeue(false, eval_orphans);
-        let pause = Duration::from_millis(500);
-        self.den.respawn_down(&self.spawn_env, now, pause);
-        self.eval.respawn_down(&self.spawn_env, now, pause);
+        let max = self.cfg.max_start_failures;
+        let gave_up = [
+            self.den.give_up_on_failed_starts(max),
+            self.eval.give_up_on_failed_starts(max),
+        ];
+        for why in gave_up.into_iter().flatten() {
+            self.fail_everything(&why);
+        }
+        self.den.respawn_down(&self.spawn_env, now);
+        self.eval.respawn_down(&self.spawn_env, now);
+    }
+
+    /// Why the service cannot plan: a pool gave up on a worker that never started.
+    fn pool_failure(&self) -> Option<&str> {
+        self.den.failure.as_deref().or(self.eval.failure.as_deref())
+    }
+
+    /// A pool failed: every request fails with `why` now (the ones waiting for the model's
+    /// info are answered here, the sampling ones through their failed works).
+    fn fail_everything(&mut self, why: &str) {
+        let ids: Vec<u64> = self.works.keys().copied().collect();
+        for id in ids {
+            self.fail(id, JobFailure::Failed(why.to_string()));
+        }
+        for job in std::mem::take(&mut self.backlog) {
+            if let Some(h) = self.held.remove(&job.request_id) {
+                self.respond(
+                    h.active,
+                    &ServiceReply::Failed {
+                        reason: why.to_string(),
+                    },
+                );
+            }
+        }
     }
 
     /// Puts a dead worker's task back at the head of its pool's queue, or fails its work when it
@@ -853,12 +1023,22 @@ impl Dispatcher {
         let mut children: Vec<_> = self.den.take_children().collect();
         children.extend(self.eval.take_children());
         while !children.is_empty() && start.elapsed() < Duration::from_secs(3) {
-            children.retain_mut(|c| !matches!(c.try_wait(), Ok(Some(_))));
+            children.retain_mut(|c| match c.try_wait() {
+                Ok(Some(_)) => {
+                    // Whatever the worker left running in its group goes with it.
+                    kill_group(c.id());
+                    false
+                }
+                _ => true,
+            });
             std::thread::sleep(Duration::from_millis(10));
         }
         for mut c in children {
-            warn!(pid = c.id(), "worker did not exit: killing it");
-            let _ = c.kill();
+            warn!(
+                pid = c.id(),
+                "worker did not exit: killing its process group"
+            );
+            kill_group(c.id());
             let _ = c.wait();
         }
         clean_dead_nodes(&self.ports.node);
