@@ -93,6 +93,11 @@ pub enum MazeError {
     },
     #[error("`{field}` holds a non-finite value at index {index}")]
     NonFinite { field: &'static str, index: usize },
+    /// A planner trained on another maze layout than the one requested.
+    #[error(
+        "the planner was trained on the `{trained}` maze layout, but this run uses `{requested}`; make a planner for it with `jm2d-sim maze demos --maze {requested}` then `jm2d-sim train maze --maze {requested}` and pass it with --model"
+    )]
+    PlannerMaze { trained: String, requested: String },
     #[error("{0}")]
     Other(String),
 }

@@ -3,6 +3,8 @@
 //! - [`layout`]: mazes from scenario files (TOML layout strings), with positioned errors;
 //! - [`dynamics`]: the D4RL point mass; [`geometry`]: padded walls and swept collision tests;
 //! - [`backup`]: the RTD/RAIL backup maneuver and its conservative reachable-set check;
+//! - [`run`]: the D4RL maze2d generator (one long waypoint-controller run) and its training windows;
+//! - [`plan_layout`]: the planner's condition layouts and the maze a planner was trained on;
 //! - [`filter`]: the safety filter as JM2D's model-based module ([`jm2d_shared::Potential`]).
 
 pub mod backup;
@@ -16,7 +18,9 @@ pub mod filter;
 pub mod geometry;
 pub mod layout;
 pub mod methods;
+pub mod plan_layout;
 pub mod routes;
+pub mod run;
 
 pub use backup::{Backup, BackupTracker, BackupVariant};
 pub use dynamics::State;
@@ -24,3 +28,4 @@ pub use error::{LayoutError, MazeError};
 pub use filter::{ActionScale, Affine, FilterConfig, MazePotential, SafetyFilter};
 pub use geometry::Walls;
 pub use layout::Maze;
+pub use plan_layout::PlanLayout;

@@ -1,0 +1,130 @@
+//! How a maze planner's rows are laid out, and which maze it was trained on.
+//!
+//! Two layouts exist; a model file names its layout under the `training` metadata key
+//! `plan_layout` (absent = [`PlanLayout::Legacy`], the shipped umaze planner) and its maze under
+//! `maze`:
+//! - [`PlanLayout::Legacy`]: condition (obs_{t−1}, obs_t, goal_xy) ∈ R^10, 5 actions executed per
+//!   cycle (the umaze planner of the quick demo);
+//! - [`PlanLayout::DiffusionPolicy`]: the release's Diffusion Policy on maze2d-large — condition
+//!   (obs_{t−1}, obs_t, goal) ∈ R^12 with goal = (target x, target y, 0, 0), 16 actions executed per
+//!   cycle.
+//!
+//! Both predict HORIZON = 32 actions (x ∈ R^64, (ux, uy) interleaved, actions in [−1, 1]); obs is
+//! (x m, y m, vx m/s, vy m/s).
+
+use serde::{Deserialize, Serialize};
+
+use crate::demos::COND_DIM;
+use crate::error::MazeError;
+
+/// Width of the Diffusion Policy condition: 2 frames of (qpos, qvel) + goal (x, y, 0, 0).
+pub const DP_COND_DIM: usize = 12;
+/// Actions executed per cycle by the Diffusion Policy layout.
+pub const DP_EXEC_STEPS: usize = 16;
+
+/// The planner's row layout (see the module docs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum PlanLayout {
+    /// cond (obs_{t−1}, obs_t, goal_xy) ∈ R^10, 5 executed actions.
+    #[default]
+    Legacy,
+    /// cond (obs_{t−1}, obs_t, goal_x, goal_y, 0, 0) ∈ R^12, 16 executed actions.
+    DiffusionPolicy,
+}
+
+impl PlanLayout {
+    /// The name stored in model metadata (`plan_layout`).
+    pub fn id(self) -> &'static str {
+        match self {
+            PlanLayout::Legacy => "legacy",
+            PlanLayout::DiffusionPolicy => "diffusion-policy",
+        }
+    }
+
+    pub fn parse(s: &str) -> Result<Self, MazeError> {
+        [PlanLayout::Legacy, PlanLayout::DiffusionPolicy]
+            .into_iter()
+            .find(|l| l.id() == s)
+            .ok_or_else(|| {
+                MazeError::Other(format!(
+                    "unknown plan layout {s:?} (legacy, diffusion-policy)"
+                ))
+            })
+    }
+
+    /// Width of a condition row.
+    pub fn cond_dim(self) -> usize {
+        match self {
+            PlanLayout::Legacy => COND_DIM,
+            PlanLayout::DiffusionPolicy => DP_COND_DIM,
+        }
+    }
+
+    /// Actions executed per plan cycle.
+    pub fn exec_steps(self) -> usize {
+        match self {
+            PlanLayout::Legacy => 5,
+            PlanLayout::DiffusionPolicy => DP_EXEC_STEPS,
+        }
+    }
+
+    /// The planner's raw condition (`cond_dim()` values) from the closed loop's
+    /// (obs_{t−1}, obs_t, goal_xy) ∈ R^10.
+    pub fn condition(self, base: &[f32; COND_DIM]) -> Vec<f32> {
+        let mut c = base.to_vec();
+        if self == PlanLayout::DiffusionPolicy {
+            c.extend_from_slice(&[0.0, 0.0]);
+        }
+        c
+    }
+}
+
+/// Refuses a planner trained on another maze than `requested`. `trained` is the model's
+/// `maze` metadata (None: a file without it, accepted).
+pub fn check_planner_maze(trained: Option<&str>, requested: &str) -> Result<(), MazeError> {
+    match trained {
+        Some(t) if t != requested => Err(MazeError::PlannerMaze {
+            trained: t.to_string(),
+            requested: requested.to_string(),
+        }),
+        _ => Ok(()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn layouts_round_trip_and_build_their_conditions() {
+        for l in [PlanLayout::Legacy, PlanLayout::DiffusionPolicy] {
+            assert_eq!(PlanLayout::parse(l.id()), Ok(l));
+            let base: [f32; COND_DIM] = std::array::from_fn(|i| i as f32 + 1.0);
+            let c = l.condition(&base);
+            assert_eq!(c.len(), l.cond_dim());
+            assert_eq!(&c[..COND_DIM], &base);
+        }
+        let dp = PlanLayout::DiffusionPolicy.condition(&[1.0; COND_DIM]);
+        assert_eq!(&dp[COND_DIM..], &[0.0, 0.0]);
+        assert!(PlanLayout::parse("dp").is_err());
+        assert_eq!(PlanLayout::DiffusionPolicy.exec_steps(), 16);
+    }
+
+    #[test]
+    fn a_planner_of_another_maze_is_refused_naming_both_and_the_training_command() {
+        assert!(check_planner_maze(Some("large"), "large").is_ok());
+        assert!(check_planner_maze(None, "large").is_ok());
+        let e = check_planner_maze(Some("umaze"), "large")
+            .expect_err("umaze planner on the large maze")
+            .to_string();
+        for needle in [
+            "umaze",
+            "large",
+            "jm2d-sim maze demos --maze large",
+            "jm2d-sim train maze --maze large",
+        ] {
+            assert!(e.contains(needle), "{needle:?} missing in: {e}");
+        }
+    }
+}
