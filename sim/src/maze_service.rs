@@ -7,7 +7,9 @@ use std::time::{Duration, Instant};
 use jm2d_client::{Client, PlanOrder};
 use jm2d_maze::controller::{PlanQuery, PlanSource, Proposal};
 use jm2d_maze::filter::{K_DIM, X_DIM};
-use jm2d_maze::{ActionScale, Affine, FilterConfig, Maze, MazeError, SafetyFilter, State, Walls};
+use jm2d_maze::{
+    ActionScale, Affine, FilterConfig, Maze, MazeError, PlanLayout, SafetyFilter, State, Walls,
+};
 use jm2d_shared::{Jm2dConfig, PlanRequest, Potential, PotentialError};
 use serde::{Deserialize, Serialize};
 
@@ -119,6 +121,8 @@ pub struct ServiceSource {
     pub maze: Maze,
     /// The planner's condition normalisation (raw → [−1, 1]).
     pub cond: Affine,
+    /// The planner's row layout (which condition it reads).
+    pub layout: PlanLayout,
     pub config: Jm2dConfig,
     /// Time allowed per plan.
     pub timeout: Duration,
@@ -130,6 +134,7 @@ impl ServiceSource {
         service: &str,
         maze: Maze,
         cond: Affine,
+        layout: PlanLayout,
         config: Jm2dConfig,
         timeout: Duration,
     ) -> Self {
@@ -138,6 +143,7 @@ impl ServiceSource {
             client: None,
             maze,
             cond,
+            layout,
             config,
             timeout,
         }
@@ -160,7 +166,7 @@ impl PlanSource for ServiceSource {
             request: PlanRequest {
                 seed: q.seed,
                 particles: 1,
-                cond: self.cond.normalise(&q.cond),
+                cond: self.cond.normalise(&self.layout.condition(&q.cond)),
             },
             config: Some(self.config.clone()),
             k_dim: K_DIM,

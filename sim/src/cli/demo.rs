@@ -58,8 +58,8 @@ pub struct DemoArgs {
 
 pub fn run(a: DemoArgs) -> anyhow::Result<()> {
     let started = Instant::now();
-    let planner = LoadedPlanner::load(&a.model)?;
     let maze = Maze::load(&a.maze).with_context(|| format!("loading maze {}", a.maze))?;
+    let planner = LoadedPlanner::load_for(&a.model, &maze)?;
     let filter = planner.filter(&maze, a.padding, FilterConfig::default())?;
     let config = Jm2dConfig {
         steps: a.steps,
@@ -90,6 +90,7 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
         service.name(),
         maze.clone(),
         planner.cond.clone(),
+        planner.layout,
         config,
         Duration::from_secs(120),
     );

@@ -12,15 +12,17 @@ use jm2d_shared::{Denoiser, InProcessBackend, Jm2dConfig, Jm2dSampler, PlanReque
 use serde::{Deserialize, Serialize};
 
 use crate::controller::{PlanQuery, PlanSource, Proposal};
-use crate::demos::COND_DIM;
 use crate::error::MazeError;
 use crate::filter::{Affine, X_DIM};
+use crate::plan_layout::PlanLayout;
 
-/// A trained planner and its normalisation of conditions (plans use the filter's ActionScale).
+/// A trained planner, its normalisation of conditions (plans use the filter's ActionScale) and
+/// its row layout (which condition it reads).
 #[derive(Clone, Copy)]
 pub struct PlannerModel<'a> {
     pub denoiser: &'a dyn Denoiser,
     pub cond: &'a Affine,
+    pub layout: PlanLayout,
 }
 
 impl std::fmt::Debug for PlannerModel<'_> {
@@ -28,16 +30,21 @@ impl std::fmt::Debug for PlannerModel<'_> {
         f.debug_struct("PlannerModel")
             .field("x_dim", &self.denoiser.x_dim())
             .field("cond_dim", &self.denoiser.cond_dim())
+            .field("layout", &self.layout)
             .finish()
     }
 }
 
 impl<'a> PlannerModel<'a> {
-    pub fn new(denoiser: &'a dyn Denoiser, cond: &'a Affine) -> Result<Self, MazeError> {
+    pub fn new(
+        denoiser: &'a dyn Denoiser,
+        cond: &'a Affine,
+        layout: PlanLayout,
+    ) -> Result<Self, MazeError> {
         for (field, got, expected) in [
             ("planner x_dim", denoiser.x_dim(), X_DIM),
-            ("planner cond_dim", denoiser.cond_dim(), COND_DIM),
-            ("condition normalisation", cond.dim(), COND_DIM),
+            ("planner cond_dim", denoiser.cond_dim(), layout.cond_dim()),
+            ("condition normalisation", cond.dim(), layout.cond_dim()),
         ] {
             if got != expected {
                 return Err(MazeError::Length {
@@ -47,7 +54,11 @@ impl<'a> PlannerModel<'a> {
                 });
             }
         }
-        Ok(Self { denoiser, cond })
+        Ok(Self {
+            denoiser,
+            cond,
+            layout,
+        })
     }
 }
 
@@ -100,7 +111,10 @@ impl PlanSource for InProcessSource<'_> {
         self.method != Method::Dp
     }
     fn propose(&mut self, q: &PlanQuery<'_>) -> Result<Proposal, MazeError> {
-        let cond = self.model.cond.normalise(&q.cond);
+        let cond = self
+            .model
+            .cond
+            .normalise(&self.model.layout.condition(&q.cond));
         let req = PlanRequest {
             seed: q.seed,
             particles: 1,

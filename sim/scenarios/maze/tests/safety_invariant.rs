@@ -5,7 +5,9 @@
 use jm2d_maze::controller::run_episode;
 use jm2d_maze::dynamics::State;
 use jm2d_maze::methods::{InProcessSource, Method, PlannerModel};
-use jm2d_maze::{ActionScale, Affine, BackupVariant, FilterConfig, Maze, SafetyFilter, Walls};
+use jm2d_maze::{
+    ActionScale, Affine, BackupVariant, FilterConfig, Maze, PlanLayout, SafetyFilter, Walls,
+};
 use jm2d_shared::denoiser::check_shapes;
 use jm2d_shared::error::DenoiseError;
 use jm2d_shared::{Denoiser, Jm2dConfig, NoiseLevel, NoiseSchedule};
@@ -74,7 +76,7 @@ fn filtered_methods_never_collide() {
     let starts = [[1.0, 1.0], [6.0, 1.0], [1.0, 4.0], [4.0, 3.0]];
     let (mut steps, mut interventions, mut collisions, mut episodes) = (0, 0, 0, 0);
     for planner in &planners {
-        let model = PlannerModel::new(planner, &cond_scale).expect("model");
+        let model = PlannerModel::new(planner, &cond_scale, PlanLayout::Legacy).expect("model");
         for (pi, &pad) in [0.0, 0.1, 0.2, 0.3].iter().enumerate() {
             let walls = Walls::new(&maze, pad).expect("walls");
             for (vi, variant) in [
@@ -134,7 +136,7 @@ fn filtered_methods_never_collide() {
     );
 
     // DP alone with the wall-seeking planner runs into walls.
-    let model = PlannerModel::new(&planners[0], &cond_scale).expect("model");
+    let model = PlannerModel::new(&planners[0], &cond_scale, PlanLayout::Legacy).expect("model");
     let walls = Walls::new(&maze, 0.2).expect("walls");
     let filter =
         SafetyFilter::new(walls, FilterConfig::default(), ActionScale::identity()).expect("filter");

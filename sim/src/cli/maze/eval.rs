@@ -186,7 +186,7 @@ fn evaluate(
             ..FilterConfig::default()
         },
     )?;
-    let model = PlannerModel::new(&planner.model, &planner.cond)?;
+    let model = PlannerModel::new(&planner.model, &planner.cond, planner.layout)?;
     pb.set_message(format!("{} w={padding} {}", method.name(), variant.name()));
     let (summary, episodes) = run_seeds(
         maze,
@@ -198,6 +198,7 @@ fn evaluate(
                 name,
                 maze.clone(),
                 planner.cond.clone(),
+                planner.layout,
                 r.config.clone(),
                 std::time::Duration::from_secs(300),
             ))),
@@ -268,8 +269,8 @@ type Setup = (
 );
 
 fn setup(a: &CommonArgs, default_episodes: usize) -> anyhow::Result<Setup> {
-    let planner = LoadedPlanner::load(&a.model)?;
     let maze = Maze::load(&a.maze)?;
+    let planner = LoadedPlanner::load_for(&a.model, &maze)?;
     let mut r = a.resolve(default_episodes)?;
     let service = if a.via_service {
         let s = SimService {

@@ -1,14 +1,30 @@
 //! Loading the maze planner and building the safety filter that matches its normalisation.
+//!
+//! A model file says which maze it was trained on and how its rows are laid out in its
+//! `training` metadata (JSON keys `maze` and `plan_layout`, written by `jm2d-sim train maze`;
+//! a file without `plan_layout` is [`PlanLayout::Legacy`], like the shipped umaze planner).
 
 use std::path::Path;
 
 use anyhow::Context;
 use jm2d_maze::filter::X_DIM;
-use jm2d_maze::{ActionScale, Affine, FilterConfig, Maze, SafetyFilter, Walls};
+use jm2d_maze::plan_layout::check_planner_maze;
+use jm2d_maze::{ActionScale, Affine, FilterConfig, Maze, PlanLayout, SafetyFilter, Walls};
 use jm2d_network::{PlannerNet, load_denoiser};
 
-/// The default shipped planner.
+/// The default shipped planner (umaze, the quick demo's).
 pub const DEFAULT_MODEL: &str = "models/maze.safetensors";
+/// The large-maze planner (D4RL maze2d-large, Diffusion Policy layout).
+pub const LARGE_MODEL: &str = "models/maze-large.safetensors";
+
+/// The default planner file for `maze` (a built-in name or a scenario file's name).
+pub fn default_model(maze: &str) -> &'static str {
+    if maze == "large" {
+        LARGE_MODEL
+    } else {
+        DEFAULT_MODEL
+    }
+}
 
 /// A loaded planner with its normalisations as the maze crate uses them.
 #[derive(Debug)]
@@ -16,38 +32,87 @@ pub struct LoadedPlanner {
     pub model: PlannerNet,
     pub cond: Affine,
     pub actions: ActionScale,
+    /// The row layout it was trained with.
+    pub layout: PlanLayout,
+    /// The maze it was trained on (None: the file does not say).
+    pub trained_maze: Option<String>,
+}
+
+/// The `training` metadata of a model file: (maze, plan layout).
+fn training_info(path: &Path) -> anyhow::Result<(Option<String>, PlanLayout)> {
+    let buf = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let (_, header) = safetensors::SafeTensors::read_metadata(&buf)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let info = header.metadata().clone().unwrap_or_default();
+    let Some(training) = info.get("training") else {
+        return Ok((None, PlanLayout::Legacy));
+    };
+    let v: serde_json::Value = serde_json::from_str(training)
+        .with_context(|| format!("{}: metadata `training` is not JSON", path.display()))?;
+    let maze = v.get("maze").and_then(|m| m.as_str()).map(str::to_string);
+    let layout = match v.get("plan_layout").and_then(|l| l.as_str()) {
+        Some(l) => PlanLayout::parse(l).with_context(|| format!("{}", path.display()))?,
+        None => PlanLayout::Legacy,
+    };
+    Ok((maze, layout))
 }
 
 impl LoadedPlanner {
+    /// Loads a planner for `maze`, refusing one trained on another maze layout.
+    pub fn load_for(path: &Path, maze: &Maze) -> anyhow::Result<Self> {
+        let p = Self::load(path)?;
+        check_planner_maze(p.trained_maze.as_deref(), &maze.name)
+            .with_context(|| format!("planner {}", path.display()))?;
+        Ok(p)
+    }
+
     pub fn load(path: &Path) -> anyhow::Result<Self> {
         let model = load_denoiser(path)
             .with_context(|| format!("loading the maze planner {}", path.display()))?;
-        Self::from_model(model)
+        let (maze, layout) = training_info(path)?;
+        let mut p = Self::from_model(model, layout)
+            .with_context(|| format!("the maze planner {}", path.display()))?;
+        p.trained_maze = maze;
+        Ok(p)
     }
 
-    pub fn from_model(model: PlannerNet) -> anyhow::Result<Self> {
+    pub fn from_model(model: PlannerNet, layout: PlanLayout) -> anyhow::Result<Self> {
         let n = model.normalization();
-        let cond = Affine::from_min_max(&n.cond.min, &n.cond.max)?;
-        let actions = ActionScale::new(Affine::from_min_max(&n.x.min, &n.x.max)?)?;
         anyhow::ensure!(
             n.x.min.len() == X_DIM,
             "planner has x_dim {}, the maze needs {X_DIM}",
             n.x.min.len()
         );
+        anyhow::ensure!(
+            n.cond.min.len() == layout.cond_dim(),
+            "planner has cond_dim {}, its plan layout `{}` needs {}",
+            n.cond.min.len(),
+            layout.id(),
+            layout.cond_dim()
+        );
+        let cond = Affine::from_min_max(&n.cond.min, &n.cond.max)?;
+        let actions = ActionScale::new(Affine::from_min_max(&n.x.min, &n.x.max)?)?;
         Ok(Self {
             model,
             cond,
             actions,
+            layout,
+            trained_maze: None,
         })
     }
 
-    /// The safety filter for `maze` padded by `padding`, using this planner's plan normalisation.
+    /// The safety filter for `maze` padded by `padding`, using this planner's plan normalisation;
+    /// the plan layout fixes the actions executed per cycle (`config.exec_steps` is replaced).
     pub fn filter(
         &self,
         maze: &Maze,
         padding: f64,
         config: FilterConfig,
     ) -> anyhow::Result<SafetyFilter> {
+        let config = FilterConfig {
+            exec_steps: self.layout.exec_steps(),
+            ..config
+        };
         Ok(SafetyFilter::new(
             Walls::new(maze, padding)?,
             config,

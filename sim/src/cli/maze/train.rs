@@ -1,48 +1,73 @@
 //! `jm2d-sim train maze`: trains the Diffusion-Policy planner on a demonstration dataset and
 //! reports its unfiltered (DP alone) success at w = 0.
+//!
+//! The data set decides the planner's row layout: a D4RL-style run (`maze demos --maze large`)
+//! is cut into Diffusion Policy windows (condition (obs_{t−1}, obs_t, target x, y, 0, 0) ∈ R^12,
+//! 32 actions, 16 executed per cycle), a file of cut windows keeps the legacy layout (R^10, 5
+//! executed). The model's `training` metadata records `maze` and `plan_layout`; the maze commands
+//! refuse a planner of another maze.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context;
 use clap::Args;
+use jm2d_maze::dataset::{FileKind, file_kind};
 use jm2d_maze::demos::COND_DIM;
 use jm2d_maze::experiment::run_seeds;
 use jm2d_maze::filter::{HORIZON, X_DIM};
 use jm2d_maze::methods::{InProcessSource, Method, PlannerModel};
-use jm2d_maze::{FilterConfig, Maze};
+use jm2d_maze::plan_layout::DP_COND_DIM;
+use jm2d_maze::{FilterConfig, Maze, PlanLayout};
 use jm2d_network::io::ScheduleMeta;
 use jm2d_network::train::{Dataset, RunOptions, TrainConfig, train_planner};
 use jm2d_shared::Jm2dConfig;
 use serde_json::json;
 
-use super::model::LoadedPlanner;
+use super::demos::default_data;
+use super::model::{LoadedPlanner, default_model};
 use crate::cli::net_flags::{ArchFlag, UnetFlags};
+
+/// The large-maze U-Net's default channels: 2 levels keep one JM2D replan at N = 16, I = 10
+/// (16 × 55 = 880 network rows) near 2 MFLOP/row ≈ 1.8 GFLOP.
+pub const LARGE_DOWN_DIMS: [usize; 2] = [16, 32];
 
 /// Options of planner training (ε-prediction, squaredcos_cap_v2 with T = 100).
 #[derive(Debug, Args)]
 pub struct TrainArgs {
-    /// Dataset written by `jm2d-sim maze demos`.
-    #[arg(long, default_value = "out/maze/demos-umaze.safetensors")]
-    pub data: PathBuf,
-    /// Output model file (safetensors).
-    #[arg(long, default_value = super::model::DEFAULT_MODEL)]
-    pub out: PathBuf,
-    /// Optimiser steps.
-    #[arg(long, default_value_t = 6_000)]
-    pub steps: usize,
+    /// Maze the planner is for (built-in name or scenario file); the data set must be of it.
+    #[arg(long, default_value = "umaze")]
+    pub maze: String,
+    /// Dataset written by `jm2d-sim maze demos` (default: out/maze/demos-<maze>.safetensors).
+    #[arg(long)]
+    pub data: Option<PathBuf>,
+    /// Output model file (default: models/maze-large.safetensors for large, else
+    /// models/maze.safetensors).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Optimiser steps (default: 50 000 for the Diffusion Policy layout — ~80 min on one core
+    /// here at the measured ~10.5 steps/s, batch 256 —; 6 000 otherwise).
+    #[arg(long)]
+    pub steps: Option<usize>,
     /// Batch size.
     #[arg(long, default_value_t = 256)]
     pub batch: usize,
     /// Network architecture (`mlp`: `--hidden`, `--blocks`; `unet`: the U-Net flags, horizon
-    /// 32 actions).
-    #[arg(long, value_enum, default_value_t = ArchFlag::Mlp)]
-    pub arch: ArchFlag,
+    /// 32 actions). Default: unet with --down-dims 16,32 for the Diffusion Policy layout, mlp
+    /// otherwise.
+    #[arg(long, value_enum)]
+    pub arch: Option<ArchFlag>,
     #[command(flatten)]
     pub unet: UnetFlags,
     /// Training checkpoint (resumed when it exists; see `train avoiding --checkpoint`).
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
+    /// Steps between checkpoints.
+    #[arg(long, default_value_t = 2000)]
+    pub checkpoint_every: usize,
+    /// End this session after this many steps in total (resume later with --checkpoint).
+    #[arg(long)]
+    pub stop_after: Option<usize>,
     /// Hidden width of the residual MLP.
     #[arg(long, default_value_t = 256)]
     pub hidden: usize,
@@ -52,73 +77,130 @@ pub struct TrainArgs {
     /// Peak learning rate.
     #[arg(long, default_value_t = 1e-3)]
     pub lr: f64,
+    /// Share of rows held out for the validation loss (default: 0.01 for the Diffusion Policy
+    /// layout's ~10⁶ windows, 0.05 otherwise).
+    #[arg(long)]
+    pub val_fraction: Option<f64>,
+    /// Steps between validation losses (default: 2000 for the Diffusion Policy layout, 500
+    /// otherwise).
+    #[arg(long)]
+    pub eval_every: Option<usize>,
     /// Seed of initialisation and batches.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Episodes of the unfiltered check at w = 0 after training (0: skip).
     #[arg(long, default_value_t = 20)]
     pub eval_episodes: usize,
-    /// Maze of the check (built-in name or scenario file).
-    #[arg(long, default_value = "umaze")]
-    pub maze: String,
     /// Diffusion steps I of the check's sampler.
     #[arg(long, default_value_t = 10)]
     pub eval_steps: usize,
 }
 
+/// Loads the training rows of `path` for `maze`: (rows, layout, generator metadata).
+fn load_rows(path: &Path, maze: &Maze) -> anyhow::Result<(Dataset, PlanLayout, serde_json::Value)> {
+    let ctx = || format!("data set {}", path.display());
+    let (data_maze, data, layout, info) = match file_kind(path).with_context(ctx)? {
+        FileKind::Run => {
+            let (m, config, run) = jm2d_maze::dataset::load_run(path).with_context(ctx)?;
+            let w = jm2d_maze::run::windows(&run)?;
+            let info = json!({"generator": "d4rl", "config": config, "stats": run.stats});
+            let d = Dataset::new(w.x, X_DIM, w.cond, DP_COND_DIM)?;
+            (m, d, PlanLayout::DiffusionPolicy, info)
+        }
+        FileKind::Windows => {
+            let (m, demos) = jm2d_maze::dataset::load(path).with_context(ctx)?;
+            let info = json!({"generator": "segments", "stats": demos.stats});
+            let d = Dataset::new(demos.x, X_DIM, demos.cond, COND_DIM)?;
+            (m, d, PlanLayout::Legacy, info)
+        }
+    };
+    anyhow::ensure!(
+        data_maze == maze.name,
+        "data set {} was generated on the `{data_maze}` maze, but --maze is `{}`; generate one with `jm2d-sim maze demos --maze {}`",
+        path.display(),
+        maze.name,
+        maze.name
+    );
+    Ok((data, layout, info))
+}
+
 pub fn run(a: TrainArgs) -> anyhow::Result<()> {
     let t0 = Instant::now();
-    let (maze_name, demos) = jm2d_maze::dataset::load(&a.data)?;
-    let data = Dataset::new(demos.x, X_DIM, demos.cond, COND_DIM)?;
+    let maze = Maze::load(&a.maze)?;
+    let data_path = a.data.clone().unwrap_or_else(|| default_data(&maze.name));
+    let out = a
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(default_model(&maze.name)));
+    let (data, layout, data_info) = load_rows(&data_path, &maze)?;
+    let dp = layout == PlanLayout::DiffusionPolicy;
+    let arch = a
+        .arch
+        .unwrap_or(if dp { ArchFlag::Unet } else { ArchFlag::Mlp });
     let mut config = TrainConfig {
-        arch: a.arch.into(),
+        arch: arch.into(),
         hidden: a.hidden,
         blocks: a.blocks,
         schedule: ScheduleMeta::Cosine { train_steps: 100 },
-        steps: a.steps,
+        steps: a.steps.unwrap_or(if dp { 50_000 } else { 6_000 }),
         batch_size: a.batch,
         lr: a.lr,
+        val_fraction: a.val_fraction.unwrap_or(if dp { 0.01 } else { 0.05 }),
+        eval_every: a.eval_every.unwrap_or(if dp { 2000 } else { 500 }),
         seed: a.seed,
         ..TrainConfig::default()
     };
-    if a.arch == ArchFlag::Unet {
+    if arch == ArchFlag::Unet {
+        if dp {
+            config.unet.down_dims = LARGE_DOWN_DIMS.to_vec();
+        }
         a.unet.apply(&mut config, HORIZON);
     }
+    println!(
+        "training a {arch:?} planner for {} ({} layout) on {} rows of {}",
+        maze.name,
+        layout.id(),
+        data.len(),
+        data_path.display()
+    );
     let opts = RunOptions {
         checkpoint: a.checkpoint.clone(),
-        checkpoint_every: 2000,
+        checkpoint_every: a.checkpoint_every,
         resume: a.checkpoint.is_some(),
+        stop_after: a.stop_after,
         ..RunOptions::default()
     };
     let (model, report) = train_planner(&config, &data, opts)?;
     let train_s = t0.elapsed().as_secs_f64();
     let meta = json!({
-        "scenario": "maze", "maze": maze_name, "dataset": a.data.display().to_string(),
+        "scenario": "maze", "maze": maze.name, "plan_layout": layout.id(),
+        "dataset": data_path.display().to_string(), "data": data_info,
         "rows": data.len(), "config": config,
-        "lr": a.lr, "seed": a.seed, "final_train_loss": report.final_train_loss,
+        "lr": a.lr, "seed": a.seed, "steps_run": report.steps_run,
+        "final_train_loss": report.final_train_loss,
         "best_val_loss": report.best_val_loss, "train_s": train_s,
     });
-    if let Some(dir) = a.out.parent() {
+    if let Some(dir) = out.parent() {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
-    model.save(&a.out, Some(&meta))?;
-    let size = std::fs::metadata(&a.out).map(|m| m.len()).unwrap_or(0);
+    model.save(&out, Some(&meta))?;
+    let size = std::fs::metadata(&out).map(|m| m.len()).unwrap_or(0);
     println!(
-        "trained a {} on {} rows ({maze_name}) for {} steps in {train_s:.0} s ({:.0} steps/s): train loss {:.4}, best val loss {:?}; saved {} ({:.2} MB)",
+        "trained a {} on {} rows ({}) for {} steps in {train_s:.0} s ({:.1} steps/s): train loss {:.4}, best val loss {:?}; saved {} ({:.2} MB)",
         model.arch_name(),
         data.len(),
+        maze.name,
         report.steps_run,
         report.steps_per_s,
         report.final_train_loss,
         report.best_val_loss,
-        a.out.display(),
+        out.display(),
         size as f64 / 1e6
     );
     if a.eval_episodes > 0 {
-        let planner = LoadedPlanner::from_model(model)?;
-        let maze = Maze::load(&a.maze)?;
+        let planner = LoadedPlanner::from_model(model, layout)?;
         let filter = planner.filter(&maze, 0.0, FilterConfig::default())?;
-        let pm = PlannerModel::new(&planner.model, &planner.cond)?;
+        let pm = PlannerModel::new(&planner.model, &planner.cond, planner.layout)?;
         let cfg = Jm2dConfig {
             steps: a.eval_steps,
             ..Jm2dConfig::default()
@@ -138,10 +220,11 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
             &|| {},
         )?;
         println!(
-            "unfiltered DP at w = 0 on {} ({} episodes, I = {}): success {:.2}, collisions {}, horizon {:.0} ({:.0} s)",
+            "unfiltered DP at w = 0 on {} ({} episodes, I = {}, {} actions per cycle): success {:.2}, collisions {}, horizon {:.0} ({:.0} s)",
             maze.name,
             s.episodes,
             a.eval_steps,
+            layout.exec_steps(),
             s.safe_success.0,
             s.collisions,
             s.horizon.0,
