@@ -120,3 +120,85 @@ impl LoadedPlanner {
         )?)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use jm2d_network::train::{Dataset, RunOptions, TrainConfig, train_planner};
+    use serde_json::json;
+
+    /// A tiny MLP planner with `cond_dim` condition values, saved with `training` metadata.
+    fn tiny_planner(path: &Path, cond_dim: usize, training: serde_json::Value) {
+        let n = 64;
+        let x: Vec<f32> = (0..n * X_DIM)
+            .map(|i| ((i % 7) as f32 - 3.0) / 3.0)
+            .collect();
+        let cond: Vec<f32> = (0..n * cond_dim).map(|i| (i % 5) as f32).collect();
+        let data = Dataset::new(x, X_DIM, cond, cond_dim).expect("data");
+        let config = TrainConfig {
+            hidden: 8,
+            blocks: 1,
+            steps: 2,
+            batch_size: 16,
+            val_fraction: 0.0,
+            progress: false,
+            ..TrainConfig::default()
+        };
+        let (model, _) = train_planner(&config, &data, RunOptions::default()).expect("train");
+        model.save(path, Some(&training)).expect("save");
+    }
+
+    fn maze(name: &str) -> Maze {
+        Maze::load(name).expect("built-in maze")
+    }
+
+    #[test]
+    fn planners_of_another_maze_are_refused_and_the_layout_is_read_from_metadata() {
+        let dir = std::env::temp_dir().join(format!("jm2d-maze-model-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let large = dir.join("large.safetensors");
+        tiny_planner(
+            &large,
+            12,
+            json!({"maze": "large", "plan_layout": "diffusion-policy"}),
+        );
+        let p = LoadedPlanner::load_for(&large, &maze("large")).expect("large planner on large");
+        assert_eq!(p.layout, PlanLayout::DiffusionPolicy);
+        assert_eq!(p.trained_maze.as_deref(), Some("large"));
+        let f = p
+            .filter(&maze("large"), 0.0, FilterConfig::default())
+            .expect("filter");
+        assert_eq!(f.config.exec_steps, 16);
+        let e = format!(
+            "{:#}",
+            LoadedPlanner::load_for(&large, &maze("umaze")).expect_err("large planner on umaze")
+        );
+        assert!(
+            e.contains("`large`") && e.contains("`umaze`") && e.contains("train maze --maze umaze"),
+            "{e}"
+        );
+
+        // A file without `plan_layout` is legacy (cond R^10); one whose cond width does not
+        // match its layout is refused.
+        let umaze = dir.join("umaze.safetensors");
+        tiny_planner(&umaze, 10, json!({"maze": "umaze"}));
+        let p = LoadedPlanner::load_for(&umaze, &maze("umaze")).expect("umaze planner");
+        assert_eq!(p.layout, PlanLayout::Legacy);
+        assert!(LoadedPlanner::load_for(&umaze, &maze("large")).is_err());
+        let bad = dir.join("bad.safetensors");
+        tiny_planner(
+            &bad,
+            10,
+            json!({"maze": "large", "plan_layout": "diffusion-policy"}),
+        );
+        let e = format!(
+            "{:#}",
+            LoadedPlanner::load(&bad).expect_err("cond 10 as dp")
+        );
+        assert!(
+            e.contains("cond_dim 10") && e.contains("diffusion-policy"),
+            "{e}"
+        );
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}
