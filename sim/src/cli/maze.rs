@@ -3,6 +3,7 @@
 
 use clap::{Args, Subcommand};
 
+pub mod bench;
 pub mod demos;
 pub mod eval;
 pub mod model;
@@ -26,6 +27,8 @@ enum MazeCommand {
     AblationBackup(eval::AblationBackupArgs),
     /// Fig. 6: jm2d's intervention rate against N = N_K ∈ {8, 16, 32, 64, 128}.
     AblationSamples(eval::AblationSamplesArgs),
+    /// Wall time of one replan (default: JM2D at N = 16, N_K = 128, I = 10 on the large maze).
+    BenchReplan(bench::BenchReplanArgs),
 }
 
 pub fn run(args: MazeArgs) -> anyhow::Result<()> {
@@ -34,5 +37,6 @@ pub fn run(args: MazeArgs) -> anyhow::Result<()> {
         MazeCommand::Eval(a) => eval::run_eval(a),
         MazeCommand::AblationBackup(a) => eval::run_ablation_backup(a),
         MazeCommand::AblationSamples(a) => eval::run_ablation_samples(a),
+        MazeCommand::BenchReplan(a) => bench::run(a),
     }
 }

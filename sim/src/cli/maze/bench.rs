@@ -1,0 +1,155 @@
+//! `jm2d-sim maze bench-replan`: wall time of one replan of a maze method (default: JM2D at the
+//! release's setting N = 16, N_K = 128 per plan candidate, I = 10, k refined by 3 × 512) with a
+//! trained planner and the maze safety filter's potential, in-process (rayon threads).
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use clap::Args;
+use jm2d_maze::controller::{PlanQuery, PlanSource};
+use jm2d_maze::demos::condition;
+use jm2d_maze::experiment::episode_starts;
+use jm2d_maze::methods::{InProcessSource, Method, PlannerModel};
+use jm2d_maze::{FilterConfig, Maze};
+use jm2d_shared::Jm2dConfig;
+use jm2d_shared::sampler::KRefine;
+use serde_json::json;
+
+use super::model::{LoadedPlanner, default_model};
+
+/// Options of `maze bench-replan`.
+#[derive(Debug, Args)]
+pub struct BenchReplanArgs {
+    /// Maze (built-in name or scenario file).
+    #[arg(long, default_value = "large")]
+    pub maze: String,
+    /// Planner file (default: models/maze-large.safetensors for large, else models/maze.safetensors).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Method: dp, rail, gibbs or jm2d.
+    #[arg(long, default_value = "jm2d")]
+    pub method: String,
+    /// Plan candidates N (full DDIM chains).
+    #[arg(long, default_value_t = 16)]
+    pub n: usize,
+    /// Backup candidates N_K (per plan candidate unless --shared-k).
+    #[arg(long, default_value_t = 128)]
+    pub nk: usize,
+    /// Diffusion steps I.
+    #[arg(long, default_value_t = 10)]
+    pub steps: usize,
+    /// Share N_K backup candidates among all N plan candidates instead of N_K per candidate.
+    #[arg(long)]
+    pub shared_k: bool,
+    /// Final refinement of k: iterations (0: none) of --refine-samples candidates, spread coarse
+    /// to fine over the I-level k schedule.
+    #[arg(long, default_value_t = 3)]
+    pub refine_iterations: usize,
+    #[arg(long, default_value_t = 512)]
+    pub refine_samples: usize,
+    /// Measured replans (after 3 warm-up replans), from random episode starts at rest.
+    #[arg(long, default_value_t = 30)]
+    pub plans: usize,
+    /// Wall padding w (m).
+    #[arg(long, default_value_t = 0.0)]
+    pub padding: f64,
+    /// Seed of the starts and the sampler.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Print one JSON object instead of the summary line.
+    #[arg(long)]
+    pub json: bool,
+}
+
+fn quantile(sorted: &[f64], q: f64) -> f64 {
+    let i = ((sorted.len() - 1) as f64 * q).round() as usize;
+    sorted[i.min(sorted.len() - 1)]
+}
+
+pub fn run(a: BenchReplanArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(a.plans >= 1, "`--plans` must be at least 1");
+    let maze = Maze::load(&a.maze)?;
+    let model = a
+        .model
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(default_model(&maze.name)));
+    let planner = LoadedPlanner::load_for(&model, &maze)?;
+    let filter = planner.filter(&maze, a.padding, FilterConfig::default())?;
+    let pm = PlannerModel::new(&planner.model, &planner.cond, planner.layout)?;
+    let method = Method::parse(&a.method)?;
+    let config = Jm2dConfig {
+        steps: a.steps,
+        n_chains: a.n,
+        n_k: a.nk,
+        k_per_x: !a.shared_k,
+        k_refine: (a.refine_iterations > 0).then(|| KRefine {
+            iterations: a.refine_iterations,
+            samples: a.refine_samples,
+            // Coarse to fine over the I-level k schedule, ending at level 0.
+            level_stride: ((a.steps.saturating_sub(1))
+                / a.refine_iterations.saturating_sub(1).max(1))
+            .max(1),
+        }),
+        ..Jm2dConfig::default()
+    };
+    config.validate()?;
+    let mut source = InProcessSource {
+        method,
+        model: pm,
+        config: config.clone(),
+        gibbs_rounds: 1,
+    };
+    let starts = episode_starts(&maze, a.seed, a.plans + 3)?;
+    let goal = maze.goal();
+    let mut ms = Vec::with_capacity(a.plans);
+    for (i, s) in starts.iter().enumerate() {
+        let q = PlanQuery {
+            cond: condition(s, s, goal),
+            state: *s,
+            seed: jm2d_shared::rng::derive_seed(a.seed, i as u64),
+            filter: &filter,
+        };
+        let t0 = Instant::now();
+        std::hint::black_box(source.propose(&q)?);
+        if i >= 3 {
+            ms.push(t0.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    ms.sort_by(f64::total_cmp);
+    let (p50, p99) = (quantile(&ms, 0.5), quantile(&ms, 0.99));
+    let rows_per_replan = if method == Method::Jm2d {
+        a.n * a.steps * (a.steps + 1) / 2
+    } else {
+        a.steps
+    };
+    let flops = planner.model.serve_flops_per_row();
+    let threads = rayon::current_num_threads();
+    if a.json {
+        println!(
+            "{}",
+            json!({
+                "maze": maze.name, "model": model.display().to_string(), "method": method.name(),
+                "n": a.n, "nk": a.nk, "steps": a.steps, "k_per_x": !a.shared_k,
+                "refine": config.k_refine, "plans": a.plans, "threads": threads,
+                "network_rows_per_replan": rows_per_replan, "flops_per_row": flops,
+                "ms_p50": p50, "ms_p99": p99,
+            })
+        );
+    } else {
+        println!(
+            "{} replan on {} ({}): N = {}, N_K = {}{}, I = {}, refine {:?}; {} network rows × {:.2} MFLOP; {} plans on {threads} threads: p50 {p50:.1} ms, p99 {p99:.1} ms",
+            method.name(),
+            maze.name,
+            model.display(),
+            a.n,
+            a.nk,
+            if a.shared_k { " shared" } else { " per plan" },
+            a.steps,
+            config.k_refine.map(|r| (r.iterations, r.samples)),
+            rows_per_replan,
+            flops / 1e6,
+            a.plans
+        );
+    }
+    Ok(())
+}
