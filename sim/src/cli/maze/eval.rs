@@ -37,9 +37,10 @@ pub struct CommonArgs {
     /// is trained on umaze.
     #[arg(long, default_value = "umaze")]
     pub maze: String,
-    /// Planner model file.
-    #[arg(long, default_value = super::model::DEFAULT_MODEL)]
-    pub model: PathBuf,
+    /// Planner model file (default: models/maze-large.safetensors for the large maze,
+    /// models/maze.safetensors otherwise).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
     /// Protocol preset for seeds, episodes and sampler sizes (flags below override it).
     #[arg(long, value_enum, default_value_t = Protocol::Default)]
     pub protocol: Protocol,
@@ -102,6 +103,13 @@ struct Resolved {
 }
 
 impl CommonArgs {
+    /// The planner file: `--model`, or the default planner of `--maze`.
+    fn model_path(&self) -> PathBuf {
+        self.model
+            .clone()
+            .unwrap_or_else(|| PathBuf::from(super::model::default_model(&self.maze)))
+    }
+
     /// `default_episodes`: episodes per seed of the default protocol for this experiment.
     fn resolve(&self, default_episodes: usize) -> anyhow::Result<Resolved> {
         let (s, e, n, nk, i) = match self.protocol {
@@ -129,7 +137,7 @@ impl CommonArgs {
 
     fn config_json(&self, r: &Resolved, maze: &Maze) -> Value {
         json!({
-            "maze": maze.name, "model": self.model.display().to_string(),
+            "maze": maze.name, "model": self.model_path().display().to_string(),
             "protocol": format!("{:?}", self.protocol).to_lowercase(),
             "seeds": r.seeds.len(), "episodes_per_seed": r.episodes, "max_steps": maze.max_steps,
             "n": r.config.n_chains, "nk": r.config.n_k, "steps": r.config.steps,
@@ -270,12 +278,12 @@ type Setup = (
 
 fn setup(a: &CommonArgs, default_episodes: usize) -> anyhow::Result<Setup> {
     let maze = Maze::load(&a.maze)?;
-    let planner = LoadedPlanner::load_for(&a.model, &maze)?;
+    let planner = LoadedPlanner::load_for(&a.model_path(), &maze)?;
     let mut r = a.resolve(default_episodes)?;
     let service = if a.via_service {
         let s = SimService {
             name: unique_name("maze-eval"),
-            model: a.model.clone(),
+            model: a.model_path(),
             denoiser_flags: vec![],
             denoisers: a.denoisers,
             evaluators: a.evaluators,

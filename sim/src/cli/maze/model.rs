@@ -60,6 +60,14 @@ fn training_info(path: &Path) -> anyhow::Result<(Option<String>, PlanLayout)> {
 impl LoadedPlanner {
     /// Loads a planner for `maze`, refusing one trained on another maze layout.
     pub fn load_for(path: &Path, maze: &Maze) -> anyhow::Result<Self> {
+        anyhow::ensure!(
+            path.exists(),
+            "planner {} does not exist; `jm2d-sim maze demos --maze {}` then `jm2d-sim train maze --maze {} --out {}` makes one",
+            path.display(),
+            maze.name,
+            maze.name,
+            path.display()
+        );
         let p = Self::load(path)?;
         check_planner_maze(p.trained_maze.as_deref(), &maze.name)
             .with_context(|| format!("planner {}", path.display()))?;
