@@ -102,6 +102,36 @@ mod tests {
         ]
     }
 
+    /// An evaluator decodes context bytes from another process: corruptions and truncations of every
+    /// variant's encoding must be refused or decoded, never panic (and a decoded potential must
+    /// answer or refuse a call).
+    #[test]
+    fn corrupted_contexts_never_panic() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        for (name, ctx) in canonical() {
+            let good = ctx.encode().expect("encodes");
+            for _ in 0..500 {
+                let mut bytes = good.clone();
+                for _ in 0..rng.random_range(1..6) {
+                    let i = rng.random_range(8..bytes.len());
+                    bytes[i] = rng.random();
+                }
+                let cut = rng.random_range(0..=bytes.len());
+                for b in [&bytes[..], &bytes[..cut]] {
+                    if let Ok(p) = build_potential(b) {
+                        let (xd, kd) = (p.x_dim(), p.k_dim());
+                        if xd <= 4096 && kd <= 4096 {
+                            let mut out = [0.0f64; 1];
+                            let _ = p.log_weights(&vec![0.1; xd], 1, &vec![0.1; kd], 1, &mut out);
+                        }
+                    }
+                }
+            }
+            println!("{name}: 500 corruptions survived");
+        }
+    }
+
     /// The FNV-1a hashes of [`canonical`]'s encodings at [`CONTEXT_VERSION`] (the encoding starts
     /// with the version, so a bump changes every hash).
     const PINS: [(&str, u64); 4] = [
