@@ -11,8 +11,8 @@ use serde::{Deserialize, Serialize};
 use crate::donut::constrained::FeasiblePotential;
 use crate::donut::geometry::FeasibleSet;
 use crate::donut::joint::JointPotential;
-use crate::maze_service::MazeContext;
 use jm2d_avoiding::context::AvoidingContext;
+use jm2d_maze::context::MazeContext;
 
 /// Schema version of [`SimContext`]; bump on any change of its encoding.
 pub const CONTEXT_VERSION: u32 = 3;

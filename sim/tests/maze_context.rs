@@ -1,10 +1,10 @@
 //! The maze safety filter survives the trip through a service request: the evaluator's rebuilt
 //! potential gives exactly the in-process log-weights.
 
+use jm2d_maze::context::{MazeContext, layout_rows};
 use jm2d_maze::filter::{K_DIM, X_DIM};
 use jm2d_maze::{ActionScale, FilterConfig, Maze, SafetyFilter, State, Walls};
 use jm2d_shared::Potential;
-use jm2d_sim::maze_service::{MazeContext, layout_rows};
 use jm2d_sim::service_ctx::{SimContext, build_potential};
 use rand::{Rng, SeedableRng};
 

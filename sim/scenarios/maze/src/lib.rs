@@ -5,9 +5,11 @@
 //! - [`backup`]: the RTD/RAIL backup maneuver and its conservative reachable-set check;
 //! - [`run`]: the D4RL maze2d generator (one long waypoint-controller run) and its training windows;
 //! - [`plan_layout`]: the planner's condition layouts and the maze a planner was trained on;
-//! - [`filter`]: the safety filter as JM2D's model-based module ([`jm2d_shared::Potential`]).
+//! - [`filter`]: the safety filter as JM2D's model-based module ([`jm2d_shared::Potential`]);
+//! - [`context`]: the filter as plain data for an evaluator process.
 
 pub mod backup;
+pub mod context;
 pub mod controller;
 pub mod dataset;
 pub mod demos;

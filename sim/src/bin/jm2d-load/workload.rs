@@ -6,6 +6,7 @@ use std::path::Path;
 
 use anyhow::Context;
 use jm2d_client::PlanOrder;
+use jm2d_maze::context::MazeContext;
 use jm2d_maze::demos::condition;
 use jm2d_maze::experiment::episode_starts;
 use jm2d_maze::filter::{K_DIM, X_DIM};
@@ -13,7 +14,6 @@ use jm2d_maze::{ActionScale, Affine, FilterConfig, Maze, SafetyFilter, State, Wa
 use jm2d_network::PlannerNet;
 use jm2d_shared::rng::derive_seed;
 use jm2d_shared::{InProcessBackend, Jm2dConfig, Jm2dSampler, Plan, PlanRequest};
-use jm2d_sim::maze_service::MazeContext;
 use jm2d_sim::service_ctx::SimContext;
 
 use crate::Cli;
