@@ -178,8 +178,14 @@ mod json_inside {
     }
 }
 
-fn bincode_config() -> bincode::config::Configuration {
-    bincode::config::standard()
+/// The most bytes one decoded message or context may claim (64 MiB: a reply for 65 536 particles
+/// of 64-D plans is 16 MiB). bincode checks every length prefix against it *before* allocating,
+/// so a hostile or corrupted prefix is a decode error instead of a multi-exabyte allocation that
+/// aborts the process (found by `client/tests/decoders_fuzz.rs`).
+pub const MAX_DECODED_BYTES: usize = 64 << 20;
+
+fn bincode_config() -> impl bincode::config::Config {
+    bincode::config::standard().with_limit::<MAX_DECODED_BYTES>()
 }
 
 /// Encodes `body` in an [`Envelope`] of the current protocol version.

@@ -23,7 +23,9 @@ fn valid_order() -> Vec<u8> {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig::with_cases(2000))]
+    // Many cases: the abort this guards against (an unchecked length prefix) was hit by roughly one
+    // random input in a few thousand.
+    #![proptest_config(ProptestConfig::with_cases(20_000))]
 
     #[test]
     fn random_bytes_never_panic(bytes in proptest::collection::vec(any::<u8>(), 0..512)) {
