@@ -228,3 +228,24 @@ pub fn heavy_order(seed: u64, particles: usize) -> jm2d_client::PlanOrder {
     )
     .with_config(heavy_config())
 }
+
+/// The in-process reference plan for the test model and potential: what the service must return
+/// for the same request (panics on failure: test code).
+pub fn in_process_plan(
+    seed: u64,
+    particles: usize,
+    cfg: &jm2d_shared::Jm2dConfig,
+) -> jm2d_shared::Plan {
+    let denoiser = test_model().denoiser().expect("test model");
+    let potential = TestPotential {
+        ctx: test_context(),
+    };
+    let backend = jm2d_shared::InProcessBackend::new(&denoiser, &potential, cfg.chain_block);
+    let mut s = jm2d_shared::Jm2dSampler::new(backend, cfg.clone()).expect("test config");
+    s.sample(&jm2d_shared::PlanRequest {
+        seed,
+        particles,
+        cond: vec![],
+    })
+    .expect("in-process plan")
+}

@@ -5,10 +5,8 @@ use std::process::Command;
 use std::time::{Duration, Instant};
 
 use jm2d_client::{Client, ClientError, PlanOrder};
-use jm2d_shared::{InProcessBackend, Jm2dConfig, Jm2dSampler, Plan, PlanRequest};
-use jm2d_tests::{
-    TestPotential, alive, services_of, start, test_config, test_context, test_model, unique_name,
-};
+use jm2d_shared::{Jm2dConfig, Plan, PlanRequest};
+use jm2d_tests::{alive, services_of, start, test_config, test_context, unique_name};
 
 const SERVICE: &str = env!("CARGO_BIN_EXE_jm2d-test-service");
 const EVALUATOR: &str = env!("CARGO_BIN_EXE_jm2d-test-evaluator");
@@ -38,18 +36,7 @@ fn order(seed: u64, particles: usize, cfg: &Jm2dConfig) -> PlanOrder {
 }
 
 fn in_process(seed: u64, particles: usize, cfg: &Jm2dConfig) -> Plan {
-    let denoiser = test_model().denoiser().expect("test model");
-    let potential = TestPotential {
-        ctx: test_context(),
-    };
-    let backend = InProcessBackend::new(&denoiser, &potential, cfg.chain_block);
-    let mut s = Jm2dSampler::new(backend, cfg.clone()).expect("test config");
-    s.sample(&PlanRequest {
-        seed,
-        particles,
-        cond: vec![],
-    })
-    .expect("in-process plan")
+    jm2d_tests::in_process_plan(seed, particles, cfg)
 }
 
 fn deadline() -> Instant {
