@@ -12,7 +12,6 @@
 //! job round trip per payload size, [`crate::ipc_bench`]).
 
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
@@ -21,12 +20,10 @@ use hdrhistogram::Histogram;
 use jm2d_client::proto::StageTotals;
 use jm2d_client::{PlanOrder, ServiceConfig, ServiceProcess, encode_context};
 use jm2d_network::gemm::{gemm, rm, rm_mut};
+use jm2d_shared::denoiser::Metered;
 use jm2d_shared::gmm::Component;
 use jm2d_shared::schedule::ScheduleKind;
-use jm2d_shared::{
-    DenoiseError, Denoiser, InProcessBackend, Jm2dConfig, Jm2dSampler, NoiseLevel, NoiseSchedule,
-    Plan, PlanRequest,
-};
+use jm2d_shared::{Denoiser, InProcessBackend, Jm2dConfig, Jm2dSampler, Plan, PlanRequest};
 use serde::Serialize;
 
 use crate::demo::{DEMO_CONTEXT_VERSION, DemoContext, DemoPotential};
@@ -141,36 +138,6 @@ pub struct BenchRow {
 pub struct BenchReport {
     pub rows: Vec<BenchRow>,
     pub ipc: Vec<IpcRow>,
-}
-
-/// Counts the rows the sampler sends through the denoiser.
-struct Counting<'a> {
-    inner: &'a dyn Denoiser,
-    rows: AtomicU64,
-}
-
-impl Denoiser for Counting<'_> {
-    fn x_dim(&self) -> usize {
-        self.inner.x_dim()
-    }
-    fn cond_dim(&self) -> usize {
-        self.inner.cond_dim()
-    }
-    fn train_schedule(&self) -> &NoiseSchedule {
-        self.inner.train_schedule()
-    }
-    fn predict_eps(
-        &self,
-        level: NoiseLevel,
-        x: &[f32],
-        cond: &[f32],
-        eps: &mut [f32],
-    ) -> Result<(), DenoiseError> {
-        let xd = self.inner.x_dim().max(1);
-        self.rows
-            .fetch_add((x.len() / xd) as u64, Ordering::Relaxed);
-        self.inner.predict_eps(level, x, cond, eps)
-    }
 }
 
 /// FLOP/s of a 128 × 256 × 256 f32 GEMM (`Par::Seq`) run on `threads` threads at once for `min`.
@@ -411,10 +378,7 @@ fn bench_settings(
             cond: vec![0.0; cond_dim],
         };
         // In-process, every thread count; the plans of every count must agree.
-        let counting = Counting {
-            inner: &*denoiser,
-            rows: AtomicU64::new(0),
-        };
+        let counting = Metered::new(&*denoiser);
         let mut inproc = Vec::new();
         let mut best: Option<(usize, Histogram<u64>)> = None;
         let mut inproc_plans: Vec<Plan> = Vec::new();
@@ -427,7 +391,7 @@ fn bench_settings(
             let mut sampler = Jm2dSampler::new(backend, cfg.clone())?;
             let mut h = Histogram::<u64>::new(3)?;
             for i in 0..args.plans + 3 {
-                counting.rows.store(0, Ordering::Relaxed);
+                counting.reset();
                 let t = Instant::now();
                 let plan = pool.install(|| sampler.sample(&request(i as u64)))?;
                 let us = t.elapsed().as_micros() as u64;
@@ -451,7 +415,7 @@ fn bench_settings(
                 best = Some((threads, h));
             }
         }
-        let planner_rows = counting.rows.load(Ordering::Relaxed);
+        let planner_rows = counting.reading().rows;
         let Some((best_threads, best_h)) = best else {
             anyhow::bail!("no in-process thread count ran");
         };

@@ -109,51 +109,58 @@ fn a_killed_worker_is_restarted_and_the_request_still_answered() {
     };
     let reference = in_process(5, 4, &cfg);
     for pool in ["denoiser", "evaluator"] {
-        let before = client.status(Duration::from_secs(5)).unwrap();
-        let victim = before.workers.iter().find(|w| w.pool == pool).unwrap();
-        let pid = victim.pid.unwrap();
-        let t = client.submit(order(5, 4, &cfg), Some(deadline())).unwrap();
-        // Kill the worker while it is running one of this request's jobs.
-        let start = Instant::now();
-        loop {
+        // A "busy" status can be followed by the worker finishing its (short) job before the
+        // SIGKILL lands, and then nothing is in flight to re-dispatch: repeat the kill (each one
+        // must still give the right plan and one restart) until one lands mid-job.
+        let mut redispatched = false;
+        for _attempt in 0..5 {
+            let before = client.status(Duration::from_secs(5)).unwrap();
+            let victim = before.workers.iter().find(|w| w.pool == pool).unwrap();
+            let pid = victim.pid.unwrap();
+            let t = client.submit(order(5, 4, &cfg), Some(deadline())).unwrap();
+            // Kill the worker while it is running one of this request's jobs.
+            let start = Instant::now();
+            loop {
+                let s = client.status(Duration::from_secs(5)).unwrap();
+                let w = s.workers.iter().find(|w| w.pool == pool).unwrap();
+                if w.state == "busy" {
+                    break;
+                }
+                assert!(
+                    start.elapsed() < Duration::from_secs(20),
+                    "{pool} never busy"
+                );
+            }
+            let killed = Command::new("kill")
+                .args(["-9", &pid.to_string()])
+                .status()
+                .unwrap();
+            assert!(killed.success());
+            let plan = client.wait(t).unwrap();
+            assert_eq!(plan, reference, "after killing the {pool}");
+            let start = Instant::now();
+            let w = loop {
+                let s = client.status(Duration::from_secs(5)).unwrap();
+                let w = s.workers.into_iter().find(|w| w.pool == pool).unwrap();
+                if w.restarts > victim.restarts && w.state == "idle" {
+                    break w;
+                }
+                assert!(
+                    start.elapsed() < Duration::from_secs(20),
+                    "{pool} not restarted: {w:?}"
+                );
+                std::thread::sleep(Duration::from_millis(20));
+            };
+            assert_eq!(w.restarts, victim.restarts + 1, "{pool} restarted once");
+            assert_ne!(w.pid, Some(pid));
+            assert!(!alive(pid));
             let s = client.status(Duration::from_secs(5)).unwrap();
-            let w = s.workers.iter().find(|w| w.pool == pool).unwrap();
-            if w.state == "busy" {
+            if s.jobs_redispatched > before.jobs_redispatched {
+                redispatched = true;
                 break;
             }
-            assert!(
-                start.elapsed() < Duration::from_secs(20),
-                "{pool} never busy"
-            );
         }
-        let killed = Command::new("kill")
-            .args(["-9", &pid.to_string()])
-            .status()
-            .unwrap();
-        assert!(killed.success());
-        let plan = client.wait(t).unwrap();
-        assert_eq!(plan, reference, "after killing the {pool}");
-        let start = Instant::now();
-        let w = loop {
-            let s = client.status(Duration::from_secs(5)).unwrap();
-            let w = s.workers.into_iter().find(|w| w.pool == pool).unwrap();
-            if w.restarts > victim.restarts && w.state == "idle" {
-                break w;
-            }
-            assert!(
-                start.elapsed() < Duration::from_secs(20),
-                "{pool} not restarted: {w:?}"
-            );
-            std::thread::sleep(Duration::from_millis(20));
-        };
-        assert_eq!(w.restarts, victim.restarts + 1, "{pool} restarted once");
-        let s = client.status(Duration::from_secs(5)).unwrap();
-        assert!(
-            s.jobs_redispatched > before.jobs_redispatched,
-            "the killed {pool}'s job was re-dispatched"
-        );
-        assert_ne!(w.pid, Some(pid));
-        assert!(!alive(pid));
+        assert!(redispatched, "the killed {pool}'s job was re-dispatched");
     }
     // And the service keeps answering.
     let again = client.plan(order(5, 4, &cfg), deadline()).unwrap();

@@ -12,8 +12,9 @@ use std::time::Instant;
 use clap::Args;
 use jm2d_avoiding::env;
 use jm2d_avoiding::methods::{AvoidingPotential, Method};
-use jm2d_shared::error::{DenoiseError, PotentialError};
-use jm2d_shared::{Denoiser, NoiseLevel, NoiseSchedule, PlanRequest, Potential};
+use jm2d_shared::denoiser::{MeterReading, Metered};
+use jm2d_shared::error::PotentialError;
+use jm2d_shared::{PlanRequest, Potential};
 use serde::Serialize;
 
 use super::planner::load_planner;
@@ -30,7 +31,7 @@ pub(super) struct CostArgs {
     pub(super) plans: usize,
 }
 
-/// Counts calls, rows and nanoseconds spent inside a callee.
+/// Counts calls, rows and wall time spent inside the potential.
 #[derive(Debug, Default)]
 struct Meter {
     calls: AtomicU64,
@@ -45,41 +46,8 @@ impl Meter {
         self.nanos
             .fetch_add(t0.elapsed().as_nanos() as u64, Ordering::Relaxed);
     }
-    fn get(&self) -> (u64, u64, f64) {
-        (
-            self.calls.load(Ordering::Relaxed),
-            self.rows.load(Ordering::Relaxed),
-            self.nanos.load(Ordering::Relaxed) as f64 * 1e-9,
-        )
-    }
-}
-
-struct MeteredDenoiser<'a> {
-    inner: &'a dyn Denoiser,
-    meter: Meter,
-}
-
-impl Denoiser for MeteredDenoiser<'_> {
-    fn x_dim(&self) -> usize {
-        self.inner.x_dim()
-    }
-    fn cond_dim(&self) -> usize {
-        self.inner.cond_dim()
-    }
-    fn train_schedule(&self) -> &NoiseSchedule {
-        self.inner.train_schedule()
-    }
-    fn predict_eps(
-        &self,
-        level: NoiseLevel,
-        x: &[f32],
-        cond: &[f32],
-        eps: &mut [f32],
-    ) -> Result<(), DenoiseError> {
-        let t0 = Instant::now();
-        let r = self.inner.predict_eps(level, x, cond, eps);
-        self.meter.record(x.len() / self.x_dim().max(1), t0);
-        r
+    fn seconds(&self) -> f64 {
+        self.nanos.load(Ordering::Relaxed) as f64 * 1e-9
     }
 }
 
@@ -134,10 +102,7 @@ pub(super) fn plan_cost_cmd(a: &CostArgs) -> anyhow::Result<()> {
     let threads = rayon::current_num_threads();
     let mut rows = Vec::new();
     for sc in &scenarios {
-        let den = MeteredDenoiser {
-            inner: planner.den.as_ref(),
-            meter: Meter::default(),
-        };
+        let den = Metered::new(planner.den.as_ref());
         let pot = MeteredPotential {
             inner: AvoidingPotential {
                 scenario: sc,
@@ -157,8 +122,12 @@ pub(super) fn plan_cost_cmd(a: &CostArgs) -> anyhow::Result<()> {
             jm2d_shared::baselines::conditional(&den, &pot, &settings.jm2d, &req)?;
         }
         let wall = t0.elapsed().as_secs_f64();
-        let (calls, net_rows, net_s) = den.meter.get();
-        let (_, _, pot_s) = pot.meter.get();
+        let MeterReading {
+            calls,
+            rows: net_rows,
+            seconds: net_s,
+        } = den.reading();
+        let pot_s = pot.meter.seconds();
         let budget = wall * threads as f64;
         rows.push(CostRow {
             scenario: sc.name.clone(),

@@ -100,11 +100,10 @@ pub(super) fn load_settings(a: &EvalArgs) -> anyhow::Result<MethodSettings> {
     if let Some(k) = a.steps {
         s.jm2d.steps = k;
     }
-    // The protocol's N unless given (a settings file's N counts as given).
-    match (a.n, &a.config) {
-        (Some(n), _) => s.jm2d.n_chains = n,
-        (None, None) => s.jm2d.n_chains = protocol_chains(a.protocol),
-        (None, Some(_)) => {}
+    // Both protocols run the released N = 100 (`MethodSettings::default`); `--n` overrides it
+    // and a settings file's N.
+    if let Some(n) = a.n {
+        s.jm2d.n_chains = n;
     }
     s.jm2d.validate()?;
     s.weights
@@ -129,13 +128,6 @@ pub(super) fn load_scenarios(a: &EvalArgs) -> anyhow::Result<Vec<Scenario>> {
             }
         })
         .collect()
-}
-
-/// JM2D's nested chains per plan N under `protocol`.
-pub(super) fn protocol_chains(protocol: Protocol) -> usize {
-    match protocol {
-        Protocol::Default | Protocol::Paper => 100,
-    }
 }
 
 pub(super) fn protocol(a: &EvalArgs) -> anyhow::Result<(usize, usize)> {
