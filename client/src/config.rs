@@ -86,6 +86,10 @@ pub struct ServiceConfig {
     /// last stderr line instead of waiting for a worker that never comes. Restarts in between
     /// back off exponentially (100 ms, 200 ms, … up to 5 s).
     pub max_start_failures: u32,
+    /// How long (µs) the dispatcher, the sampler threads and the workers poll for the next
+    /// message before they block (see [`crate::ipc::SpinPoll`]: waking an idle CPU costs ~80 µs
+    /// on the VMs measured). 0: block at once (no polling; for machines shared with other work).
+    pub poll_spin_us: u64,
 }
 
 impl Default for ServiceConfig {
@@ -109,6 +113,7 @@ impl Default for ServiceConfig {
             max_job_attempts: 3,
             worker_start_timeout_ms: 30_000,
             max_start_failures: 5,
+            poll_spin_us: crate::ipc::SpinPoll::DEFAULT_US,
         }
     }
 }
@@ -222,6 +227,16 @@ impl ServiceConfig {
         if self.max_start_failures == 0 {
             return bad("max_start_failures", "must be at least 1".into());
         }
+        if self.poll_spin_us > crate::ipc::SpinPoll::MAX_US {
+            return bad(
+                "poll_spin_us",
+                format!(
+                    "{} is over the limit of {} µs",
+                    self.poll_spin_us,
+                    crate::ipc::SpinPoll::MAX_US
+                ),
+            );
+        }
         if self.job_timeout_ms == 0 {
             return bad("job_timeout_ms", "must be at least 1".into());
         }
@@ -266,6 +281,17 @@ mod tests {
 
     #[test]
     fn validation_names_the_field() {
+        let over = ServiceConfig {
+            poll_spin_us: crate::ipc::SpinPoll::MAX_US + 1,
+            ..Default::default()
+        };
+        let e = over.validate().unwrap_err().to_string();
+        assert!(e.contains("poll_spin_us") && e.contains("100000"), "{e}");
+        let off = ServiceConfig {
+            poll_spin_us: 0,
+            ..Default::default()
+        };
+        assert!(off.validate().is_ok());
         let cfg = ServiceConfig {
             max_in_flight: 0,
             ..Default::default()

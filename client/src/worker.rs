@@ -21,8 +21,8 @@ use tracing::{debug, info, info_span, warn};
 
 use crate::ipc::{
     ChainJobHeader, ChainLayout, EVENT_SHUTDOWN, EstimatorCode, IpcError, JobKind, Names,
-    PairJobHeader, PairLayout, PayloadError, ReplyHeader, ReplyStatus, cast, chain_service,
-    event_open, ipc_err, pair_service,
+    PairJobHeader, PairLayout, PayloadError, ReplyHeader, ReplyStatus, SpinPoll, cast,
+    chain_service, event_open, ipc_err, pair_service,
 };
 
 /// The arguments the supervisor appends to every worker's command line.
@@ -40,6 +40,10 @@ pub struct WorkerArgs {
     /// Largest job payload this worker accepts, in bytes (the service's `limits.max_request_bytes`).
     #[arg(long, default_value_t = 64 << 20)]
     pub max_request_bytes: usize,
+    /// After a job, poll this long (µs) for the next one before sleeping (the service's
+    /// `poll_spin_us`; 0: sleep at once). See [`crate::ipc::SpinPoll`].
+    #[arg(long, default_value_t = SpinPoll::DEFAULT_US)]
+    pub poll_spin_us: u64,
 }
 
 /// Failure of a worker process (not of a job: job errors go back to the sampler in the reply).
@@ -71,6 +75,8 @@ struct WorkerPorts {
     wake: Listener<ipc::Service>,
     done: Notifier<ipc::Service>,
     event_id: EventId,
+    /// Polling for the next job after one is served.
+    spin: SpinPoll,
 }
 
 impl WorkerPorts {
@@ -96,6 +102,7 @@ impl WorkerPorts {
             wake,
             done,
             event_id: EventId::new(args.event_id),
+            spin: SpinPoll::from_micros(args.poll_spin_us),
         })
     }
 
@@ -138,6 +145,15 @@ impl WorkerPorts {
             let served = drain()?;
             if served > 0 {
                 self.notify_done()?;
+                // The next job of a running request usually follows within the poll window:
+                // catching it awake saves the idle CPU's wake-up (see `SpinPoll`).
+                while self
+                    .spin
+                    .until(|| drain().map(|n| (n > 0).then_some(n)))?
+                    .is_some()
+                {
+                    self.notify_done()?;
+                }
             }
             if stop {
                 info!("shutdown event: worker exits");
@@ -353,8 +369,8 @@ fn serve_pair(
     }
 }
 
-/// Serves any [`Denoiser`] as a denoiser worker: runs [`run_chain_job`] with x̂0 rows written in
-/// place into the loaned reply.
+/// Serves any [`Denoiser`] as a denoiser worker: runs [`run_chain_job`] and writes the x̂0 rows
+/// into the loaned reply.
 pub struct DenoiserWorker<D: ?Sized> {
     denoiser: Box<D>,
 }
@@ -370,6 +386,12 @@ struct SpecCache {
     alphas: Vec<f64>,
     timesteps: Vec<u64>,
     spec: Option<ChainSpec>,
+    /// The job's chain rows (chain_count × x_dim) while they are denoised: the chains iterate in
+    /// this private buffer and are copied into the loaned reply once at the end. Measured: with
+    /// the chains iterating in the loaned reply itself, the worker's denoise stage was ~30 %
+    /// slower than the same chains in-process (paper setting, 1 worker vs 1 thread: 484 vs 376
+    /// ms per plan; 379 ms with this buffer) with the same instruction profile.
+    rows: Vec<f32>,
 }
 
 impl<D: Denoiser + ?Sized> DenoiserWorker<D> {
@@ -403,6 +425,7 @@ impl<D: Denoiser + ?Sized> DenoiserWorker<D> {
             alphas: Vec::new(),
             timesteps: Vec::new(),
             spec: None,
+            rows: Vec::new(),
         };
         let max = args.max_request_bytes;
         info!(
@@ -585,17 +608,12 @@ impl<D: Denoiser + ?Sized> DenoiserWorker<D> {
         let mut resp = req
             .loan_slice(rows.count * xd)
             .map_err(ipc_err("loan x̂0 reply"))?;
-        // The chains write their clean candidates straight into shared memory.
-        match run_chain_rows(
-            &*self.denoiser,
-            spec,
-            &rows,
-            x_start,
-            cond,
-            resp.payload_mut(),
-            scratch,
-        ) {
+        let work = &mut cache.rows;
+        work.clear();
+        work.resize(rows.count * xd, 0.0);
+        match run_chain_rows(&*self.denoiser, spec, &rows, x_start, cond, work, scratch) {
             Ok(()) => {
+                resp.payload_mut().copy_from_slice(work);
                 resp.user_header_mut().job_id = h.job_id;
                 resp.send().map_err(ipc_err("send x̂0 rows"))
             }

@@ -3,12 +3,12 @@
 //! Same sampler code as in-process, same [`ChainJob`](jm2d_shared::ChainJob)s, so the same plan.
 
 use std::sync::Arc;
-use std::sync::mpsc::{self, RecvTimeoutError, Sender};
+use std::sync::mpsc::{self, RecvTimeoutError, Sender, TryRecvError};
 use std::time::{Duration, Instant};
 
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
-use jm2d_client::ipc::{EVENT_WAKE, fnv1a};
+use jm2d_client::ipc::{EVENT_WAKE, SpinPoll, fnv1a};
 use jm2d_shared::backend::{StepBackend, StepInput};
 use jm2d_shared::chain::ChainSpec;
 use jm2d_shared::{NoiseSchedule, SampleError};
@@ -37,6 +37,8 @@ pub enum BackendError {
 pub struct DispatchLink {
     pub tx: Sender<ToDispatcher>,
     pub wake: Notifier<ipc::Service>,
+    /// Polling for a work's outcome before blocking on it.
+    pub spin: SpinPoll,
 }
 
 impl std::fmt::Debug for DispatchLink {
@@ -129,14 +131,21 @@ impl<'a> ServiceBackend<'a> {
         let (tx, rx) = mpsc::channel();
         let start = Instant::now();
         self.link.send(make(tx)).map_err(backend_err)?;
-        let outcome = match self.deadline {
-            Some(d) => rx
+        // A step's outcome is often due within the poll window: wait for it awake.
+        let early = self.link.spin.until(|| match rx.try_recv() {
+            Ok(o) => Ok(Some(o)),
+            Err(TryRecvError::Empty) => Ok(None),
+            Err(TryRecvError::Disconnected) => Err(backend_err(BackendError::Disconnected)),
+        })?;
+        let outcome = match (early, self.deadline) {
+            (Some(o), _) => o,
+            (None, Some(d)) => rx
                 .recv_timeout(d.saturating_duration_since(Instant::now()))
                 .map_err(|e| match e {
                     RecvTimeoutError::Timeout => backend_err(BackendError::Deadline),
                     RecvTimeoutError::Disconnected => backend_err(BackendError::Disconnected),
                 })?,
-            None => rx
+            (None, None) => rx
                 .recv()
                 .map_err(|_| backend_err(BackendError::Disconnected))?,
         };

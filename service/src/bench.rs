@@ -65,6 +65,10 @@ pub struct BenchArgs {
     /// Round trips per payload size of the IPC sweep (0: skip the sweep).
     #[arg(long, default_value_t = 500)]
     pub ipc_rounds: usize,
+    /// The service's `poll_spin_us` (µs polled before a blocking wait, 0: none) for the service
+    /// path and the IPC sweep.
+    #[arg(long, default_value_t = jm2d_client::ipc::SpinPoll::DEFAULT_US)]
+    pub poll_spin_us: u64,
 }
 
 /// One plan thread count of the in-process path.
@@ -138,6 +142,8 @@ pub struct BenchRow {
 pub struct BenchReport {
     pub rows: Vec<BenchRow>,
     pub ipc: Vec<IpcRow>,
+    /// The poll window of the service path and the IPC sweep (µs; 0 = blocking waits only).
+    pub poll_spin_us: u64,
 }
 
 /// FLOP/s of a 128 × 256 × 256 f32 GEMM (`Par::Seq`) run on `threads` threads at once for `min`.
@@ -266,11 +272,20 @@ pub fn run_bench(args: &BenchArgs) -> anyhow::Result<()> {
     let _ = std::fs::remove_file(&model_path);
     let rows = result?;
     let ipc = if args.ipc_rounds > 0 {
-        sweep(&std::env::current_exe()?, &SWEEP_BYTES, args.ipc_rounds)?
+        sweep(
+            &std::env::current_exe()?,
+            &SWEEP_BYTES,
+            args.ipc_rounds,
+            jm2d_client::ipc::SpinPoll::from_micros(args.poll_spin_us),
+        )?
     } else {
         Vec::new()
     };
-    let report = BenchReport { rows, ipc };
+    let report = BenchReport {
+        rows,
+        ipc,
+        poll_spin_us: args.poll_spin_us,
+    };
     if args.json {
         println!("{}", serde_json::to_string(&report)?);
     } else {
@@ -437,6 +452,7 @@ fn bench_settings(
                 workers: evaluators,
                 command: vec!["{exe}".into(), "demo-evaluator".into()],
             },
+            poll_spin_us: args.poll_spin_us,
             ..ServiceConfig::default()
         };
         let service = ServiceProcess::spawn(&exe, &svc_cfg, Duration::from_secs(60))?;

@@ -65,6 +65,9 @@ pub enum Command {
         /// The bench's private service name.
         #[arg(long)]
         service_name: String,
+        /// Poll window after a job (µs), as a worker's `--poll-spin-us`.
+        #[arg(long, default_value_t = jm2d_client::ipc::SpinPoll::DEFAULT_US)]
+        poll_spin_us: u64,
     },
 }
 
@@ -107,7 +110,13 @@ where
             print_stdout(&status_text(&s, json)?)?;
         }
         Command::Bench(args) => run_bench(&args)?,
-        Command::IpcEcho { service_name } => crate::ipc_bench::echo_worker(&service_name)?,
+        Command::IpcEcho {
+            service_name,
+            poll_spin_us,
+        } => crate::ipc_bench::echo_worker(
+            &service_name,
+            jm2d_client::ipc::SpinPoll::from_micros(poll_spin_us),
+        )?,
     }
     Ok(())
 }

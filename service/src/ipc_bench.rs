@@ -15,8 +15,8 @@ use hdrhistogram::Histogram;
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 use jm2d_client::ipc::{
-    EVENT_SHUTDOWN, EVENT_WAKE, IpcError, Names, PairJobHeader, event_create, event_open, ipc_err,
-    pair_service, worker_event_id,
+    EVENT_SHUTDOWN, EVENT_WAKE, IpcError, Names, PairJobHeader, SpinPoll, event_create, event_open,
+    ipc_err, pair_service, worker_event_id,
 };
 use serde::Serialize;
 use thiserror::Error;
@@ -57,7 +57,7 @@ pub const SWEEP_BYTES: [usize; 6] = [64, 1 << 10, 16 << 10, 256 << 10, 1 << 20, 
 
 /// The echo worker: answers every job on evaluator slot 0 of `service_name` with an empty reply
 /// carrying the job id, until the shutdown event, a signal, or its parent is gone.
-pub fn echo_worker(service_name: &str) -> Result<(), IpcBenchError> {
+pub fn echo_worker(service_name: &str, spin: SpinPoll) -> Result<(), IpcBenchError> {
     let names = Names::new(service_name);
     let node = NodeBuilder::new()
         .create::<ipc::Service>()
@@ -105,17 +105,27 @@ pub fn echo_worker(service_name: &str) -> Result<(), IpcBenchError> {
         let mut stop = false;
         wake.try_wait(|e| stop |= e.id.as_value() == EVENT_SHUTDOWN)
             .map_err(ipc_err("read wake events"))?;
-        let mut served = 0;
-        while let Some(req) = server.receive().map_err(ipc_err("receive job"))? {
-            let job_id = req.user_header().job_id;
-            let mut resp = req.loan_slice(0).map_err(ipc_err("loan reply"))?;
-            resp.user_header_mut().job_id = job_id;
-            resp.send().map_err(ipc_err("send reply"))?;
-            served += 1;
-        }
-        if served > 0 {
-            done.notify_with_custom_event_id(id)
-                .map_err(ipc_err("notify done"))?;
+        let serve = || -> Result<usize, IpcBenchError> {
+            let mut served = 0;
+            while let Some(req) = server.receive().map_err(ipc_err("receive job"))? {
+                let job_id = req.user_header().job_id;
+                let mut resp = req.loan_slice(0).map_err(ipc_err("loan reply"))?;
+                resp.user_header_mut().job_id = job_id;
+                resp.send().map_err(ipc_err("send reply"))?;
+                served += 1;
+            }
+            if served > 0 {
+                done.notify_with_custom_event_id(id)
+                    .map_err(ipc_err("notify done"))?;
+            }
+            Ok(served)
+        };
+        // As a real worker: after a job, poll for the next one before sleeping.
+        if serve()? > 0 {
+            while spin
+                .until(|| serve().map(|n| (n > 0).then_some(())))?
+                .is_some()
+            {}
         }
         if stop || std::os::unix::process::parent_id() != parent {
             return Ok(());
@@ -136,7 +146,12 @@ impl Drop for EchoChild {
 }
 
 /// Runs the sweep: `rounds` round trips (after 20 warm-up ones) per size in `sizes`.
-pub fn sweep(exe: &Path, sizes: &[usize], rounds: usize) -> Result<Vec<IpcRow>, IpcBenchError> {
+pub fn sweep(
+    exe: &Path,
+    sizes: &[usize],
+    rounds: usize,
+    spin: SpinPoll,
+) -> Result<Vec<IpcRow>, IpcBenchError> {
     let service_name = format!("ipc-bench-{}", std::process::id());
     let names = Names::new(&service_name);
     let node = NodeBuilder::new()
@@ -167,6 +182,7 @@ pub fn sweep(exe: &Path, sizes: &[usize], rounds: usize) -> Result<Vec<IpcRow>, 
     let program = exe.display().to_string();
     let child = Command::new(exe)
         .args(["ipc-echo", "--service-name", &service_name])
+        .args(["--poll-spin-us", &spin.window().as_micros().to_string()])
         .stdin(Stdio::null())
         .spawn()
         .map_err(|source| IpcBenchError::Spawn {
@@ -223,11 +239,16 @@ pub fn sweep(exe: &Path, sizes: &[usize], rounds: usize) -> Result<Vec<IpcRow>, 
             let pending = req.send().map_err(ipc_err("send request"))?;
             wake.notify_with_custom_event_id(EventId::new(EVENT_WAKE))
                 .map_err(ipc_err("wake echo worker"))?;
-            let reply = loop {
-                if let Some(r) = pending.receive().map_err(ipc_err("receive reply"))? {
-                    break r;
-                }
-                wait_event(Duration::from_secs(10))?;
+            // As the dispatcher: poll for the reply before sleeping on the done event.
+            let early = spin.until(|| pending.receive().map_err(ipc_err("receive reply")))?;
+            let reply = match early {
+                Some(r) => r,
+                None => loop {
+                    if let Some(r) = pending.receive().map_err(ipc_err("receive reply"))? {
+                        break r;
+                    }
+                    wait_event(Duration::from_secs(10))?;
+                },
             };
             let t2 = Instant::now();
             if reply.user_header().job_id != job_id {

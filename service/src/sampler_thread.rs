@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use iceoryx2::prelude::*;
 use jm2d_client::Limits;
-use jm2d_client::ipc::{ChainLayout, IpcError, Names, PairLayout, event_open, ipc_err};
+use jm2d_client::ipc::{ChainLayout, IpcError, Names, PairLayout, SpinPoll, event_open, ipc_err};
 use jm2d_client::proto::ServiceReply;
 use jm2d_shared::{Jm2dConfig, Jm2dSampler, SampleError};
 use tracing::{info, info_span, warn};
@@ -126,6 +126,7 @@ pub fn sampler_thread(
     jobs: Arc<Mutex<Receiver<PlanJob>>>,
     tx: Sender<ToDispatcher>,
     limits: Limits,
+    spin: SpinPoll,
 ) -> Result<(), IpcError> {
     // Own node and notifier: iceoryx2 `ipc` ports are bound to their thread.
     let node = NodeBuilder::new()
@@ -137,7 +138,7 @@ pub fn sampler_thread(
         .notifier_builder()
         .create()
         .map_err(ipc_err("create sampler-thread notifier"))?;
-    let link = DispatchLink { tx, wake };
+    let link = DispatchLink { tx, wake, spin };
     loop {
         let job = {
             let Ok(rx) = jobs.lock() else {

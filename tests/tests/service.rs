@@ -4,6 +4,7 @@
 use std::process::Command;
 use std::time::{Duration, Instant};
 
+use jm2d_client::ipc::SpinPoll;
 use jm2d_client::{Client, ClientError, PlanOrder};
 use jm2d_shared::{Jm2dConfig, Plan, PlanRequest};
 use jm2d_tests::{alive, services_of, start, test_config, test_context, unique_name};
@@ -400,15 +401,19 @@ fn the_status_reports_where_the_plans_time_went() {
 #[test]
 fn the_ipc_sweep_measures_every_payload_size_through_an_echo_worker() {
     let sizes = [64usize, 4 << 20];
-    let rows = jm2d_service::ipc_bench::sweep(std::path::Path::new(SERVICE), &sizes, 30).unwrap();
-    assert_eq!(rows.len(), 2);
-    for (r, bytes) in rows.iter().zip(sizes) {
-        assert_eq!(r.payload_bytes, bytes);
-        assert_eq!(r.round_trips, 30);
-        assert!(r.p50_us > 0.0 && r.p99_us >= r.p50_us, "{r:?}");
+    // With the default poll window and with blocking waits only: both paths must deliver.
+    for spin in [SpinPoll::default(), SpinPoll::from_micros(0)] {
+        let exe = std::path::Path::new(SERVICE);
+        let rows = jm2d_service::ipc_bench::sweep(exe, &sizes, 30, spin).unwrap();
+        assert_eq!(rows.len(), 2);
+        for (r, bytes) in rows.iter().zip(sizes) {
+            assert_eq!(r.payload_bytes, bytes);
+            assert_eq!(r.round_trips, 30);
+            assert!(r.p50_us > 0.0 && r.p99_us >= r.p50_us, "{r:?}");
+        }
+        // Writing 4 MiB costs more than writing 64 B (the fill is measured apart from the trip).
+        assert!(rows[1].fill_p50_us > rows[0].fill_p50_us, "{rows:?}");
     }
-    // Writing 4 MiB costs more than writing 64 B (the fill is measured apart from the trip).
-    assert!(rows[1].fill_p50_us > rows[0].fill_p50_us, "{rows:?}");
 }
 
 #[test]

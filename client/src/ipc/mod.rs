@@ -13,6 +13,7 @@
 mod headers;
 mod layout;
 mod services;
+mod spin;
 
 pub use headers::{
     ChainJobHeader, EstimatorCode, JobKind, MSG_CAP, PairJobHeader, ReplyHeader, ReplyStatus,
@@ -24,3 +25,4 @@ pub use services::{
     IpcErrorKind, Names, PairClient, PairServer, PairService, PlanClient, PlanServer, PlanService,
     chain_service, event_create, event_open, ipc_err, pair_service, plan_service, worker_event_id,
 };
+pub use spin::SpinPoll;

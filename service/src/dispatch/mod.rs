@@ -20,11 +20,14 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use iceoryx2::active_request::ActiveRequest;
 use iceoryx2::node::Node;
+use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::*;
 use iceoryx2::service::header::payload_header::PayloadHeader;
 use iceoryx2::waitset::WaitSetRunResult;
 use jm2d_client::ServiceConfig;
-use jm2d_client::ipc::{ChainJobHeader, IpcError, Names, PairJobHeader, RequestTag, ipc_err};
+use jm2d_client::ipc::{
+    ChainJobHeader, IpcError, Names, PairJobHeader, RequestTag, SpinPoll, ipc_err,
+};
 use jm2d_client::proto::{
     ClientMessage, InFlightStatus, PlanOrder, ServiceReply, StageTotals, StatusReport, decode,
     encode,
@@ -191,6 +194,8 @@ pub struct Dispatcher {
     redispatched: u64,
     stages: StageTotals,
     shutdown: bool,
+    /// Polling for the next event while a plan is being sampled.
+    spin: SpinPoll,
     last_supervise: Instant,
     /// When the node list was last read for [`Dispatcher::cancel_abandoned`].
     last_liveness: Instant,
@@ -226,16 +231,17 @@ pub fn serve(cfg: ServiceConfig) -> Result<(), ServeError> {
     let job_rx = Arc::new(Mutex::new(job_rx));
     let mut threads = Vec::new();
     for t in 0..cfg.max_in_flight {
-        let (names, jobs, tx, limits) = (
+        let (names, jobs, tx, limits, spin) = (
             names.clone(),
             job_rx.clone(),
             tx.clone(),
             cfg.limits.clone(),
+            SpinPoll::from_micros(cfg.poll_spin_us),
         );
         let h = std::thread::Builder::new()
             .name(format!("jm2d-sampler-{t}"))
             .spawn(move || {
-                if let Err(e) = sampler_thread(t, names, jobs, tx, limits) {
+                if let Err(e) = sampler_thread(t, names, jobs, tx, limits, spin) {
                     error!(thread = t, "sampler thread failed: {e}");
                 }
             })
@@ -244,10 +250,12 @@ pub fn serve(cfg: ServiceConfig) -> Result<(), ServeError> {
     }
     drop(tx);
 
+    let cfg_spin = cfg.poll_spin_us;
     let spawn_env = SpawnEnv {
         exe: std::env::current_exe().unwrap_or_else(|_| PathBuf::from("jm2d-service")),
         service_name: cfg.service_name.clone(),
         max_request_bytes: cfg.limits.max_request_bytes,
+        poll_spin_us: cfg.poll_spin_us,
     };
     let mut disp = Dispatcher {
         cfg,
@@ -271,6 +279,7 @@ pub fn serve(cfg: ServiceConfig) -> Result<(), ServeError> {
         redispatched: 0,
         stages: StageTotals::default(),
         shutdown: false,
+        spin: SpinPoll::from_micros(cfg_spin),
         last_supervise: Instant::now(),
         last_liveness: Instant::now(),
     };
@@ -308,6 +317,11 @@ pub fn serve(cfg: ServiceConfig) -> Result<(), ServeError> {
         if let Err(e) = disp.turn(&ids) {
             break Err(e.into());
         }
+        // While work is in flight the next event (a worker's reply, a sampler thread's next
+        // step) is usually due soon: poll for it awake before sleeping again (see `SpinPoll`).
+        if let Err(e) = disp.poll_while_busy(&listener, &mut ids) {
+            break Err(e.into());
+        }
         if disp.shutdown {
             info!("shutdown requested by a client");
             break Ok(());
@@ -339,6 +353,34 @@ impl Dispatcher {
     }
 
     /// One turn of the event loop.
+    /// Handles events as they come while a plan is being sampled, polling for up to the
+    /// `poll_spin_us` window after the last one; returns when idle or the window passes.
+    fn poll_while_busy(
+        &mut self,
+        listener: &Listener<ipc::Service>,
+        ids: &mut Vec<usize>,
+    ) -> Result<(), IpcError> {
+        // `held`: requests not answered yet (between two steps of a plan no work is in flight,
+        // but the sampler thread's next step is due within microseconds).
+        while !self.works.is_empty() || !self.held.is_empty() {
+            let got = self.spin.until(|| {
+                ids.clear();
+                listener
+                    .try_wait(|a| ids.push(a.id.as_value()))
+                    .map_err(ipc_err("read sampler events"))?;
+                Ok::<_, IpcError>((!ids.is_empty()).then_some(()))
+            })?;
+            if got.is_none() {
+                break;
+            }
+            self.turn(ids)?;
+            if self.shutdown {
+                break;
+            }
+        }
+        Ok(())
+    }
+
     fn turn(&mut self, ids: &[usize]) -> Result<(), IpcError> {
         self.mark_ready(ids);
         self.receive_plans()?;

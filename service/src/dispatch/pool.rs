@@ -157,6 +157,7 @@ pub struct SpawnSpec<'a> {
     pub exe: &'a Path,
     pub service_name: &'a str,
     pub max_request_bytes: usize,
+    pub poll_spin_us: u64,
 }
 
 impl<H: std::fmt::Debug + ZeroCopySend, T: std::fmt::Debug + ZeroCopySend + 'static> Slot<H, T> {
@@ -178,6 +179,8 @@ impl<H: std::fmt::Debug + ZeroCopySend, T: std::fmt::Debug + ZeroCopySend + 'sta
             .arg(self.event_id.to_string())
             .arg("--max-request-bytes")
             .arg(spec.max_request_bytes.to_string())
+            .arg("--poll-spin-us")
+            .arg(spec.poll_spin_us.to_string())
             .stdin(Stdio::null())
             .stderr(Stdio::piped())
             // Own process group: a Ctrl-C in the terminal reaches the sampler only, which then
@@ -260,6 +263,7 @@ pub struct SpawnEnv {
     pub exe: std::path::PathBuf,
     pub service_name: String,
     pub max_request_bytes: usize,
+    pub poll_spin_us: u64,
 }
 
 /// A task whose worker died while running it.
@@ -313,6 +317,7 @@ impl<H: std::fmt::Debug + ZeroCopySend, T: std::fmt::Debug + ZeroCopySend + 'sta
             exe: &env.exe,
             service_name: &env.service_name,
             max_request_bytes: env.max_request_bytes,
+            poll_spin_us: env.poll_spin_us,
         };
         for s in &mut self.slots {
             s.spawn(&spec);
@@ -326,6 +331,7 @@ impl<H: std::fmt::Debug + ZeroCopySend, T: std::fmt::Debug + ZeroCopySend + 'sta
             exe: &env.exe,
             service_name: &env.service_name,
             max_request_bytes: env.max_request_bytes,
+            poll_spin_us: env.poll_spin_us,
         };
         for s in &mut self.slots {
             if let SlotState::Down { since } = s.state
