@@ -1,14 +1,15 @@
 //! `jm2d-service bench`: plan latency in-process (`Jm2dSampler<InProcessBackend>` on rayon pools
 //! of 1 … T threads, the best one reported) against through the service (default pools: one
 //! denoiser per core, one evaluator per two cores, unless `--denoisers`/`--evaluators` say
-//! otherwise), measured side by side in one run on the same requests, plans compared bitwise.
+//! otherwise), measured side by side in one run on the same requests — alternating plan by plan, so
+//! that noise from the host hits both paths alike —, plans compared bitwise.
 //! The potential is the built-in demo potential; the model an exact GMM denoiser over R^x_dim or
 //! `--model` (e.g. the shipped maze planner).
 //!
 //! Each row also carries the in-process plan's share of the same-run GEMM throughput
 //! (`gemm_share`: planner rows × FLOPs per row / plan time, over the rate of a 128 × 256 × 256
 //! f32 GEMM — the maze MLP's hidden-layer shape at batch 128 — run on the same number of threads
-//! in the same run), the service's stage breakdown of a plan, and the report an IPC sweep (one
+//! in 15 ms bursts between the measured plans), the service's stage breakdown of a plan, and the report an IPC sweep (one
 //! job round trip per payload size, [`crate::ipc_bench`]).
 
 use std::path::PathBuf;
@@ -36,7 +37,9 @@ pub struct BenchArgs {
     /// Print the result as JSON (`{"rows": [...], "ipc": [...]}`) on stdout instead of tables.
     #[arg(long)]
     pub json: bool,
-    /// Plans measured per setting and path (after 3 warm-up plans).
+    /// Plans measured per setting in the alternating phase (best in-process thread count vs the
+    /// service, after 3 warm-up plans); every thread count's calibration block runs a third of
+    /// them (at least 3).
     #[arg(long, default_value_t = 30)]
     pub plans: usize,
     /// Denoiser worker processes D (default: one per core).
@@ -113,10 +116,12 @@ pub struct BenchRow {
     pub n_chains: usize,
     pub n_k: usize,
     pub chain_block: usize,
-    /// p50 of the best in-process thread count.
+    /// p50 of the best in-process thread count, measured alternating with the service.
     pub inproc_ms_p50: f64,
     pub inproc_ms_p99: f64,
+    /// The thread count with the lowest calibration p50.
     pub inproc_best_threads: usize,
+    /// Every thread count's calibration block (run before the alternating phase).
     pub inproc: Vec<ThreadsRow>,
     pub denoisers: usize,
     pub evaluators: usize,
@@ -146,13 +151,15 @@ pub struct BenchReport {
     pub poll_spin_us: u64,
 }
 
-/// FLOP/s of a 128 × 256 × 256 f32 GEMM (`Par::Seq`) run on `threads` threads at once for `min`.
-fn gemm_rate(threads: usize, min: Duration) -> anyhow::Result<f64> {
+/// Length of one GEMM burst of a measuring round.
+const GEMM_BURST: Duration = Duration::from_millis(15);
+
+/// A 128 × 256 × 256 f32 GEMM (`Par::Seq`) run on every thread of `pool` at once for at least
+/// `min`: (FLOP done, seconds taken), summed over the threads (FLOP) and averaged (seconds). The
+/// pool is the in-process plan's own (its threads already spread over the cores: a fresh pool's
+/// threads can share one core for the first milliseconds).
+fn gemm_burst(pool: &rayon::ThreadPool, min: Duration) -> (f64, f64) {
     let (m, k, n) = (128usize, 256usize, 256usize);
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(threads)
-        .build()
-        .context("rayon pool")?;
     let calls: Vec<(u64, f64)> = pool.broadcast(|_| {
         let a: Vec<f32> = (0..m * k)
             .map(|i| ((i % 89) as f32 - 44.0) * 1e-2)
@@ -179,7 +186,9 @@ fn gemm_rate(threads: usize, min: Duration) -> anyhow::Result<f64> {
         (c, start.elapsed().as_secs_f64())
     });
     let flop = 2.0 * (m * k * n) as f64;
-    Ok(calls.iter().map(|(c, s)| *c as f64 * flop / s).sum())
+    let total: f64 = calls.iter().map(|(c, _)| *c as f64 * flop).sum();
+    let secs = calls.iter().map(|(_, s)| *s).sum::<f64>() / calls.len().max(1) as f64;
+    (total, secs)
 }
 
 fn gmm_model(x_dim: usize) -> GmmModelFile {
@@ -375,7 +384,6 @@ fn bench_settings(
     let potential = DemoPotential { ctx };
     let exe = std::env::current_exe()?;
     let mut rows = Vec::new();
-    let mut gemm_by_threads: Vec<Option<f64>> = vec![None; max_threads + 1];
     for &(name, steps, n, nk) in settings {
         if args.only.as_deref().is_some_and(|o| o != name) {
             continue;
@@ -392,29 +400,42 @@ fn bench_settings(
             particles: 1,
             cond: vec![0.0; cond_dim],
         };
-        // In-process, every thread count; the plans of every count must agree.
+        // First every in-process thread count runs a calibration block of plans (its row in
+        // `inproc`); then the best one and the service are measured in alternation, plan by plan
+        // (each followed by a short GEMM burst), so that a burst of noise from the host — or the
+        // other path's cache footprint — hits both paths alike. Every path must give the same
+        // plan.
         let counting = Metered::new(&*denoiser);
+        let pools = (1..=max_threads)
+            .map(|threads| {
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .context("rayon pool")
+            })
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        let mut samplers = (1..=max_threads)
+            .map(|_| {
+                let backend = InProcessBackend::new(&counting, &potential, cfg.chain_block);
+                Jm2dSampler::new(backend, cfg.clone())
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let mut reference: Vec<Plan> = Vec::new();
+        let mut planner_rows = 0u64;
         let mut inproc = Vec::new();
-        let mut best: Option<(usize, Histogram<u64>)> = None;
-        let mut inproc_plans: Vec<Plan> = Vec::new();
-        for threads in 1..=max_threads {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()
-                .context("rayon pool")?;
-            let backend = InProcessBackend::new(&counting, &potential, cfg.chain_block);
-            let mut sampler = Jm2dSampler::new(backend, cfg.clone())?;
+        let calibration = (args.plans / 3).max(3);
+        for (t, (pool, sampler)) in pools.iter().zip(samplers.iter_mut()).enumerate() {
             let mut h = Histogram::<u64>::new(3)?;
-            for i in 0..args.plans + 3 {
+            for i in 0..calibration + 3 {
                 counting.reset();
-                let t = Instant::now();
+                let start = Instant::now();
                 let plan = pool.install(|| sampler.sample(&request(i as u64)))?;
-                let us = t.elapsed().as_micros() as u64;
                 if i >= 3 {
-                    h.record(us.max(1))?;
+                    h.record((start.elapsed().as_micros() as u64).max(1))?;
                 }
-                match inproc_plans.get(i) {
-                    None => inproc_plans.push(plan),
+                planner_rows = counting.reading().rows;
+                match reference.get(i) {
+                    None => reference.push(plan),
                     Some(p) => anyhow::ensure!(
                         *p == plan,
                         "{name}: the in-process plan of seed {i} differs between thread counts"
@@ -422,19 +443,18 @@ fn bench_settings(
                 }
             }
             inproc.push(ThreadsRow {
-                threads,
+                threads: t + 1,
                 ms_p50: ms(&h, 0.5),
                 ms_p99: ms(&h, 0.99),
             });
-            if best.as_ref().is_none_or(|(_, b)| ms(&h, 0.5) < ms(b, 0.5)) {
-                best = Some((threads, h));
-            }
         }
-        let planner_rows = counting.reading().rows;
-        let Some((best_threads, best_h)) = best else {
+        let Some(best_threads) = inproc
+            .iter()
+            .min_by(|a, b| a.ms_p50.total_cmp(&b.ms_p50))
+            .map(|r| r.threads)
+        else {
             anyhow::bail!("no in-process thread count ran");
         };
-        // Through the service.
         let svc_cfg = ServiceConfig {
             service_name: format!("bench-{}-{name}", std::process::id()),
             max_in_flight: 1,
@@ -457,13 +477,21 @@ fn bench_settings(
         };
         let service = ServiceProcess::spawn(&exe, &svc_cfg, Duration::from_secs(60))?;
         let mut client = service.connect()?;
+        let (best_pool, best_sampler) = (&pools[best_threads - 1], &mut samplers[best_threads - 1]);
+        let mut best_h = Histogram::<u64>::new(3)?;
         let mut via = Histogram::<u64>::new(3)?;
-        let mut identical = 0usize;
+        // (FLOP, seconds) of the GEMM bursts on `best_threads` threads.
+        let mut gemm_run = (0.0f64, 0.0f64);
+        let (mut identical, mut compared) = (0usize, 0usize);
         let mut before = StageTotals::default();
-        for (i, r) in inproc_plans.iter().enumerate() {
+        for i in 0..args.plans + 3 {
+            let measured = i >= 3;
             if i == 3 {
                 before = client.status(Duration::from_secs(10))?.stages;
             }
+            let start = Instant::now();
+            let local = best_pool.install(|| best_sampler.sample(&request(i as u64)))?;
+            let local_us = start.elapsed().as_micros() as u64;
             let order = PlanOrder {
                 request: request(i as u64),
                 config: None,
@@ -471,31 +499,31 @@ fn bench_settings(
                 context: ctx_bytes.clone(),
                 deadline_unix_ms: None,
             };
-            let t = Instant::now();
+            let start = Instant::now();
             let plan = client.plan(order, Instant::now() + Duration::from_secs(600))?;
-            let us = t.elapsed().as_micros() as u64;
-            if i >= 3 {
-                via.record(us.max(1))?;
+            let service_us = start.elapsed().as_micros() as u64;
+            if measured {
+                best_h.record(local_us.max(1))?;
+                via.record(service_us.max(1))?;
+                let (flop, secs) = gemm_burst(best_pool, GEMM_BURST);
+                gemm_run.0 += flop;
+                gemm_run.1 += secs;
             }
-            identical += (*r == plan) as usize;
+            if let Some(r) = reference.get(i) {
+                anyhow::ensure!(*r == local, "{name}: in-process plan of seed {i} changed");
+            }
+            compared += 1;
+            identical += (local == plan) as usize;
         }
         let after = client.status(Duration::from_secs(10))?.stages;
         drop(client);
         drop(service);
-        let gemm_flops = match gemm_by_threads[best_threads] {
-            Some(g) => g,
-            None => {
-                let g = gemm_rate(best_threads, Duration::from_millis(500))?;
-                gemm_by_threads[best_threads] = Some(g);
-                g
-            }
-        };
+        let gemm_flops = gemm_run.0 / gemm_run.1.max(1e-9);
         let (ip50, sp50) = (ms(&best_h, 0.5), ms(&via, 0.5));
         let plan_flop = flops_per_row.map(|f| f * planner_rows as f64);
         eprintln!(
             "{name}: I={steps} N={n} N_K={nk}, {} plans; in-process best T={best_threads}; service D={denoisers} E={evaluators}; {identical}/{} bitwise identical",
-            args.plans,
-            inproc_plans.len()
+            args.plans, compared
         );
         rows.push(BenchRow {
             setting: name.to_string(),
@@ -513,7 +541,7 @@ fn bench_settings(
             service_ms_p99: ms(&via, 0.99),
             ratio_p50: sp50 / ip50,
             identical,
-            compared: inproc_plans.len(),
+            compared,
             planner_rows,
             plan_gflop: plan_flop.map(|f| f / 1e9),
             gemm_gflops: gemm_flops / 1e9,

@@ -473,3 +473,39 @@ fn a_second_service_of_the_same_name_is_refused_by_name() {
         in_process(2, 1, &cfg)
     );
 }
+
+#[test]
+fn the_bench_compares_both_paths_in_alternation_and_reports_every_field() {
+    let model = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/maze.safetensors");
+    let out = Command::new(SERVICE)
+        .args(["bench", "--json", "--only", "small", "--plans", "3"])
+        .args(["--ipc-rounds", "5", "--model", model])
+        .env("JM2D_LOG", "error")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let rows = v["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 1, "{v}");
+    let r = &rows[0];
+    assert_eq!(r["setting"], "small");
+    // 3 measured + 3 warm-up plans through both paths, all bitwise identical.
+    assert_eq!(
+        (r["compared"].as_u64(), r["identical"].as_u64()),
+        (Some(6), Some(6))
+    );
+    let threads = r["inproc_best_threads"].as_u64().unwrap();
+    assert!(threads >= 1 && r["inproc"].as_array().unwrap().len() as u64 >= threads);
+    let ratio = r["ratio_p50"].as_f64().unwrap();
+    let share = r["gemm_share"].as_f64().unwrap();
+    assert!(ratio > 0.0 && share > 0.0 && share < 5.0, "{r}");
+    assert!(r["stages"]["total_ms"].as_f64().unwrap() > 0.0, "{r}");
+    let ipc = v["ipc"].as_array().unwrap();
+    assert_eq!(ipc.len(), 6, "{v}");
+    assert!(ipc.iter().all(|row| row["p50_us"].as_f64().unwrap() > 0.0));
+    assert_eq!(v["poll_spin_us"].as_u64(), Some(2000));
+}
