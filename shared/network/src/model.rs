@@ -30,6 +30,8 @@ struct Workspace {
     temb: Vec<f32>,
     /// b_in + W_in[:, temb]·temb(τ): the input bias with the (row-independent) timestep folded in.
     bias_in: Vec<f32>,
+    /// A one-row block as a pair of rows: x (2 × x_dim), cond (2 × cond_dim), ε (2 × x_dim).
+    pair: Vec<f32>,
 }
 
 impl Workspace {
@@ -41,6 +43,56 @@ impl Workspace {
             u: vec![0.0; n],
             temb: vec![0.0; arch.time_embed_dim],
             bias_in: vec![0.0; arch.hidden],
+            pair: Vec::new(),
+        }
+    }
+}
+
+/// The serving copies of the weight matrices, transposed to in × out row-major (the trainer and
+/// the file keep PyTorch's out × in). Why: faer multiplies a row-major in × out right operand
+/// as it is, but repacks an out × in one on every call. Measured at hidden 256 (one thread,
+/// rows × 256 · 256 × 256): 64-row blocks 119 → 140 GFLOP/s, 16-row blocks 82 → 113, 128 rows
+/// unchanged (136).
+#[derive(Debug, Clone)]
+struct ServingWeights {
+    /// W_in's x columns, x_dim × hidden.
+    input_x: Vec<f32>,
+    /// W_in's cond columns, cond_dim × hidden.
+    input_cond: Vec<f32>,
+    /// (fc1ᵀ, fc2ᵀ) of every residual block, hidden × hidden each.
+    blocks: Vec<(Vec<f32>, Vec<f32>)>,
+    /// W_outᵀ, hidden × x_dim.
+    output: Vec<f32>,
+}
+
+/// Columns `first .. first + count` of the row-major `out × inp` matrix `w`, transposed:
+/// `count × out` row-major.
+fn transposed_columns(w: &[f32], out: usize, inp: usize, first: usize, count: usize) -> Vec<f32> {
+    let mut t = vec![0.0; count * out];
+    for o in 0..out {
+        for i in 0..count {
+            t[i * out + o] = w[o * inp + first + i];
+        }
+    }
+    t
+}
+
+impl ServingWeights {
+    fn new(arch: &Architecture, weights: &Weights) -> Self {
+        let (hd, xd, cd) = (arch.hidden, arch.x_dim, arch.cond_dim);
+        let input = weights.input();
+        let whole =
+            |l: &crate::weights::Linear| transposed_columns(&l.weight, l.out, l.inp, 0, l.inp);
+        Self {
+            input_x: transposed_columns(&input.weight, hd, arch.in_dim(), 0, xd),
+            input_cond: transposed_columns(&input.weight, hd, arch.in_dim(), xd, cd),
+            blocks: (0..arch.blocks)
+                .map(|b| {
+                    let (fc1, fc2) = weights.block(b);
+                    (whole(fc1), whole(fc2))
+                })
+                .collect(),
+            output: whole(weights.output()),
         }
     }
 }
@@ -54,6 +106,8 @@ impl Workspace {
 pub struct MlpDenoiser {
     arch: Architecture,
     weights: Weights,
+    /// `weights` transposed for the serving forward (see [`ServingWeights`]).
+    serving: ServingWeights,
     norm: Normalization,
     schedule: NoiseSchedule,
     /// Free workspaces (steady-state calls do not allocate).
@@ -119,9 +173,11 @@ impl MlpDenoiser {
                 }
             }
         }
+        let serving = ServingWeights::new(&arch, &weights);
         Ok(Self {
             arch,
             weights,
+            serving,
             norm,
             schedule,
             pool: ScratchPool::default(),
@@ -175,38 +231,38 @@ impl MlpDenoiser {
         let rows = x.len() / xd;
         let n = rows * hd;
         let (h, act, u) = (&mut ws.h[..n], &mut ws.a[..n], &mut ws.u[..n]);
-        let w_in = rm(&self.weights.input().weight, hd, a.in_dim());
+        let w = &self.serving;
         // h = x·W_in[:, x]ᵀ + cond·W_in[:, cond]ᵀ + bias_in; act = σ(h) (σ: SiLU or Mish).
         gemm(
             rm_mut(h, rows, hd),
             false,
             rm(x, rows, xd),
-            w_in.subcols(0, xd).transpose(),
+            rm(&w.input_x, xd, hd),
         );
         if cd > 0 {
             gemm(
                 rm_mut(h, rows, hd),
                 true,
                 rm(cond, rows, cd),
-                w_in.subcols(xd, cd).transpose(),
+                rm(&w.input_cond, cd, hd),
             );
         }
         bias_act_split(h, &ws.bias_in, act, a.activation);
-        for b in 0..a.blocks {
+        for (b, (fc1_t, fc2_t)) in w.blocks.iter().enumerate() {
             let (fc1, fc2) = self.weights.block(b);
             // u = σ(act·W_1ᵀ + b_1); h += u·W_2ᵀ + b_2; act = σ(h).
             gemm(
                 rm_mut(u, rows, hd),
                 false,
                 rm(act, rows, hd),
-                rm(&fc1.weight, hd, hd).transpose(),
+                rm(fc1_t, hd, hd),
             );
             bias_act(u, &fc1.bias, a.activation);
             gemm(
                 rm_mut(h, rows, hd),
                 true,
                 rm(u, rows, hd),
-                rm(&fc2.weight, hd, hd).transpose(),
+                rm(fc2_t, hd, hd),
             );
             bias_act_split(h, &fc2.bias, act, a.activation);
         }
@@ -215,7 +271,7 @@ impl MlpDenoiser {
             rm_mut(eps, rows, xd),
             false,
             rm(act, rows, hd),
-            rm(&out.weight, xd, hd).transpose(),
+            rm(&w.output, hd, xd),
         );
         add_bias(eps, &out.bias);
     }
@@ -280,12 +336,32 @@ impl Denoiser for MlpDenoiser {
         let mut start = 0;
         while start < rows {
             let end = (start + BLOCK_ROWS).min(rows);
-            self.forward_block(
-                &mut ws,
-                &x[start * xd..end * xd],
-                &cond[start * cd..end * cd],
-                &mut eps[start * xd..end * xd],
-            );
+            if end - start == 1 {
+                // faer multiplies a single row by a different kernel (another summation
+                // order): the row goes through as a pair with a copy of itself, so that its
+                // result is bitwise the one it gets inside any larger block.
+                let mut pair = std::mem::take(&mut ws.pair);
+                pair.clear();
+                for _ in 0..2 {
+                    pair.extend_from_slice(&x[start * xd..end * xd]);
+                }
+                for _ in 0..2 {
+                    pair.extend_from_slice(&cond[start * cd..end * cd]);
+                }
+                pair.resize(4 * xd + 2 * cd, 0.0);
+                let (px, rest) = pair.split_at_mut(2 * xd);
+                let (pc, pe) = rest.split_at_mut(2 * cd);
+                self.forward_block(&mut ws, px, pc, pe);
+                eps[start * xd..end * xd].copy_from_slice(&pe[..xd]);
+                ws.pair = pair;
+            } else {
+                self.forward_block(
+                    &mut ws,
+                    &x[start * xd..end * xd],
+                    &cond[start * cd..end * cd],
+                    &mut eps[start * xd..end * xd],
+                );
+            }
             start = end;
         }
         self.return_workspace(ws);

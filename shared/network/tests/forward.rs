@@ -125,3 +125,23 @@ fn normalisation_helpers_round_trip_and_check_widths() {
     }
     assert!(m.normalize_cond(&mut [0.0; 3]).is_err());
 }
+
+#[test]
+fn every_block_size_gives_a_row_bitwise_the_same_result() {
+    // The serving weights are transposed for speed; faer multiplies a single row by another
+    // kernel, which the forward routes around. Seen failing for n = 1 without it.
+    for (xd, cd, hd) in [(2usize, 0usize, 32usize), (64, 10, 256)] {
+        let m = random_model(&arch(xd, cd, hd, 3), 3);
+        let rows = 300;
+        let x = values(rows * xd, 5);
+        let c = values(rows * cd, 6);
+        let mut all = vec![0.0f32; rows * xd];
+        m.predict_eps(level(50), &x, &c, &mut all).unwrap();
+        for n in [1usize, 2, 3, 16, 17, 64, 257] {
+            let mut part = vec![0.0f32; n * xd];
+            m.predict_eps(level(50), &x[..n * xd], &c[..n * cd], &mut part)
+                .unwrap();
+            assert!(part[..] == all[..n * xd], "x_dim {xd}: {n} rows differ");
+        }
+    }
+}
