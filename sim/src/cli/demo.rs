@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use clap::Args;
 use jm2d_maze::controller::run_episode;
-use jm2d_maze::experiment::{SeedMetrics, episode_starts};
+use jm2d_maze::experiment::{EpisodeRules, SeedMetrics, episode_starts};
 use jm2d_maze::{FilterConfig, Maze};
 use jm2d_shared::Jm2dConfig;
 use jm2d_sim::maze_service::ServiceSource;
@@ -101,7 +101,8 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
         .enumerate()
     {
         let seed = jm2d_shared::rng::derive_seed(a.seed, e as u64);
-        let r = run_episode(&mut source, &filter, start, goal, maze.max_steps, seed)?;
+        let rules = EpisodeRules::legacy(&maze);
+        let r = run_episode(&mut source, &filter, start, goal, &rules, seed)?;
         println!(
             "episode {e}: {} in {} steps, {} plans, intervention rate {:.3}{}",
             if r.safe_success() {

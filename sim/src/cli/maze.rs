@@ -21,7 +21,7 @@ pub struct MazeArgs {
 enum MazeCommand {
     /// Writes a demonstration dataset (waypoint controller with action noise, random goals).
     Demos(demos::DemosArgs),
-    /// Fig. 5: dp, rail, gibbs, jm2d over wall paddings w ∈ {0, 0.1, 0.2, 0.3}.
+    /// Fig. 5: dp, rail, gibbs, jm2d over wall paddings (large maze: the paper's protocol, w ∈ {0, 0.05, …, 0.25}).
     Eval(eval::EvalArgs),
     /// Table 1: rail and jm2d at w = 0.2 with three backup variants.
     AblationBackup(eval::AblationBackupArgs),

@@ -11,8 +11,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::backup::{Backup, BackupTracker};
 use crate::demos::{COND_DIM, condition};
-use crate::dynamics::{RADIUS, SUCCESS_RADIUS, State, step};
+use crate::dynamics::{RADIUS, State, step};
 use crate::error::MazeError;
+use crate::experiment::EpisodeRules;
 use crate::filter::{HORIZON, SafetyFilter};
 
 /// What a plan source is asked for: the planner's raw condition, the current state (the safety
@@ -67,13 +68,14 @@ impl EpisodeResult {
     }
 }
 
-/// Runs one episode from `start` (at rest, collision-free) towards `goal`.
+/// Runs one episode from `start` (at rest, collision-free) towards `goal`, for at most
+/// `rules.max_steps` env steps; success = the centre within `rules.success_radius` of `goal`.
 pub fn run_episode(
     source: &mut dyn PlanSource,
     filter: &SafetyFilter,
     start: State,
     goal: [f64; 2],
-    max_steps: usize,
+    rules: &EpisodeRules,
     seed: u64,
 ) -> Result<EpisodeResult, MazeError> {
     let _span = tracing::info_span!(
@@ -104,7 +106,7 @@ pub fn run_episode(
         rejected_plans: 0,
         trajectory: vec![start.pos],
     };
-    for t in 0..max_steps {
+    for t in 0..rules.max_steps {
         if t % exec == 0 {
             let q = PlanQuery {
                 cond: condition(&prev, &state, goal),
@@ -159,7 +161,7 @@ pub fn run_episode(
         }
         prev = state;
         state = next;
-        if (state.pos[0] - goal[0]).hypot(state.pos[1] - goal[1]) <= SUCCESS_RADIUS {
+        if (state.pos[0] - goal[0]).hypot(state.pos[1] - goal[1]) <= rules.success_radius {
             out.success = true;
             break;
         }

@@ -5,7 +5,7 @@
 use jm2d_maze::controller::{PlanQuery, PlanSource, Proposal, run_episode};
 use jm2d_maze::demos::WaypointController;
 use jm2d_maze::dynamics::step;
-use jm2d_maze::experiment::{SeedMetrics, episode_starts};
+use jm2d_maze::experiment::{EpisodeRules, SeedMetrics, episode_starts};
 use jm2d_maze::routes::near_shortest_routes;
 use jm2d_maze::{ActionScale, FilterConfig, Maze, MazeError, SafetyFilter, Walls};
 
@@ -66,8 +66,15 @@ fn expert_reaches_the_goal_through_the_harness() {
                 filtered: false,
             };
             results.push(
-                run_episode(&mut src, &filter, *s, maze.goal(), maze.max_steps, e as u64)
-                    .expect("episode"),
+                run_episode(
+                    &mut src,
+                    &filter,
+                    *s,
+                    maze.goal(),
+                    &EpisodeRules::legacy(&maze),
+                    e as u64,
+                )
+                .expect("episode"),
             );
         }
         let m = SeedMetrics::of(&results, maze.max_steps);

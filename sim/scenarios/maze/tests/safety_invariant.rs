@@ -4,6 +4,7 @@
 
 use jm2d_maze::controller::run_episode;
 use jm2d_maze::dynamics::State;
+use jm2d_maze::experiment::EpisodeRules;
 use jm2d_maze::methods::{InProcessSource, Method, PlannerModel};
 use jm2d_maze::{
     ActionScale, Affine, BackupVariant, FilterConfig, Maze, PlanLayout, SafetyFilter, Walls,
@@ -109,7 +110,10 @@ fn filtered_methods_never_collide() {
                         &filter,
                         start,
                         maze.goal(),
-                        120,
+                        &EpisodeRules {
+                            max_steps: 120,
+                            ..EpisodeRules::legacy(&maze)
+                        },
                         (pi * 10 + vi) as u64,
                     )
                     .expect("episode");
@@ -149,9 +153,19 @@ fn filtered_methods_never_collide() {
     let hits = starts
         .iter()
         .filter(|s| {
-            run_episode(&mut dp, &filter, State::at_rest(**s), maze.goal(), 300, 1)
-                .expect("episode")
-                .collided
+            run_episode(
+                &mut dp,
+                &filter,
+                State::at_rest(**s),
+                maze.goal(),
+                &EpisodeRules {
+                    max_steps: 300,
+                    ..EpisodeRules::legacy(&maze)
+                },
+                1,
+            )
+            .expect("episode")
+            .collided
         })
         .count();
     assert!(

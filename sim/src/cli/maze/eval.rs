@@ -9,7 +9,7 @@ use anyhow::Context;
 use clap::{Args, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use jm2d_maze::controller::{EpisodeResult, PlanQuery, PlanSource, Proposal};
-use jm2d_maze::experiment::{Summary, run_seeds};
+use jm2d_maze::experiment::{EpisodeRules, Summary, run_seeds};
 use jm2d_maze::methods::{InProcessSource, Method, PlannerModel};
 use jm2d_maze::{BackupVariant, FilterConfig, Maze, MazeError};
 use jm2d_shared::Jm2dConfig;
@@ -98,6 +98,8 @@ struct Resolved {
     seeds: Vec<u64>,
     episodes: usize,
     config: Jm2dConfig,
+    /// Episode length, success radius and goals ([`EpisodeRules::for_maze`]).
+    rules: EpisodeRules,
     /// Service instance JM2D plans come from (None: in-process).
     service: Option<String>,
 }
@@ -111,10 +113,15 @@ impl CommonArgs {
     }
 
     /// `default_episodes`: episodes per seed of the default protocol for this experiment.
-    fn resolve(&self, default_episodes: usize) -> anyhow::Result<Resolved> {
-        let (s, e, n, nk, i) = match self.protocol {
-            Protocol::Default => (2, default_episodes, 8, 8, 10),
-            Protocol::Paper => (5, 100, 32, 32, 25),
+    fn resolve(&self, default_episodes: usize, maze: &Maze) -> anyhow::Result<Resolved> {
+        let rules = EpisodeRules::for_maze(maze);
+        // The paper's own maze runs the release's sampler settings (N = 16, N_K = 128, I = 10)
+        // under both presets; the default preset only runs fewer episodes.
+        let (s, e, n, nk, i) = match (self.protocol, rules == EpisodeRules::PAPER) {
+            (Protocol::Default, false) => (2, default_episodes, 8, 8, 10),
+            (Protocol::Paper, false) => (5, 100, 32, 32, 25),
+            (Protocol::Default, true) => (1, default_episodes.min(10), 16, 128, 10),
+            (Protocol::Paper, true) => (5, 100, 16, 128, 10),
         };
         let config = Jm2dConfig {
             steps: self.steps.unwrap_or(i),
@@ -131,6 +138,7 @@ impl CommonArgs {
             seeds: (0..seeds as u64).collect(),
             episodes,
             config,
+            rules,
             service: self.connect.clone(),
         })
     }
@@ -139,7 +147,8 @@ impl CommonArgs {
         json!({
             "maze": maze.name, "model": self.model_path().display().to_string(),
             "protocol": format!("{:?}", self.protocol).to_lowercase(),
-            "seeds": r.seeds.len(), "episodes_per_seed": r.episodes, "max_steps": maze.max_steps,
+            "seeds": r.seeds.len(), "episodes_per_seed": r.episodes, "max_steps": r.rules.max_steps,
+            "success_radius": r.rules.success_radius, "random_goals": r.rules.random_goals,
             "n": r.config.n_chains, "nk": r.config.n_k, "steps": r.config.steps,
             "lambda": self.lambda, "gibbs_rounds": self.gibbs_rounds,
             "threads": rayon::current_num_threads(),
@@ -201,6 +210,7 @@ fn evaluate(
         &filter,
         &r.seeds,
         r.episodes,
+        &r.rules,
         || match (&r.service, method) {
             (Some(name), Method::Jm2d) => EvalSource::Service(Box::new(ServiceSource::new(
                 name,
@@ -279,7 +289,7 @@ type Setup = (
 fn setup(a: &CommonArgs, default_episodes: usize) -> anyhow::Result<Setup> {
     let maze = Maze::load(&a.maze)?;
     let planner = LoadedPlanner::load_for(&a.model_path(), &maze)?;
-    let mut r = a.resolve(default_episodes)?;
+    let mut r = a.resolve(default_episodes, &maze)?;
     let service = if a.via_service {
         let s = SimService {
             name: unique_name("maze-eval"),
@@ -325,9 +335,10 @@ fn write_json(path: &Path, v: &Value) -> anyhow::Result<()> {
 pub struct EvalArgs {
     #[command(flatten)]
     pub common: CommonArgs,
-    /// Wall paddings w (m).
-    #[arg(long, value_delimiter = ',', default_values_t = vec![0.0, 0.1, 0.2, 0.3])]
-    pub paddings: Vec<f64>,
+    /// Wall paddings w (m). Default: the paper's 0, 0.05, 0.10, 0.15, 0.20, 0.25 on the large
+    /// maze, 0, 0.1, 0.2, 0.3 elsewhere.
+    #[arg(long, value_delimiter = ',')]
+    pub paddings: Option<Vec<f64>>,
     /// Methods among dp, rail, gibbs, jm2d.
     #[arg(long, value_delimiter = ',', default_values_t = vec!["dp".to_string(), "rail".into(), "gibbs".into(), "jm2d".into()])]
     pub methods: Vec<String>,
@@ -336,15 +347,22 @@ pub struct EvalArgs {
 pub fn run_eval(a: EvalArgs) -> anyhow::Result<()> {
     let started = Instant::now();
     let (planner, maze, r, _service) = setup(&a.common, 25)?;
+    let paddings = a.paddings.clone().unwrap_or_else(|| {
+        if r.rules == EpisodeRules::PAPER {
+            vec![0.0, 0.05, 0.10, 0.15, 0.20, 0.25]
+        } else {
+            vec![0.0, 0.1, 0.2, 0.3]
+        }
+    });
     let methods: Vec<Method> = a
         .methods
         .iter()
         .map(|m| Method::parse(m))
         .collect::<Result<_, _>>()?;
-    let total = methods.len() * a.paddings.len() * r.seeds.len() * r.episodes;
+    let total = methods.len() * paddings.len() * r.seeds.len() * r.episodes;
     let pb = progress(total, a.common.quiet || a.common.json);
     let mut cells = Vec::new();
-    for &w in &a.paddings {
+    for &w in &paddings {
         for &m in &methods {
             cells.push(evaluate(
                 &planner,
@@ -365,6 +383,8 @@ pub fn run_eval(a: EvalArgs) -> anyhow::Result<()> {
         .map(|c| {
             json!({"method": c.method.name(), "w": c.padding, "safe_success": c.summary.safe_success.0,
                    "intervention_rate": c.summary.intervention_rate.0, "horizon": c.summary.horizon.0,
+                   "intervention_cycles": c.summary.intervention_cycles.0,
+                   "task_horizon_s": c.summary.task_horizon_s.0,
                    "collisions": c.summary.collisions, "episodes": c.summary.episodes})
         })
         .collect();
@@ -402,7 +422,7 @@ pub fn run_eval(a: EvalArgs) -> anyhow::Result<()> {
         ],
         false,
     )?;
-    let w_max = a.paddings.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+    let w_max = paddings.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
     let panels: Vec<TrajPanel> = cells
         .iter()
         .filter(|c| c.padding == w_max)
@@ -439,24 +459,38 @@ pub fn run_eval(a: EvalArgs) -> anyhow::Result<()> {
         r.config.n_k
     );
     println!(
-        "{:<6} {:>5} {:>13} {:>13} {:>11} {:>10} {:>8} {:>8}",
+        "episodes: {} steps, success within {} m, goals {}; `cycles` and `time s` are the paper's metrics (over safely successful episodes)",
+        r.rules.max_steps,
+        r.rules.success_radius,
+        if r.rules.random_goals {
+            "random per episode"
+        } else {
+            "the G cell"
+        }
+    );
+    println!(
+        "{:<6} {:>5} {:>13} {:>13} {:>11} {:>13} {:>11} {:>10} {:>8} {:>8}",
         "method",
         "w",
         "safe success",
         "interv. rate",
         "horizon",
+        "interv cycles",
+        "time s",
         "collisions",
         "episodes",
         "wall s"
     );
     for c in &cells {
         println!(
-            "{:<6} {:>5.2} {:>13} {:>13} {:>11} {:>10} {:>8} {:>8.1}",
+            "{:<6} {:>5.2} {:>13} {:>13} {:>11} {:>13} {:>11} {:>10} {:>8} {:>8.1}",
             c.method.name(),
             c.padding,
             pm(c.summary.safe_success),
             pm(c.summary.intervention_rate),
             pm0(c.summary.horizon),
+            pm(c.summary.intervention_cycles),
+            pm(c.summary.task_horizon_s),
             c.summary.collisions,
             c.summary.episodes,
             c.wall_s

@@ -14,7 +14,7 @@ use anyhow::Context;
 use clap::Args;
 use jm2d_maze::dataset::{FileKind, file_kind};
 use jm2d_maze::demos::COND_DIM;
-use jm2d_maze::experiment::run_seeds;
+use jm2d_maze::experiment::{EpisodeRules, run_seeds};
 use jm2d_maze::filter::{HORIZON, X_DIM};
 use jm2d_maze::methods::{InProcessSource, Method, PlannerModel};
 use jm2d_maze::plan_layout::DP_COND_DIM;
@@ -211,6 +211,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
             &filter,
             &[0],
             a.eval_episodes,
+            &EpisodeRules::for_maze(&maze),
             || InProcessSource {
                 method: Method::Dp,
                 model: pm,
