@@ -8,6 +8,7 @@
 //! (bound to the current state) maps them to physical actions and backups.
 
 use jm2d_shared::baselines::{self, PlainSettings};
+use jm2d_shared::sampler::KRefine;
 use jm2d_shared::{Denoiser, InProcessBackend, Jm2dConfig, Jm2dSampler, PlanRequest};
 use serde::{Deserialize, Serialize};
 
@@ -59,6 +60,36 @@ impl<'a> PlannerModel<'a> {
             cond,
             layout,
         })
+    }
+}
+
+/// MPPI iterations of the release's final backup refinement.
+pub const RELEASED_REFINE_ITERATIONS: usize = 3;
+/// Samples per MPPI iteration of the release's final backup refinement.
+pub const RELEASED_REFINE_SAMPLES: usize = 512;
+
+/// The final k refinement of `iterations` MPPI iterations × `samples` samples, coarse to fine
+/// over the `steps`-level k schedule and ending at level 0 (None for 0 iterations).
+pub fn k_refine(steps: usize, iterations: usize, samples: usize) -> Option<KRefine> {
+    (iterations > 0).then(|| KRefine {
+        iterations,
+        samples,
+        level_stride: (steps.saturating_sub(1) / iterations.saturating_sub(1).max(1)).max(1),
+    })
+}
+
+/// `config` with the release's JM2D backup settings on the large maze: N_K backup candidates
+/// per plan candidate (`k_per_x`) and the final refinement of
+/// [`RELEASED_REFINE_ITERATIONS`] × [`RELEASED_REFINE_SAMPLES`].
+pub fn released_backup_settings(config: Jm2dConfig) -> Jm2dConfig {
+    Jm2dConfig {
+        k_per_x: true,
+        k_refine: k_refine(
+            config.steps,
+            RELEASED_REFINE_ITERATIONS,
+            RELEASED_REFINE_SAMPLES,
+        ),
+        ..config
     }
 }
 

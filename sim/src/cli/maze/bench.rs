@@ -9,10 +9,9 @@ use clap::Args;
 use jm2d_maze::controller::{PlanQuery, PlanSource};
 use jm2d_maze::demos::condition;
 use jm2d_maze::experiment::episode_starts;
-use jm2d_maze::methods::{InProcessSource, Method, PlannerModel};
+use jm2d_maze::methods::{InProcessSource, Method, PlannerModel, k_refine};
 use jm2d_maze::{FilterConfig, Maze};
 use jm2d_shared::Jm2dConfig;
-use jm2d_shared::sampler::KRefine;
 use serde_json::json;
 
 use super::model::{LoadedPlanner, default_model};
@@ -82,14 +81,7 @@ pub fn run(a: BenchReplanArgs) -> anyhow::Result<()> {
         n_chains: a.n,
         n_k: a.nk,
         k_per_x: !a.shared_k,
-        k_refine: (a.refine_iterations > 0).then(|| KRefine {
-            iterations: a.refine_iterations,
-            samples: a.refine_samples,
-            // Coarse to fine over the I-level k schedule, ending at level 0.
-            level_stride: ((a.steps.saturating_sub(1))
-                / a.refine_iterations.saturating_sub(1).max(1))
-            .max(1),
-        }),
+        k_refine: k_refine(a.steps, a.refine_iterations, a.refine_samples),
         ..Jm2dConfig::default()
     };
     config.validate()?;

@@ -10,7 +10,7 @@ use clap::{Args, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use jm2d_maze::controller::{EpisodeResult, PlanQuery, PlanSource, Proposal};
 use jm2d_maze::experiment::{EpisodeRules, Summary, run_seeds};
-use jm2d_maze::methods::{InProcessSource, Method, PlannerModel};
+use jm2d_maze::methods::{InProcessSource, Method, PlannerModel, released_backup_settings};
 use jm2d_maze::{BackupVariant, FilterConfig, Maze, MazeError};
 use jm2d_shared::Jm2dConfig;
 use jm2d_sim::maze_service::ServiceSource;
@@ -123,12 +123,15 @@ impl CommonArgs {
             (Protocol::Default, true) => (1, default_episodes.min(10), 16, 128, 10),
             (Protocol::Paper, true) => (5, 100, 16, 128, 10),
         };
-        let config = Jm2dConfig {
+        let mut config = Jm2dConfig {
             steps: self.steps.unwrap_or(i),
             n_chains: self.n.unwrap_or(n),
             n_k: self.nk.unwrap_or(nk),
             ..Jm2dConfig::default()
         };
+        if rules == EpisodeRules::PAPER {
+            config = released_backup_settings(config);
+        }
         config.validate()?;
         let seeds = self.seeds.unwrap_or(s);
         let episodes = self.episodes.unwrap_or(e);
@@ -150,6 +153,7 @@ impl CommonArgs {
             "seeds": r.seeds.len(), "episodes_per_seed": r.episodes, "max_steps": r.rules.max_steps,
             "success_radius": r.rules.success_radius, "random_goals": r.rules.random_goals,
             "n": r.config.n_chains, "nk": r.config.n_k, "steps": r.config.steps,
+            "k_per_x": r.config.k_per_x, "k_refine": r.config.k_refine,
             "lambda": self.lambda, "gibbs_rounds": self.gibbs_rounds,
             "threads": rayon::current_num_threads(),
             "jm2d_via_service": r.service.is_some(),
