@@ -53,6 +53,14 @@ impl PlanLayout {
             })
     }
 
+    /// The layout whose condition is `cond_dim` wide (the two layouts differ in width), for
+    /// callers that have the network but not its file's metadata.
+    pub fn from_cond_dim(cond_dim: usize) -> Option<Self> {
+        [PlanLayout::Legacy, PlanLayout::DiffusionPolicy]
+            .into_iter()
+            .find(|l| l.cond_dim() == cond_dim)
+    }
+
     /// Width of a condition row.
     pub fn cond_dim(self) -> usize {
         match self {
@@ -109,6 +117,12 @@ mod tests {
         assert_eq!(&dp[COND_DIM..], &[0.0, 0.0]);
         assert!(PlanLayout::parse("dp").is_err());
         assert_eq!(PlanLayout::DiffusionPolicy.exec_steps(), 16);
+        assert_eq!(
+            PlanLayout::from_cond_dim(12),
+            Some(PlanLayout::DiffusionPolicy)
+        );
+        assert_eq!(PlanLayout::from_cond_dim(10), Some(PlanLayout::Legacy));
+        assert_eq!(PlanLayout::from_cond_dim(11), None);
     }
 
     #[test]

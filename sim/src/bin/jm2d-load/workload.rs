@@ -10,7 +10,7 @@ use jm2d_maze::context::MazeContext;
 use jm2d_maze::demos::condition;
 use jm2d_maze::experiment::episode_starts;
 use jm2d_maze::filter::{K_DIM, X_DIM};
-use jm2d_maze::{ActionScale, Affine, FilterConfig, Maze, SafetyFilter, State, Walls};
+use jm2d_maze::{ActionScale, Affine, FilterConfig, Maze, PlanLayout, SafetyFilter, State, Walls};
 use jm2d_network::PlannerNet;
 use jm2d_shared::rng::derive_seed;
 use jm2d_shared::{InProcessBackend, Jm2dConfig, Jm2dSampler, Plan, PlanRequest};
@@ -26,6 +26,8 @@ pub struct Workload {
     pub maze: Maze,
     pub filter: SafetyFilter,
     pub cond: Affine,
+    /// The planner's row layout (from its condition width).
+    pub layout: PlanLayout,
     pub states: Vec<State>,
     pub config: Jm2dConfig,
     pub seed: u64,
@@ -41,12 +43,22 @@ impl Workload {
             "planner has x_dim {}, the maze needs {X_DIM}",
             n.x.min.len()
         );
+        let layout = PlanLayout::from_cond_dim(n.cond.min.len()).with_context(|| {
+            format!(
+                "planner {} has a condition of width {}, no maze plan layout has it",
+                model.display(),
+                n.cond.min.len()
+            )
+        })?;
         let cond = Affine::from_min_max(&n.cond.min, &n.cond.max)?;
         let actions = ActionScale::new(Affine::from_min_max(&n.x.min, &n.x.max)?)?;
         let maze = Maze::load(&cli.maze).with_context(|| format!("loading maze {}", cli.maze))?;
         let filter = SafetyFilter::new(
             Walls::new(&maze, cli.padding)?,
-            FilterConfig::default(),
+            FilterConfig {
+                exec_steps: layout.exec_steps(),
+                ..FilterConfig::default()
+            },
             actions,
         )?;
         let states = episode_starts(&maze, cli.seed, STATES)?;
@@ -62,6 +74,7 @@ impl Workload {
             maze,
             filter,
             cond,
+            layout,
             states,
             config,
             seed: cli.seed,
@@ -78,7 +91,9 @@ impl Workload {
         PlanRequest {
             seed: derive_seed(self.seed, ((c as u64) << 32) | k as u64),
             particles: 1,
-            cond: self.cond.normalise(&condition(&s, &s, self.maze.goal())),
+            cond: self
+                .cond
+                .normalise(&self.layout.condition(&condition(&s, &s, self.maze.goal()))),
         }
     }
 
