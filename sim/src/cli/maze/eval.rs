@@ -294,6 +294,12 @@ fn setup(a: &CommonArgs, default_episodes: usize) -> anyhow::Result<Setup> {
     let maze = Maze::load(&a.maze)?;
     let planner = LoadedPlanner::load_for(&a.model_path(), &maze)?;
     let mut r = a.resolve(default_episodes, &maze)?;
+    anyhow::ensure!(
+        !(r.config.k_per_x && (a.via_service || a.connect.is_some())),
+        "JM2D on the {} maze pairs every plan candidate with its own N_K backups (`k_per_x`, the \
+         release's setting), which the service does not run yet: drop --via-service/--connect",
+        maze.name
+    );
     let service = if a.via_service {
         let s = SimService {
             name: unique_name("maze-eval"),
