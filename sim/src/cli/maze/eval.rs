@@ -44,9 +44,12 @@ pub struct CommonArgs {
     /// Protocol preset for seeds, episodes and sampler sizes (flags below override it).
     #[arg(long, value_enum, default_value_t = Protocol::Default)]
     pub protocol: Protocol,
-    /// Number of seeds S (seeds 0..S).
+    /// Number of seeds S (seeds seed .. seed + S).
     #[arg(long)]
     pub seeds: Option<usize>,
+    /// First seed (of the episodes' starts and goals and of every sampler stream).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
     /// Episodes per seed E.
     #[arg(long)]
     pub episodes: Option<usize>,
@@ -138,7 +141,7 @@ impl CommonArgs {
         anyhow::ensure!(seeds >= 1, "--seeds must be at least 1");
         anyhow::ensure!(episodes >= 1, "--episodes must be at least 1");
         Ok(Resolved {
-            seeds: (0..seeds as u64).collect(),
+            seeds: (self.seed..self.seed + seeds as u64).collect(),
             episodes,
             config,
             rules,
@@ -150,7 +153,7 @@ impl CommonArgs {
         json!({
             "maze": maze.name, "model": self.model_path().display().to_string(),
             "protocol": format!("{:?}", self.protocol).to_lowercase(),
-            "seeds": r.seeds.len(), "episodes_per_seed": r.episodes, "max_steps": r.rules.max_steps,
+            "seeds": r.seeds.len(), "first_seed": self.seed, "episodes_per_seed": r.episodes, "max_steps": r.rules.max_steps,
             "success_radius": r.rules.success_radius, "random_goals": r.rules.random_goals,
             "n": r.config.n_chains, "nk": r.config.n_k, "steps": r.config.steps,
             "k_per_x": r.config.k_per_x, "k_refine": r.config.k_refine,
