@@ -19,6 +19,7 @@ use serde_json::{Value, json};
 
 use super::model::LoadedPlanner;
 use super::plot::{self, Curve, TrajPanel};
+use crate::cli::report::{MeanStd, Table};
 
 /// Evaluation protocol presets; explicit flags override them.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -328,12 +329,26 @@ fn first_seed(c: &Cell, episodes: usize) -> &[EpisodeResult] {
     &c.episodes[..episodes.min(c.episodes.len())]
 }
 
+/// A (mean, std) pair of the maze summaries, printed with 2 decimals.
 fn pm(v: (f64, f64)) -> String {
-    format!("{:.2} ± {:.2}", v.0, v.1)
+    format!(
+        "{:.2}",
+        MeanStd {
+            mean: v.0,
+            std: v.1
+        }
+    )
 }
 
+/// A (mean, std) pair, printed without decimals (step counts).
 fn pm0(v: (f64, f64)) -> String {
-    format!("{:.0} ± {:.0}", v.0, v.1)
+    format!(
+        "{:.0}",
+        MeanStd {
+            mean: v.0,
+            std: v.1
+        }
+    )
 }
 
 fn write_json(path: &Path, v: &Value) -> anyhow::Result<()> {
@@ -481,8 +496,7 @@ pub fn run_eval(a: EvalArgs) -> anyhow::Result<()> {
             "the G cell"
         }
     );
-    println!(
-        "{:<6} {:>5} {:>13} {:>13} {:>11} {:>13} {:>11} {:>10} {:>8} {:>8}",
+    let mut table = Table::new(&[
         "method",
         "w",
         "safe success",
@@ -492,23 +506,23 @@ pub fn run_eval(a: EvalArgs) -> anyhow::Result<()> {
         "time s",
         "collisions",
         "episodes",
-        "wall s"
-    );
+        "wall s",
+    ]);
     for c in &cells {
-        println!(
-            "{:<6} {:>5.2} {:>13} {:>13} {:>11} {:>13} {:>11} {:>10} {:>8} {:>8.1}",
-            c.method.name(),
-            c.padding,
+        table.row(vec![
+            c.method.name().to_string(),
+            format!("{:.2}", c.padding),
             pm(c.summary.safe_success),
             pm(c.summary.intervention_rate),
             pm0(c.summary.horizon),
             pm(c.summary.intervention_cycles),
             pm(c.summary.task_horizon_s),
-            c.summary.collisions,
-            c.summary.episodes,
-            c.wall_s
-        );
+            c.summary.collisions.to_string(),
+            c.summary.episodes.to_string(),
+            format!("{:.1}", c.wall_s),
+        ]);
     }
+    print!("{table}");
     println!(
         "\nfigures: {} {}\nJSON: {}\nwall time: {wall:.1} s ({} rayon threads)",
         metrics_png.display(),
@@ -599,21 +613,18 @@ pub fn run_ablation_backup(a: AblationBackupArgs) -> anyhow::Result<()> {
         r.config.n_chains,
         r.config.n_k
     );
-    println!(
-        "{:<6} {:<13} {:>13} {:>11} {:>13} {:>10}",
-        "method", "backup", "SSucc.", "SHor.", "Int%", "collisions"
-    );
+    let mut table = Table::new(&["method", "backup", "SSucc.", "SHor.", "Int%", "collisions"]);
     for c in &cells {
-        println!(
-            "{:<6} {:<13} {:>13} {:>11} {:>13} {:>10}",
-            c.method.name(),
-            c.variant.name(),
+        table.row(vec![
+            c.method.name().to_string(),
+            c.variant.name().to_string(),
             pm(c.summary.safe_success),
             pm0(c.summary.horizon),
             pm(c.summary.intervention_rate),
-            c.summary.collisions
-        );
+            c.summary.collisions.to_string(),
+        ]);
     }
+    print!("{table}");
     println!(
         "\nfigure: {}\nwall time: {wall:.1} s ({} rayon threads)",
         png.display(),
@@ -715,22 +726,27 @@ pub fn run_ablation_samples(a: AblationSamplesArgs) -> anyhow::Result<()> {
         base.episodes,
         base.config.steps
     );
-    println!(
-        "{:>5} {:>13} {:>13} {:>11} {:>10} {:>10} {:>14}",
-        "N=N_K", "interv. rate", "safe success", "horizon", "collisions", "wall s", "ms / env step"
-    );
+    let mut table = Table::new(&[
+        "N=N_K",
+        "interv. rate",
+        "safe success",
+        "horizon",
+        "collisions",
+        "wall s",
+        "ms / env step",
+    ]);
     for c in &cells {
-        println!(
-            "{:>5} {:>13} {:>13} {:>11} {:>10} {:>10.1} {:>14.2}",
-            c.n,
+        table.row(vec![
+            c.n.to_string(),
             pm(c.summary.intervention_rate),
             pm(c.summary.safe_success),
             pm0(c.summary.horizon),
-            c.summary.collisions,
-            c.wall_s,
-            per_step(c)
-        );
+            c.summary.collisions.to_string(),
+            format!("{:.1}", c.wall_s),
+            format!("{:.2}", per_step(c)),
+        ]);
     }
+    print!("{table}");
     println!(
         "\nfigure: {}\nwall time: {wall:.1} s ({} rayon threads)",
         png.display(),
