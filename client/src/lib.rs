@@ -58,6 +58,7 @@
 
 pub mod client;
 pub mod config;
+pub mod demo;
 pub mod ipc;
 pub mod proto;
 pub mod spawn;

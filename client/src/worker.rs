@@ -49,11 +49,24 @@ pub enum WorkerError {
     Ipc(#[from] IpcError),
     #[error("service `{0}` is not running (its job service does not exist)")]
     NoService(String),
+    /// The potential asked the worker to exit after replying to its job (see
+    /// [`PotentialFactory::fatal`]); the supervisor starts a fresh worker.
+    #[error("the potential failed and asked for a fresh worker: {0}")]
+    Fatal(String),
 }
 
 /// Builds a request's [`Potential`] from its opaque, versioned scenario-context bytes.
 pub trait PotentialFactory {
     fn build(&self, ctx: &[u8]) -> Result<Box<dyn Potential>, PotentialError>;
+
+    /// Checked after every job: `Some(reason)` makes the worker exit (after the job's reply,
+    /// an error reply carrying the potential's message, has been sent) with
+    /// [`WorkerError::Fatal`], so that the supervisor starts a fresh process. For potentials
+    /// whose failure leaves their state suspect (the Python harness: an exception inside
+    /// `log_weights`). Default: never.
+    fn fatal(&self) -> Option<String> {
+        None
+    }
 }
 
 impl<F> PotentialFactory for F
@@ -63,6 +76,13 @@ where
     fn build(&self, ctx: &[u8]) -> Result<Box<dyn Potential>, PotentialError> {
         self(ctx)
     }
+}
+
+/// What one drain of a worker's job queue did.
+struct Drained {
+    served: usize,
+    /// Exit after notifying the sampler (a [`PotentialFactory::fatal`] potential).
+    stop: bool,
 }
 
 /// The ports every worker holds.
@@ -107,7 +127,7 @@ impl WorkerPorts {
     }
 
     /// Runs `drain` every time a job may be waiting, until a shutdown reason.
-    fn run(&self, mut drain: impl FnMut() -> Result<usize, IpcError>) -> Result<(), WorkerError> {
+    fn run(&self, mut drain: impl FnMut() -> Result<Drained, IpcError>) -> Result<(), WorkerError> {
         let waitset = WaitSetBuilder::new()
             .create::<ipc::Service>()
             .map_err(ipc_err("create waitset"))?;
@@ -135,9 +155,13 @@ impl WorkerPorts {
             self.wake
                 .try_wait(|a| stop |= a.id.as_value() == EVENT_SHUTDOWN)
                 .map_err(ipc_err("read wake events"))?;
-            let served = drain()?;
-            if served > 0 {
+            let drained = drain()?;
+            if drained.served > 0 {
                 self.notify_done()?;
+            }
+            if drained.stop {
+                warn!("the potential asked for a fresh worker: worker exits");
+                return Ok(());
             }
             if stop {
                 info!("shutdown event: worker exits");
@@ -265,13 +289,27 @@ impl<F: PotentialFactory> EvaluatorWorker<F> {
         let max = args.max_request_bytes;
         info!("evaluator ready");
         ports.run(|| {
-            let mut n = 0;
+            let mut served = 0;
             while let Some(req) = server.receive().map_err(ipc_err("receive job"))? {
                 serve_pair(&req, &self.factory, &mut cache, max)?;
-                n += 1;
+                served += 1;
+                if self.factory.fatal().is_some() {
+                    // Jobs still queued are re-dispatched by the sampler once this worker is gone.
+                    return Ok(Drained {
+                        served,
+                        stop: true,
+                    });
+                }
             }
-            Ok(n)
-        })
+            Ok(Drained {
+                served,
+                stop: false,
+            })
+        })?;
+        match self.factory.fatal() {
+            Some(reason) => Err(WorkerError::Fatal(reason)),
+            None => Ok(()),
+        }
     }
 }
 
@@ -411,12 +449,15 @@ impl<D: Denoiser + ?Sized> DenoiserWorker<D> {
             "denoiser ready"
         );
         ports.run(|| {
-            let mut n = 0;
+            let mut served = 0;
             while let Some(req) = server.receive().map_err(ipc_err("receive job"))? {
                 self.serve(&req, &mut scratch, &mut cache, max)?;
-                n += 1;
+                served += 1;
             }
-            Ok(n)
+            Ok(Drained {
+                served,
+                stop: false,
+            })
         })
     }
 
