@@ -295,10 +295,7 @@ impl<F: PotentialFactory> EvaluatorWorker<F> {
                 served += 1;
                 if self.factory.fatal().is_some() {
                     // Jobs still queued are re-dispatched by the sampler once this worker is gone.
-                    return Ok(Drained {
-                        served,
-                        stop: true,
-                    });
+                    return Ok(Drained { served, stop: true });
                 }
             }
             Ok(Drained {

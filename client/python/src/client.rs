@@ -30,7 +30,7 @@ impl<T> SameThread<T> {
 }
 
 fn after(seconds: f64, field: &str) -> PyResult<Instant> {
-    if !(seconds.is_finite() && seconds >= 0.0 && seconds < 1e9) {
+    if !(0.0..1e9).contains(&seconds) {
         return Err(PyValueError::new_err(format!(
             "`{field}` = {seconds}: must be a finite number of seconds >= 0"
         )));
@@ -64,8 +64,14 @@ fn repair_name(r: RepairKind) -> &'static str {
 fn plan_dict<'py>(py: Python<'py>, plan: Plan) -> PyResult<Bound<'py, PyDict>> {
     let b = plan.particles();
     let d = PyDict::new(py);
-    d.set_item("x", PyArray1::from_vec(py, plan.x).reshape([b, plan.x_dim])?)?;
-    d.set_item("k", PyArray1::from_vec(py, plan.k).reshape([b, plan.k_dim])?)?;
+    d.set_item(
+        "x",
+        PyArray1::from_vec(py, plan.x).reshape([b, plan.x_dim])?,
+    )?;
+    d.set_item(
+        "k",
+        PyArray1::from_vec(py, plan.k).reshape([b, plan.k_dim])?,
+    )?;
     d.set_item("log_weight", PyArray1::from_vec(py, plan.log_weight))?;
     let repair: Vec<&str> = plan.repair.iter().map(|r| repair_name(*r)).collect();
     d.set_item("repair", PyList::new(py, repair)?)?;
@@ -140,7 +146,12 @@ impl Client {
 
     /// Waits for `ticket` in slices of at most 100 ms with the GIL released, so that other
     /// Python threads run and Ctrl-C (KeyboardInterrupt) is seen between slices.
-    fn wait_ticket(&mut self, py: Python<'_>, ticket: Ticket, until: Option<Instant>) -> PyResult<Plan> {
+    fn wait_ticket(
+        &mut self,
+        py: Python<'_>,
+        ticket: Ticket,
+        until: Option<Instant>,
+    ) -> PyResult<Plan> {
         loop {
             if let Some(plan) = self.inner.get().poll(ticket).map_err(client_err)? {
                 return Ok(plan);

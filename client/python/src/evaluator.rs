@@ -25,7 +25,9 @@ use std::time::Instant;
 
 use jm2d_client::{EvaluatorWorker, PotentialFactory, WorkerArgs, WorkerError};
 use jm2d_shared::{Potential, PotentialError};
-use numpy::npyffi::{self, NPY_ARRAY_ALIGNED, NPY_ARRAY_C_CONTIGUOUS, NPY_ARRAY_WRITEABLE, npy_intp};
+use numpy::npyffi::{
+    self, NPY_ARRAY_ALIGNED, NPY_ARRAY_C_CONTIGUOUS, NPY_ARRAY_WRITEABLE, npy_intp,
+};
 use numpy::{Element, PY_ARRAY_API, PyArrayDescrMethods};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
@@ -98,7 +100,11 @@ fn describe(py: Python<'_>, e: &PyErr) -> String {
         .map(|n| n.to_string())
         .unwrap_or_else(|_| "Exception".into());
     let msg = e.value(py).str().map(|s| s.to_string()).unwrap_or_default();
-    if msg.is_empty() { name } else { format!("{name}: {msg}") }
+    if msg.is_empty() {
+        name
+    } else {
+        format!("{name}: {msg}")
+    }
 }
 
 /// After a call: exits the process if Python code still holds a view of the shared memory.
@@ -280,9 +286,11 @@ pub fn serve_evaluator(
 
 /// The harness's own cost, in-process (no IPC): µs per `log_weights` call of a Python potential
 /// through the same path a job takes (views, call, lease check) and of the Rust demo potential,
-/// on the same `nx` × `nk` demo payload. Returns (python_us, rust_us) per call.
+/// on the same `nx` × `nk` demo payload. Returns (python_us, rust_us) per call. `check`: fail
+/// unless both potentials' log-weights are bitwise equal (off for a potential that is not the
+/// demo one, e.g. a no-op measuring the harness alone).
 #[pyfunction]
-#[pyo3(signature = (bind, context, nx, nk, iters))]
+#[pyo3(signature = (bind, context, nx, nk, iters, check = true))]
 pub fn bench_harness(
     py: Python<'_>,
     bind: Py<PyAny>,
@@ -290,6 +298,7 @@ pub fn bench_harness(
     nx: usize,
     nk: usize,
     iters: usize,
+    check: bool,
 ) -> PyResult<(f64, f64)> {
     let rust = jm2d_client::demo::DemoPotential::from_context(context)
         .map_err(|e| PyValueError::new_err(e.to_string()))?;
@@ -299,8 +308,12 @@ pub fn bench_harness(
         fatal: std::sync::Arc::new(Mutex::new(None)),
         restart_on_exception: false,
     };
-    let xs: Vec<f32> = (0..nx * xd).map(|i| ((i % 17) as f32 - 8.0) * 0.05).collect();
-    let ks: Vec<f32> = (0..nk * kd).map(|i| ((i % 13) as f32 - 6.0) * 0.1).collect();
+    let xs: Vec<f32> = (0..nx * xd)
+        .map(|i| ((i % 17) as f32 - 8.0) * 0.05)
+        .collect();
+    let ks: Vec<f32> = (0..nk * kd)
+        .map(|i| ((i % 13) as f32 - 6.0) * 0.1)
+        .collect();
     let mut out = vec![0.0f64; nx * nk];
     let iters = iters.max(1);
     let run = |p: &dyn Potential, out: &mut [f64]| -> PyResult<f64> {
@@ -321,10 +334,11 @@ pub fn bench_harness(
         let rust_us = run(&rust, &mut out)?;
         Ok((py_us, rust_us))
     })?;
-    if out_py
-        .iter()
-        .zip(&out)
-        .any(|(a, b)| a.to_bits() != b.to_bits())
+    if check
+        && out_py
+            .iter()
+            .zip(&out)
+            .any(|(a, b)| a.to_bits() != b.to_bits())
     {
         return Err(PyValueError::new_err(
             "the Python potential's log-weights differ from the Rust demo potential's",

@@ -61,10 +61,8 @@ impl ServiceProcess {
         let env: Vec<(String, String)> = env.unwrap_or_default().into_iter().collect();
         let name = cfg.service_name.clone();
         let started = py.allow_threads(move || {
-            let env: Vec<(&str, &str)> = env
-                .iter()
-                .map(|(k, v)| (k.as_str(), v.as_str()))
-                .collect();
+            let env: Vec<(&str, &str)> =
+                env.iter().map(|(k, v)| (k.as_str(), v.as_str())).collect();
             jm2d_client::ServiceProcess::spawn_with_env(
                 &program,
                 &cfg,

@@ -28,10 +28,13 @@ struct Order {
 }
 
 fn unhex(s: &str) -> anyhow::Result<Vec<u8>> {
-    anyhow::ensure!(s.len() % 2 == 0, "odd hex length");
-    (0..s.len())
-        .step_by(2)
-        .map(|i| u8::from_str_radix(&s[i..i + 2], 16).context("bad hex"))
+    let pairs = s.as_bytes().chunks_exact(2);
+    anyhow::ensure!(pairs.remainder().is_empty(), "odd hex length");
+    pairs
+        .map(|p| {
+            let digits = std::str::from_utf8(p).context("bad hex")?;
+            u8::from_str_radix(digits, 16).context("bad hex")
+        })
         .collect()
 }
 

@@ -327,8 +327,16 @@ class Evaluator:
         )
 
 
-def bench_harness(factory: Callable[[bytes], Any], context: bytes, nx: int, nk: int, iters: int):
+def bench_harness(
+    factory: Callable[[bytes], Any],
+    context: bytes,
+    nx: int,
+    nk: int,
+    iters: int,
+    check: bool = True,
+):
     """In-process cost of the evaluator harness (no IPC): µs per call of ``factory``'s potential
     through the job path (views, call, lease check) and of the Rust demo potential on the same
-    demo payload; checks that both give bitwise equal log-weights. Returns (python_us, rust_us)."""
-    return _native.bench_harness(_binder(factory), context, nx, nk, iters)
+    demo payload (``context``: a demo context); ``check``: both must give bitwise equal
+    log-weights. Returns (python_us, rust_us)."""
+    return _native.bench_harness(_binder(factory), context, nx, nk, iters, check)
