@@ -10,6 +10,12 @@
 //! - [`proto`]: the plan order and reply messages; [`encode_context`] / [`decode_context`]: the
 //!   versioned scenario-context envelope that only the evaluator decodes.
 //! - [`ipc`]: the iceoryx2 job protocol (headers, payload layouts, service builders).
+//! - [`demo`]: the built-in demo potential and its context (what `jm2d-service demo-evaluator`
+//!   serves).
+//!
+//! Python: `client/python/` builds this crate into the package `jm2d` (pyo3 + maturin): the same
+//! [`Client`] and [`EvaluatorWorker`] with NumPy arrays, so there is one implementation of the
+//! protocol.
 //!
 //! ## Driving a scenario through the service (controller side)
 //!

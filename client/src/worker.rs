@@ -294,7 +294,8 @@ impl<F: PotentialFactory> EvaluatorWorker<F> {
                 serve_pair(&req, &self.factory, &mut cache, max)?;
                 served += 1;
                 if self.factory.fatal().is_some() {
-                    // Jobs still queued are re-dispatched by the sampler once this worker is gone.
+                    // The sampler sends a worker one job at a time; one sent meanwhile is
+                    // re-dispatched once this worker is gone, as after a crash.
                     return Ok(Drained { served, stop: true });
                 }
             }
