@@ -95,11 +95,15 @@ def evaluator_of(status):
     return w
 
 
-def wait_until(pred, what, timeout=20.0, every=0.02):
+def wait_until(pred, what, timeout=20.0, every=0.02, show=None):
+    """Polls `pred` until it returns something true; on timeout the assertion shows `show()`
+    (e.g. the service's status)."""
     t0 = time.monotonic()
     while True:
         v = pred()
         if v:
             return v
-        assert time.monotonic() - t0 < timeout, f"timed out waiting for {what}"
+        if time.monotonic() - t0 >= timeout:
+            detail = show() if show else None
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}: {detail}")
         time.sleep(every)

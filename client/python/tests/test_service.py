@@ -86,6 +86,7 @@ def test_exception_in_log_weights_fails_the_request_with_its_message_and_restart
             else None
         ),
         "the evaluator's restart",
+        show=lambda: client.status()["workers"],
     )
     assert after["restarts"] == before["restarts"] + 1
     assert after["pid"] != before["pid"]
@@ -124,6 +125,7 @@ def test_a_sigkilled_python_worker_is_restarted_and_the_request_still_answered(s
                 else None
             ),
             "the evaluator's restart",
+            show=lambda: client.status()["workers"],
         )
         assert after["restarts"] == before["restarts"] + 1
         assert after["pid"] != before["pid"]
@@ -149,6 +151,7 @@ def test_a_python_worker_that_keeps_a_shared_memory_view_is_replaced(start_servi
             else None
         ),
         "the evaluator's restarts",
+        show=lambda: client.status()["workers"],
     )
     assert after["pid"] != before["pid"]
     # A context that keeps nothing is served normally.
