@@ -98,7 +98,7 @@ def through_service(plans):
                 model = testing.write_model(name, gmm_model(x_dim))
                 scfg = testing.service_config(name, evaluator, model=model)
                 svc = jm2d.ServiceProcess(testing.binary("jm2d-service"), scfg, env=env)
-                services.append(svc)
+                services.append((svc, model))
                 clients[which] = jm2d.Client(svc.name)
             kw = dict(k_dim=2, context=ctx(x_dim), particles=particles, config=cfg, timeout=60)
             for c in clients.values():  # warm-up: caches, first allocations
@@ -115,8 +115,9 @@ def through_service(plans):
                     bits[w].append(p.x.tobytes() + p.k.tobytes() + p.log_weight.tobytes())
             jobs = {w: (evaluator_jobs(c) - j0[w]) / plans for w, c in clients.items()}
         finally:
-            for svc in services:
+            for svc, model in services:
                 svc.shutdown()
+                Path(model).unlink(missing_ok=True)
         assert bits["rust"] == bits["python"], "the Python and Rust demo evaluators disagree"
         assert jobs["rust"] == jobs["python"]
         tr, tp, jr = statistics.median(times["rust"]), statistics.median(times["python"]), jobs["rust"]

@@ -46,12 +46,13 @@ def start_service():
         svc = jm2d.ServiceProcess(
             testing.binary("jm2d-service"), cfg, ready_timeout=60.0, env=ENV
         )
-        started.append(svc)
+        started.append((svc, cfg["denoiser"]["command"][-1]))
         return svc, name
 
     yield start
-    for s in started:
-        s.shutdown()
+    for svc, model in started:
+        svc.shutdown()
+        Path(model).unlink(missing_ok=True)
 
 
 def rust_plan(name, seed, particles, context, config, k_dim=2, timeout_s=60.0):
