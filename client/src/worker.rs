@@ -162,17 +162,20 @@ impl WorkerPorts {
             self.wake
                 .try_wait(|a| stop |= a.id.as_value() == EVENT_SHUTDOWN)
                 .map_err(ipc_err("read wake events"))?;
-            let drained = drain()?;
+            let mut drained = drain()?;
             if drained.served > 0 {
                 self.notify_done()?;
                 // The next job of a running request usually follows within the poll window:
                 // catching it awake saves the idle CPU's wake-up (see `SpinPoll`).
-                while self
-                    .spin
-                    .until(|| drain().map(|n| (n > 0).then_some(n)))?
-                    .is_some()
-                {
-                    self.notify_done()?;
+                while !drained.stop {
+                    let next = self
+                        .spin
+                        .until(|| drain().map(|d| (d.served > 0 || d.stop).then_some(d)))?;
+                    let Some(d) = next else { break };
+                    if d.served > 0 {
+                        self.notify_done()?;
+                    }
+                    drained = d;
                 }
             }
             if drained.stop {

@@ -246,7 +246,7 @@ impl PotentialFactory for PyFactory {
 /// the message of the exception after which the worker stopped (`restart_on_exception`: the
 /// caller then exits non-zero and the supervisor starts a fresh worker).
 #[pyfunction]
-#[pyo3(signature = (bind, *, service_name, worker_index, event_id, max_request_bytes = 64 << 20, restart_on_exception = true))]
+#[pyo3(signature = (bind, *, service_name, worker_index, event_id, max_request_bytes = 64 << 20, poll_spin_us = jm2d_client::ipc::SpinPoll::DEFAULT_US, restart_on_exception = true))]
 pub fn serve_evaluator(
     py: Python<'_>,
     bind: Py<PyAny>,
@@ -254,6 +254,7 @@ pub fn serve_evaluator(
     worker_index: usize,
     event_id: usize,
     max_request_bytes: usize,
+    poll_spin_us: u64,
     restart_on_exception: bool,
 ) -> PyResult<Option<String>> {
     crate::init_tracing("info,iceoryx2_bb_loggers=error");
@@ -262,6 +263,7 @@ pub fn serve_evaluator(
         worker_index,
         event_id,
         max_request_bytes,
+        poll_spin_us,
     };
     let fatal = std::sync::Arc::new(Mutex::new(None));
     let factory = PyFactory {

@@ -197,10 +197,12 @@ class WorkerArgs:
     worker_index: int
     event_id: int
     max_request_bytes: int = 64 << 20
+    #: µs the worker polls for the next job before sleeping (the service's ``poll_spin_us``).
+    poll_spin_us: int = 2000
 
 
 def parse_worker_args(argv: Optional[Sequence[str]] = None) -> tuple[WorkerArgs, list]:
-    """Parses ``--service-name --worker-index --event-id [--max-request-bytes]`` (the flags the
+    """Parses ``--service-name --worker-index --event-id [--max-request-bytes] [--poll-spin-us]`` (the flags the
     supervisor appends, as the Rust workers do) from ``argv`` (default ``sys.argv[1:]``); returns
     them and the arguments that are not theirs (the script's own)."""
     p = argparse.ArgumentParser(add_help=False)
@@ -208,9 +210,16 @@ def parse_worker_args(argv: Optional[Sequence[str]] = None) -> tuple[WorkerArgs,
     p.add_argument("--worker-index", type=int, required=True)
     p.add_argument("--event-id", type=int, required=True)
     p.add_argument("--max-request-bytes", type=int, default=64 << 20)
+    p.add_argument("--poll-spin-us", type=int, default=2000)
     ns, rest = p.parse_known_args(sys.argv[1:] if argv is None else list(argv))
     return (
-        WorkerArgs(ns.service_name, ns.worker_index, ns.event_id, ns.max_request_bytes),
+        WorkerArgs(
+            ns.service_name,
+            ns.worker_index,
+            ns.event_id,
+            ns.max_request_bytes,
+            ns.poll_spin_us,
+        ),
         rest,
     )
 
@@ -284,6 +293,7 @@ def serve_evaluator(
         worker_index=args.worker_index,
         event_id=args.event_id,
         max_request_bytes=args.max_request_bytes,
+        poll_spin_us=args.poll_spin_us,
         restart_on_exception=restart_on_exception,
     )
     if fatal is not None:
