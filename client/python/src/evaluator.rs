@@ -246,6 +246,8 @@ impl PotentialFactory for PyFactory {
 /// the message of the exception after which the worker stopped (`restart_on_exception`: the
 /// caller then exits non-zero and the supervisor starts a fresh worker).
 #[pyfunction]
+// Each argument is a Python keyword argument of the binding, mirroring `WorkerArgs`.
+#[allow(clippy::too_many_arguments)]
 #[pyo3(signature = (bind, *, service_name, worker_index, event_id, max_request_bytes = 64 << 20, poll_spin_us = jm2d_client::ipc::SpinPoll::DEFAULT_US, restart_on_exception = true))]
 pub fn serve_evaluator(
     py: Python<'_>,
