@@ -3,6 +3,7 @@
 use std::collections::HashMap;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
+use crate::ipc::ShmService;
 use iceoryx2::node::Node;
 use iceoryx2::pending_response::PendingResponse;
 use iceoryx2::port::listener::Listener;
@@ -23,7 +24,11 @@ use crate::proto::{
 #[derive(Debug, Error)]
 pub enum ClientError {
     /// No service of that name is running (its plan service does not exist).
-    #[error("no JM2D service named `{name}` is running")]
+    #[error(
+        "no JM2D service named `{name}` is running in the iceoryx2 domain {} (a service of \
+         another user or another JM2D_IPC_ROOT is not visible)",
+        crate::ipc::domain().root.display()
+    )]
     NoService { name: String },
     /// The deadline passed before the answer arrived (locally or as judged by the service).
     #[error("deadline passed before the plan was ready")]
@@ -56,7 +61,7 @@ pub struct Ticket(pub u64);
 /// How many times one request is sent again after losing its response channel.
 const MAX_RESENDS: u32 = 8;
 
-type PlanPending = PendingResponse<ipc::Service, [u8], RequestTag, [u8], RequestTag>;
+type PlanPending = PendingResponse<ShmService, [u8], RequestTag, [u8], RequestTag>;
 
 struct Outstanding {
     response: PlanPending,
@@ -72,10 +77,10 @@ struct Outstanding {
 /// bound to their thread): create one per controller thread.
 pub struct Client {
     name: String,
-    _node: Node<ipc::Service>,
+    _node: Node<ShmService>,
     port: PlanClient,
-    wake: Notifier<ipc::Service>,
-    done: Listener<ipc::Service>,
+    wake: Notifier<ShmService>,
+    done: Listener<ShmService>,
     outstanding: HashMap<u64, Outstanding>,
     /// This client's iceoryx2 node id: the system-wide unique half of every [`RequestTag`].
     node_id: u128,
@@ -115,10 +120,7 @@ impl Client {
     pub fn connect(name: &str) -> Result<Self, ClientError> {
         let names = Names::new(name);
         // A controller must keep its own Ctrl-C: iceoryx2 must not install signal handlers here.
-        let node = NodeBuilder::new()
-            .signal_handling_mode(SignalHandlingMode::Disabled)
-            .create::<ipc::Service>()
-            .map_err(ipc_err("create client node"))?;
+        let node = crate::ipc::create_node("create client node", SignalHandlingMode::Disabled)?;
         // Remove what crashed processes left behind, so a dead service is not mistaken for a live one.
         let _ = node.try_cleanup_dead_nodes();
         let no_service = || ClientError::NoService {

@@ -112,7 +112,9 @@ impl ServiceProcess {
         }
         let text = config.to_toml()?;
         let mut cmd = Command::new(program);
+        // The service (and, through it, its workers) joins this process's iceoryx2 domain.
         cmd.args(["serve", "--config", "-"])
+            .env(crate::ipc::domain::ROOT_ENV, &crate::ipc::domain().root)
             .envs(env.iter().copied())
             .stdin(Stdio::piped());
         if tied {

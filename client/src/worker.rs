@@ -7,6 +7,7 @@
 
 use std::time::Duration;
 
+use crate::ipc::ShmService;
 use clap::Args;
 use iceoryx2::active_request::ActiveRequest;
 use iceoryx2::node::Node;
@@ -67,18 +68,19 @@ where
 
 /// The ports every worker holds.
 struct WorkerPorts {
-    node: Node<ipc::Service>,
-    wake: Listener<ipc::Service>,
-    done: Notifier<ipc::Service>,
+    node: Node<ShmService>,
+    wake: Listener<ShmService>,
+    done: Notifier<ShmService>,
     event_id: EventId,
 }
 
 impl WorkerPorts {
     fn open(wake_name: ServiceName, args: &WorkerArgs) -> Result<Self, WorkerError> {
         // Default signal handling: SIGINT/SIGTERM end the WaitSet wait and the worker exits cleanly.
-        let node = NodeBuilder::new()
-            .create::<ipc::Service>()
-            .map_err(ipc_err("create worker node"))?;
+        let node = crate::ipc::create_node(
+            "create worker node",
+            SignalHandlingMode::HandleTerminationRequests,
+        )?;
         let _ = node.try_cleanup_dead_nodes();
         let no_service = || WorkerError::NoService(args.service_name.clone());
         let wake = event_open(&node, &wake_name)?
@@ -109,7 +111,7 @@ impl WorkerPorts {
     /// Runs `drain` every time a job may be waiting, until a shutdown reason.
     fn run(&self, mut drain: impl FnMut() -> Result<usize, IpcError>) -> Result<(), WorkerError> {
         let waitset = WaitSetBuilder::new()
-            .create::<ipc::Service>()
+            .create::<ShmService>()
             .map_err(ipc_err("create waitset"))?;
         let _guard = waitset
             .attach_notification(&self.wake)
@@ -156,7 +158,7 @@ fn reply_error<
     H: std::fmt::Debug + ZeroCopySend,
     T: std::fmt::Debug + ZeroCopySend + Default + Copy + 'static,
 >(
-    req: &ActiveRequest<ipc::Service, [u8], H, [T], ReplyHeader>,
+    req: &ActiveRequest<ShmService, [u8], H, [T], ReplyHeader>,
     job_id: u64,
     status: ReplyStatus,
     msg: &str,
@@ -276,7 +278,7 @@ impl<F: PotentialFactory> EvaluatorWorker<F> {
 }
 
 fn serve_pair(
-    req: &ActiveRequest<ipc::Service, [u8], PairJobHeader, [f64], ReplyHeader>,
+    req: &ActiveRequest<ShmService, [u8], PairJobHeader, [f64], ReplyHeader>,
     factory: &dyn PotentialFactory,
     cache: &mut PotentialCache,
     max_bytes: usize,
@@ -422,7 +424,7 @@ impl<D: Denoiser + ?Sized> DenoiserWorker<D> {
 
     fn serve(
         &self,
-        req: &ActiveRequest<ipc::Service, [u8], ChainJobHeader, [f32], ReplyHeader>,
+        req: &ActiveRequest<ShmService, [u8], ChainJobHeader, [f32], ReplyHeader>,
         scratch: &mut ChainScratch,
         cache: &mut SpecCache,
         max_bytes: usize,

@@ -8,6 +8,7 @@ use std::time::{Duration, Instant};
 
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
+use jm2d_client::ipc::ShmService;
 use jm2d_client::ipc::{EVENT_WAKE, fnv1a};
 use jm2d_shared::backend::{StepBackend, StepInput};
 use jm2d_shared::chain::ChainSpec;
@@ -36,7 +37,7 @@ pub enum BackendError {
 /// The channel to the dispatcher plus the event that wakes it.
 pub struct DispatchLink {
     pub tx: Sender<ToDispatcher>,
-    pub wake: Notifier<ipc::Service>,
+    pub wake: Notifier<ShmService>,
 }
 
 impl std::fmt::Debug for DispatchLink {

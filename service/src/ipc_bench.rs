@@ -14,6 +14,7 @@ use std::time::{Duration, Instant};
 use hdrhistogram::Histogram;
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
+use jm2d_client::ipc::ShmService;
 use jm2d_client::ipc::{
     EVENT_SHUTDOWN, EVENT_WAKE, IpcError, Names, PairJobHeader, event_create, event_open, ipc_err,
     pair_service, worker_event_id,
@@ -59,9 +60,10 @@ pub const SWEEP_BYTES: [usize; 6] = [64, 1 << 10, 16 << 10, 256 << 10, 1 << 20, 
 /// carrying the job id, until the shutdown event, a signal, or its parent is gone.
 pub fn echo_worker(service_name: &str) -> Result<(), IpcBenchError> {
     let names = Names::new(service_name);
-    let node = NodeBuilder::new()
-        .create::<ipc::Service>()
-        .map_err(ipc_err("create echo node"))?;
+    let node = jm2d_client::ipc::create_node(
+        "create echo node",
+        SignalHandlingMode::HandleTerminationRequests,
+    )?;
     let missing = || IpcBenchError::NoService(service_name.to_string());
     let server = pair_service(&node, &names.pair_jobs(0)?, false)?
         .server_builder()
@@ -81,7 +83,7 @@ pub fn echo_worker(service_name: &str) -> Result<(), IpcBenchError> {
         .map_err(ipc_err("create echo done notifier"))?;
     let id = EventId::new(worker_event_id(0));
     let waitset = WaitSetBuilder::new()
-        .create::<ipc::Service>()
+        .create::<ShmService>()
         .map_err(ipc_err("create waitset"))?;
     let _guard = waitset
         .attach_notification(&wake)
@@ -139,9 +141,10 @@ impl Drop for EchoChild {
 pub fn sweep(exe: &Path, sizes: &[usize], rounds: usize) -> Result<Vec<IpcRow>, IpcBenchError> {
     let service_name = format!("ipc-bench-{}", std::process::id());
     let names = Names::new(&service_name);
-    let node = NodeBuilder::new()
-        .create::<ipc::Service>()
-        .map_err(ipc_err("create bench node"))?;
+    let node = jm2d_client::ipc::create_node(
+        "create bench node",
+        SignalHandlingMode::HandleTerminationRequests,
+    )?;
     let client = pair_service(&node, &names.pair_jobs(0)?, true)?
         .client_builder()
         .initial_max_slice_len(4096)
@@ -175,7 +178,7 @@ pub fn sweep(exe: &Path, sizes: &[usize], rounds: usize) -> Result<Vec<IpcRow>, 
         })?;
     let mut child = EchoChild(child);
     let waitset = WaitSetBuilder::new()
-        .create::<ipc::Service>()
+        .create::<ShmService>()
         .map_err(ipc_err("create waitset"))?;
     let _guard = waitset
         .attach_notification(&listener)

@@ -128,10 +128,8 @@ pub fn sampler_thread(
     limits: Limits,
 ) -> Result<(), IpcError> {
     // Own node and notifier: iceoryx2 `ipc` ports are bound to their thread.
-    let node = NodeBuilder::new()
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<ipc::Service>()
-        .map_err(ipc_err("create sampler-thread node"))?;
+    let node =
+        jm2d_client::ipc::create_node("create sampler-thread node", SignalHandlingMode::Disabled)?;
     let wake = event_open(&node, &names.sampler_events()?)?
         .ok_or_else(|| IpcError::protocol("sampler thread", "sampler event service missing"))?
         .notifier_builder()

@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use iceoryx2::prelude::*;
+use jm2d_client::ipc::ShmService;
 use jm2d_client::{PoolConfig, ServiceConfig, ServiceProcess, decode_context, encode_context};
 use jm2d_service::model::GmmModelFile;
 use jm2d_shared::gmm::Component;
@@ -185,7 +186,10 @@ pub fn start(service_bin: &str, cfg: &ServiceConfig) -> ServiceProcess {
 pub fn services_of(name: &str) -> Vec<String> {
     let prefix = format!("jm2d/{name}/");
     let mut found = Vec::new();
-    let _ = ipc::Service::list(Config::global_config(), |s| {
+    let Ok(cfg) = jm2d_client::ipc::ipc_config() else {
+        return found;
+    };
+    let _ = ShmService::list(cfg, |s| {
         let n = s.static_details.name().to_string();
         if n.starts_with(&prefix) {
             found.push(n);

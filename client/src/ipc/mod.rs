@@ -10,10 +10,12 @@
 //! iceoryx2 broadcasts a request to every connected server, so every worker has its *own* job
 //! service (`{prefix}/den/{i}` or `{prefix}/eval/{i}`) and its own wake-up event service.
 
+pub mod domain;
 mod headers;
 mod layout;
 mod services;
 
+pub use domain::{Domain, ShmService, create_node, domain, init_domain, ipc_config};
 pub use headers::{
     ChainJobHeader, EstimatorCode, JobKind, MSG_CAP, PairJobHeader, ReplyHeader, ReplyStatus,
     RequestTag, fnv1a,

@@ -1,6 +1,7 @@
 //! Service names and builders. The sampler *creates* every service (with explicit limits); workers
 //! and clients *open* them with the same types, headers and alignment.
 
+use super::domain::ShmService;
 use iceoryx2::node::Node;
 use iceoryx2::port::client::Client;
 use iceoryx2::port::server::Server;
@@ -29,6 +30,10 @@ pub enum IpcErrorKind {
     /// iceoryx2 reported this error.
     #[error("{0:?}")]
     Iceoryx(#[source] Box<dyn std::error::Error + Send + Sync>),
+    /// A permission or stale-state problem of the project's iceoryx2 domain; the text says what
+    /// to do about it (see [`super::domain`]).
+    #[error("{0}")]
+    Access(String),
     /// Something iceoryx2 returned was not what the protocol expects.
     #[error("{0}")]
     Protocol(String),
@@ -57,21 +62,21 @@ pub fn ipc_err<E: std::error::Error + Send + Sync + 'static>(
 
 /// Denoiser job service: request bytes (see [`super::ChainLayout`]) → x̂0 rows (f32).
 pub type ChainService =
-    request_response::PortFactory<ipc::Service, [u8], ChainJobHeader, [f32], ReplyHeader>;
-pub type ChainClient = Client<ipc::Service, [u8], ChainJobHeader, [f32], ReplyHeader>;
-pub type ChainServer = Server<ipc::Service, [u8], ChainJobHeader, [f32], ReplyHeader>;
+    request_response::PortFactory<ShmService, [u8], ChainJobHeader, [f32], ReplyHeader>;
+pub type ChainClient = Client<ShmService, [u8], ChainJobHeader, [f32], ReplyHeader>;
+pub type ChainServer = Server<ShmService, [u8], ChainJobHeader, [f32], ReplyHeader>;
 /// Evaluator job service: request bytes (see [`super::PairLayout`]) → log-weights (f64).
 pub type PairService =
-    request_response::PortFactory<ipc::Service, [u8], PairJobHeader, [f64], ReplyHeader>;
-pub type PairClient = Client<ipc::Service, [u8], PairJobHeader, [f64], ReplyHeader>;
-pub type PairServer = Server<ipc::Service, [u8], PairJobHeader, [f64], ReplyHeader>;
+    request_response::PortFactory<ShmService, [u8], PairJobHeader, [f64], ReplyHeader>;
+pub type PairClient = Client<ShmService, [u8], PairJobHeader, [f64], ReplyHeader>;
+pub type PairServer = Server<ShmService, [u8], PairJobHeader, [f64], ReplyHeader>;
 /// Controller-facing service: bincode [`crate::proto::ClientMessage`] → [`crate::proto::ServiceReply`],
 /// the request's [`RequestTag`] in both user headers (the reply echoes the request's).
 pub type PlanService =
-    request_response::PortFactory<ipc::Service, [u8], RequestTag, [u8], RequestTag>;
-pub type PlanClient = Client<ipc::Service, [u8], RequestTag, [u8], RequestTag>;
-pub type PlanServer = Server<ipc::Service, [u8], RequestTag, [u8], RequestTag>;
-pub type EventService = event::PortFactory<ipc::Service>;
+    request_response::PortFactory<ShmService, [u8], RequestTag, [u8], RequestTag>;
+pub type PlanClient = Client<ShmService, [u8], RequestTag, [u8], RequestTag>;
+pub type PlanServer = Server<ShmService, [u8], RequestTag, [u8], RequestTag>;
+pub type EventService = event::PortFactory<ShmService>;
 
 /// Event id on a worker's wake service: a job is waiting.
 pub const EVENT_WAKE: usize = 0;
@@ -134,7 +139,7 @@ fn align8() -> Alignment {
 
 /// Opens (`create = false`) or creates a denoiser worker's job service.
 pub fn chain_service(
-    node: &Node<ipc::Service>,
+    node: &Node<ShmService>,
     name: &ServiceName,
     create: bool,
 ) -> Result<ChainService, IpcError> {
@@ -159,7 +164,7 @@ pub fn chain_service(
 
 /// Opens or creates an evaluator worker's job service.
 pub fn pair_service(
-    node: &Node<ipc::Service>,
+    node: &Node<ShmService>,
     name: &ServiceName,
     create: bool,
 ) -> Result<PairService, IpcError> {
@@ -185,7 +190,7 @@ pub fn pair_service(
 /// Opens or creates the controller-facing plan service; `max_clients` only matters on create.
 /// Opening a service that does not exist gives `Ok(None)` (no service running).
 pub fn plan_service(
-    node: &Node<ipc::Service>,
+    node: &Node<ShmService>,
     name: &ServiceName,
     create: Option<(usize, usize)>,
 ) -> Result<Option<PlanService>, IpcError> {
@@ -231,7 +236,7 @@ pub fn plan_service(
 
 /// Creates an event service with room for `notifiers` notifiers and `listeners` listeners.
 pub fn event_create(
-    node: &Node<ipc::Service>,
+    node: &Node<ShmService>,
     name: &ServiceName,
     notifiers: usize,
     listeners: usize,
@@ -249,7 +254,7 @@ pub fn event_create(
 
 /// Opens an event service; `Ok(None)` if it does not exist.
 pub fn event_open(
-    node: &Node<ipc::Service>,
+    node: &Node<ShmService>,
     name: &ServiceName,
 ) -> Result<Option<EventService>, IpcError> {
     match node.service_builder(name).event().open() {

@@ -24,6 +24,7 @@ use iceoryx2::prelude::*;
 use iceoryx2::service::header::payload_header::PayloadHeader;
 use iceoryx2::waitset::WaitSetRunResult;
 use jm2d_client::ServiceConfig;
+use jm2d_client::ipc::ShmService;
 use jm2d_client::ipc::{ChainJobHeader, IpcError, Names, PairJobHeader, RequestTag, ipc_err};
 use jm2d_client::proto::{
     ClientMessage, InFlightStatus, PlanOrder, ServiceReply, StageTotals, StatusReport, decode,
@@ -40,7 +41,7 @@ use ports::Ports;
 
 use crate::sampler_thread::sampler_thread;
 
-type PlanActive = ActiveRequest<ipc::Service, [u8], RequestTag, [u8], RequestTag>;
+type PlanActive = ActiveRequest<ShmService, [u8], RequestTag, [u8], RequestTag>;
 
 /// A work the dispatcher is running: its buffers and how many tasks are still out.
 enum WorkBody {
@@ -278,7 +279,7 @@ pub fn serve(cfg: ServiceConfig) -> Result<(), ServeError> {
     info!(service = %disp.cfg.service_name, denoisers = d, evaluators = e, "service up");
 
     let waitset = WaitSetBuilder::new()
-        .create::<ipc::Service>()
+        .create::<ShmService>()
         .map_err(ipc_err("create waitset"))?;
     let _guard = waitset
         .attach_notification(&listener)
@@ -318,9 +319,9 @@ pub fn serve(cfg: ServiceConfig) -> Result<(), ServeError> {
 }
 
 /// Removes what dead processes (a crashed sampler, killed workers) left in shared memory.
-pub fn clean_dead_nodes(node: &Node<ipc::Service>) {
+pub fn clean_dead_nodes(node: &Node<ShmService>) {
     let mut dead = 0usize;
-    let _ = Node::<ipc::Service>::list(node.config(), |state| {
+    let _ = Node::<ShmService>::list(node.config(), |state| {
         if let NodeState::Dead(_) = state {
             dead += 1;
         }
@@ -842,7 +843,7 @@ impl Dispatcher {
         let mut present = HashSet::new();
         let listed = if now - self.last_liveness >= LIVENESS_PERIOD {
             self.last_liveness = now;
-            Node::<ipc::Service>::list(self.ports.node.config(), |state| {
+            Node::<ShmService>::list(self.ports.node.config(), |state| {
                 if !matches!(state, NodeState::Dead(_)) {
                     present.insert(state.node_id().value());
                 }

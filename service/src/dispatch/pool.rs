@@ -11,6 +11,7 @@ use iceoryx2::pending_response::PendingResponse;
 use iceoryx2::port::client::Client;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
+use jm2d_client::ipc::ShmService;
 use jm2d_client::ipc::{EVENT_SHUTDOWN, ReplyHeader};
 use jm2d_client::proto::WorkerStatus;
 use tracing::{error, info, warn};
@@ -121,8 +122,8 @@ pub struct Slot<H: std::fmt::Debug + ZeroCopySend, T: std::fmt::Debug + ZeroCopy
     pub pool: &'static str,
     pub index: usize,
     pub event_id: usize,
-    pub client: Client<ipc::Service, [u8], H, [T], ReplyHeader>,
-    pub wake: Notifier<ipc::Service>,
+    pub client: Client<ShmService, [u8], H, [T], ReplyHeader>,
+    pub wake: Notifier<ShmService>,
     pub child: Option<Child>,
     pub state: SlotState,
     /// The job in flight: task, job id, and where its reply will arrive.
@@ -148,7 +149,7 @@ impl<H: std::fmt::Debug + ZeroCopySend, T: std::fmt::Debug + ZeroCopySend + 'sta
 }
 
 /// Where a job's reply arrives.
-pub type Pending<H, T> = PendingResponse<ipc::Service, [u8], H, [T], ReplyHeader>;
+pub type Pending<H, T> = PendingResponse<ShmService, [u8], H, [T], ReplyHeader>;
 
 /// What the supervisor appends to a worker's command line.
 #[derive(Debug, Clone)]
@@ -169,7 +170,12 @@ impl<H: std::fmt::Debug + ZeroCopySend, T: std::fmt::Debug + ZeroCopySend + 'sta
             return;
         };
         let mut cmd = Command::new(&program);
+        // Workers join the sampler's iceoryx2 domain (also when it came from `init_domain`).
         cmd.args(spec.command[1..].iter().map(resolve))
+            .env(
+                jm2d_client::ipc::domain::ROOT_ENV,
+                &jm2d_client::ipc::domain().root,
+            )
             .arg("--service-name")
             .arg(spec.service_name)
             .arg("--worker-index")
@@ -239,7 +245,7 @@ impl<H: std::fmt::Debug + ZeroCopySend, T: std::fmt::Debug + ZeroCopySend + 'sta
 }
 
 /// A received reply of one of a pool's workers.
-pub type Reply<T> = iceoryx2::response::Response<ipc::Service, [T], ReplyHeader>;
+pub type Reply<T> = iceoryx2::response::Response<ShmService, [T], ReplyHeader>;
 
 /// What the dispatcher decides for a queued task offered to an idle worker.
 #[derive(Debug)]

@@ -8,6 +8,7 @@ use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
 use jm2d_client::ServiceConfig;
+use jm2d_client::ipc::ShmService;
 use jm2d_client::ipc::{
     ChainClient, ChainJobHeader, EventService, IpcError, IpcErrorKind, Names, PairClient,
     PairJobHeader, PlanServer, PlanService, chain_service, event_create, ipc_err, pair_service,
@@ -21,9 +22,9 @@ use super::pool::{Slot, SlotState};
 /// sampler event's listener, which [`Ports::create`] hands out separately for the event loop's
 /// WaitSet.
 pub struct Ports {
-    pub node: Node<ipc::Service>,
+    pub node: Node<ShmService>,
     pub plan_server: PlanServer,
-    pub plan_done: Notifier<ipc::Service>,
+    pub plan_done: Notifier<ShmService>,
     pub denoisers: Vec<Slot<ChainJobHeader, f32>>,
     pub evaluators: Vec<Slot<PairJobHeader, f64>>,
     /// The services stay open as long as their ports.
@@ -43,14 +44,8 @@ fn slot<H: std::fmt::Debug + ZeroCopySend, T: std::fmt::Debug + ZeroCopySend + '
     pool: &'static str,
     index: usize,
     event_id: usize,
-    client: iceoryx2::port::client::Client<
-        ipc::Service,
-        [u8],
-        H,
-        [T],
-        jm2d_client::ipc::ReplyHeader,
-    >,
-    wake: Notifier<ipc::Service>,
+    client: iceoryx2::port::client::Client<ShmService, [u8], H, [T], jm2d_client::ipc::ReplyHeader>,
+    wake: Notifier<ShmService>,
 ) -> Slot<H, T> {
     Slot {
         pool,
@@ -74,11 +69,12 @@ impl Ports {
     /// Creates the sampler node (after removing what dead nodes left) and all its services;
     /// returns them with the listener of the sampler event (raised by clients, sampler threads
     /// and workers: the event loop sleeps on it).
-    pub fn create(cfg: &ServiceConfig) -> Result<(Self, Listener<ipc::Service>), ServeError> {
+    pub fn create(cfg: &ServiceConfig) -> Result<(Self, Listener<ShmService>), ServeError> {
         let names = Names::new(&cfg.service_name);
-        let node = NodeBuilder::new()
-            .create::<ipc::Service>()
-            .map_err(ipc_err("create sampler node"))?;
+        let node = jm2d_client::ipc::create_node(
+            "create sampler node",
+            SignalHandlingMode::HandleTerminationRequests,
+        )?;
         super::clean_dead_nodes(&node);
         let (d, e) = (cfg.denoiser.workers, cfg.evaluator.workers);
         let plan = match plan_service(

@@ -2,6 +2,7 @@
 
 use iceoryx2::pending_response::PendingResponse;
 use iceoryx2::prelude::*;
+use jm2d_client::ipc::ShmService;
 use jm2d_client::ipc::{
     ChainJobHeader, ChainLayout, EVENT_WAKE, JobKind, PairJobHeader, PairLayout, ReplyHeader,
     cast_mut,
@@ -12,7 +13,7 @@ use jm2d_shared::ChainRows;
 use super::messages::{EvalWork, StepWork};
 use super::pool::{Slot, TaskKind};
 
-type Pending<H, T> = PendingResponse<ipc::Service, [u8], H, [T], ReplyHeader>;
+type Pending<H, T> = PendingResponse<ShmService, [u8], H, [T], ReplyHeader>;
 
 fn wake<H: std::fmt::Debug + ZeroCopySend, T: std::fmt::Debug + ZeroCopySend + 'static>(
     slot: &Slot<H, T>,
