@@ -15,14 +15,14 @@ use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
-use jm2d_shared::chain::{ChainRows, ChainScratch, ChainSpec, run_chain_rows};
-use jm2d_shared::{Denoiser, Potential, PotentialError, SamplingSchedule};
+use jm2d_shared::chain::{ChainScratch, ChainSpec, run_chain_rows};
+use jm2d_shared::{Denoiser, Potential, PotentialError};
 use thiserror::Error;
 use tracing::{debug, info, info_span, warn};
 
 use crate::ipc::{
-    ChainJobHeader, ChainLayout, EVENT_SHUTDOWN, EstimatorCode, IpcError, JobKind, Names,
-    PairJobHeader, PairLayout, PayloadError, ReplyHeader, ReplyStatus, cast, chain_service,
+    ChainJobHeader, EVENT_SHUTDOWN, IpcError, JobKind, Names, PairJobHeader, ReplyHeader,
+    ReplyStatus, ScheduleCode, chain_schedule, chain_service, check_chain_job, check_pair_job,
     event_open, ipc_err, pair_service,
 };
 
@@ -285,41 +285,12 @@ fn serve_pair(
 ) -> Result<(), IpcError> {
     let h = *req.user_header();
     let _span = info_span!("pair_job", job = h.job_id, nx = h.nx, nk = h.nk).entered();
-    let bytes = req.payload();
     let fail = |status, msg: String| reply_error(req, h.job_id, status, &msg);
-    if bytes.len() > max_bytes {
-        return fail(
-            ReplyStatus::Rejected,
-            PayloadError::TooLarge {
-                field: "limits.max_request_bytes",
-                bytes: bytes.len(),
-                limit: max_bytes,
-            }
-            .to_string(),
-        );
-    }
-    let max_values = (max_bytes / 4) as u64;
-    let layout = match PairLayout::checked(
-        h.ctx_len,
-        h.nx,
-        h.x_dim,
-        h.nk,
-        h.k_dim,
-        max_bytes as u64,
-        max_values,
-        bytes.len(),
-    ) {
-        Ok(l) => l,
+    let job = match check_pair_job(&h, req.payload(), max_bytes) {
+        Ok(j) => j,
         Err(e) => return fail(ReplyStatus::Rejected, e.to_string()),
     };
-    let ctx = &bytes[layout.ctx.clone()];
-    let (xs, ks) = match (
-        cast::<f32>(&bytes[layout.xs.clone()]),
-        cast::<f32>(&bytes[layout.ks.clone()]),
-    ) {
-        (Ok(x), Ok(k)) => (x, k),
-        (Err(e), _) | (_, Err(e)) => return fail(ReplyStatus::Failed, e.to_string()),
-    };
+    let (ctx, xs, ks) = (job.ctx, job.xs, job.ks);
     let potential = match cache.get(factory, h.ctx_hash, ctx) {
         Ok(p) => p,
         Err(e) => return fail(ReplyStatus::Rejected, e.to_string()),
@@ -431,25 +402,20 @@ impl<D: Denoiser + ?Sized> DenoiserWorker<D> {
     ) -> Result<(), IpcError> {
         let h = *req.user_header();
         let fail = |status, msg: String| reply_error(req, h.job_id, status, &msg);
-        if h.kind == JobKind::Info as u32 {
+        let (xd, cd) = (self.denoiser.x_dim(), self.denoiser.cond_dim());
+        let job = match check_chain_job(&h, req.payload(), xd, cd, max_bytes) {
+            Ok(j) => j,
+            Err(e) => return fail(ReplyStatus::Rejected, e.to_string()),
+        };
+        if job.kind == JobKind::Info {
             let mut resp = req.loan_slice(0).map_err(ipc_err("loan info reply"))?;
             let r = resp.user_header_mut();
             r.job_id = h.job_id;
-            r.x_dim = self.denoiser.x_dim() as u64;
-            r.cond_dim = self.denoiser.cond_dim() as u64;
+            r.x_dim = xd as u64;
+            r.cond_dim = cd as u64;
             let s = self.denoiser.train_schedule();
             r.train_steps = s.train_steps() as u64;
-            match s.kind() {
-                jm2d_shared::schedule::ScheduleKind::Cosine => r.schedule_kind = 0,
-                jm2d_shared::schedule::ScheduleKind::LinearBeta {
-                    beta_start,
-                    beta_end,
-                } => {
-                    r.schedule_kind = 1;
-                    r.beta_start = beta_start;
-                    r.beta_end = beta_end;
-                }
-            }
+            ScheduleCode::encode(s.kind(), r);
             return resp.send().map_err(ipc_err("send info reply"));
         }
         let _span = info_span!(
@@ -460,73 +426,15 @@ impl<D: Denoiser + ?Sized> DenoiserWorker<D> {
             chains = h.chain_count
         )
         .entered();
-        let bytes = req.payload();
-        if bytes.len() > max_bytes {
-            let e = PayloadError::TooLarge {
-                field: "limits.max_request_bytes",
-                bytes: bytes.len(),
-                limit: max_bytes,
-            };
-            return fail(ReplyStatus::Rejected, e.to_string());
-        }
-        let max_values = (max_bytes / 4) as u64;
-        let layout = match ChainLayout::checked(
-            h.levels,
-            h.x_rows,
-            h.x_dim,
-            h.cond_dim,
-            max_values,
-            max_values,
-            bytes.len(),
-        ) {
-            Ok(l) => l,
-            Err(e) => return fail(ReplyStatus::Rejected, e.to_string()),
-        };
-        let (xd, cd) = (self.denoiser.x_dim(), self.denoiser.cond_dim());
-        if h.x_dim != xd as u64 || h.cond_dim != cd as u64 {
-            return fail(
-                ReplyStatus::Rejected,
-                format!(
-                    "job has x_dim {} / cond_dim {}, this denoiser has {xd} / {cd}",
-                    h.x_dim, h.cond_dim
-                ),
-            );
-        }
-        if h.chain_count.saturating_mul(h.x_dim) > max_values {
-            return fail(
-                ReplyStatus::Rejected,
-                format!(
-                    "`chain_count` {} × x_dim {} is over the reply limit",
-                    h.chain_count, h.x_dim
-                ),
-            );
-        }
-        let sections = (
-            cast::<f64>(&bytes[layout.alphas.clone()]),
-            cast::<u64>(&bytes[layout.timesteps.clone()]),
-            cast::<f32>(&bytes[layout.x_start.clone()]),
-            cast::<f32>(&bytes[layout.cond.clone()]),
-        );
-        let (alphas, timesteps, x_start, cond) = match sections {
-            (Ok(a), Ok(t), Ok(x), Ok(c)) => (a, t, x, c),
-            _ => return fail(ReplyStatus::Failed, "misaligned job payload".into()),
-        };
-        let Some(estimator) = EstimatorCode::decode(h.estimator, h.u) else {
-            return fail(
-                ReplyStatus::Rejected,
-                format!("unknown estimator code {}", h.estimator),
-            );
-        };
-        if cache.spec.is_none() || cache.alphas != alphas || cache.timesteps != timesteps {
-            let ts: Vec<usize> = timesteps.iter().map(|t| *t as usize).collect();
-            match SamplingSchedule::from_levels(ts, alphas.to_vec()) {
+        if cache.spec.is_none() || cache.alphas != job.alphas || cache.timesteps != job.timesteps {
+            match chain_schedule(&job) {
                 Ok(schedule) => {
-                    cache.alphas = alphas.to_vec();
-                    cache.timesteps = timesteps.to_vec();
+                    cache.alphas = job.alphas.to_vec();
+                    cache.timesteps = job.timesteps.to_vec();
                     cache.spec = Some(ChainSpec {
                         schedule,
                         substeps: h.substeps as usize,
-                        estimator,
+                        estimator: job.estimator,
                         eta: h.eta,
                         stride: h.stride as usize,
                         clip: None,
@@ -539,51 +447,13 @@ impl<D: Denoiser + ?Sized> DenoiserWorker<D> {
         let Some(spec) = cache.spec.as_mut() else {
             return fail(ReplyStatus::Failed, "no spec".into());
         };
-        spec.estimator = estimator;
+        spec.estimator = job.estimator;
         spec.substeps = h.substeps as usize;
         spec.eta = h.eta;
-        if !(h.noise_scale.is_finite() && h.noise_scale > 0.0 && h.noise_scale <= 1.0) {
-            return fail(
-                ReplyStatus::Rejected,
-                format!("`noise_scale` {} is outside (0, 1]", h.noise_scale),
-            );
-        }
         spec.noise_scale = h.noise_scale;
         spec.stride = h.stride as usize;
         spec.clip = (h.has_clip != 0).then_some(h.clip);
-        if h.n_chains == 0 || h.chain_begin >= h.n_chains || h.n_chains > max_values {
-            return fail(
-                ReplyStatus::Rejected,
-                format!(
-                    "`chain_begin` {} is not a chain of the {} per particle",
-                    h.chain_begin, h.n_chains
-                ),
-            );
-        }
-        let n = h.n_chains as usize;
-        let Some(first) = (h.particle as usize)
-            .checked_mul(n)
-            .and_then(|f| f.checked_add(h.chain_begin as usize))
-        else {
-            return fail(ReplyStatus::Rejected, "`particle` out of range".into());
-        };
-        let rows = ChainRows {
-            seed: h.seed,
-            step: h.step as usize,
-            n_chains: n,
-            first,
-            count: h.chain_count as usize,
-        };
-        if rows.particles().max(1) as u64 != h.x_rows.max(1) {
-            return fail(
-                ReplyStatus::Rejected,
-                format!(
-                    "`x_rows` {}: the job's rows touch {} particles",
-                    h.x_rows,
-                    rows.particles()
-                ),
-            );
-        }
+        let (rows, x_start, cond) = (job.rows, job.x_start, job.cond);
         let mut resp = req
             .loan_slice(rows.count * xd)
             .map_err(ipc_err("loan x̂0 reply"))?;

@@ -2,6 +2,7 @@
 
 use iceoryx2::prelude::*;
 use jm2d_shared::chain::{ChainSpec, CleanEstimator};
+use jm2d_shared::schedule::ScheduleKind;
 
 /// Room for an error message in a reply header, in bytes (longer messages are cut at a char
 /// boundary and end in "…").
@@ -15,6 +16,57 @@ pub enum JobKind {
     Chains = 0,
     /// Report the model's x_dim, cond_dim and training schedule in the reply header.
     Info = 1,
+}
+
+impl JobKind {
+    /// The kind of a received header's `kind` field; `None` for an unknown code.
+    pub fn decode(code: u32) -> Option<Self> {
+        match code {
+            0 => Some(Self::Chains),
+            1 => Some(Self::Info),
+            _ => None,
+        }
+    }
+}
+
+/// Wire code of a denoiser's training-schedule kind ([`ReplyHeader::schedule_kind`]); the β
+/// range of [`ScheduleKind::LinearBeta`] travels in `beta_start` / `beta_end`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum ScheduleCode {
+    Cosine = 0,
+    LinearBeta = 1,
+}
+
+impl ScheduleCode {
+    /// Writes `kind` into an info reply.
+    pub fn encode(kind: ScheduleKind, r: &mut ReplyHeader) {
+        match kind {
+            ScheduleKind::Cosine => r.schedule_kind = Self::Cosine as u32,
+            ScheduleKind::LinearBeta {
+                beta_start,
+                beta_end,
+            } => {
+                r.schedule_kind = Self::LinearBeta as u32;
+                r.beta_start = beta_start;
+                r.beta_end = beta_end;
+            }
+        }
+    }
+
+    /// The schedule kind of an info reply; an unknown code is an error naming the field.
+    pub fn decode(r: &ReplyHeader) -> Result<ScheduleKind, String> {
+        match r.schedule_kind {
+            c if c == Self::Cosine as u32 => Ok(ScheduleKind::Cosine),
+            c if c == Self::LinearBeta as u32 => Ok(ScheduleKind::LinearBeta {
+                beta_start: r.beta_start,
+                beta_end: r.beta_end,
+            }),
+            c => Err(format!(
+                "reply header field `schedule_kind`: unknown code {c}"
+            )),
+        }
+    }
 }
 
 /// Wire code of a [`CleanEstimator`] (`u` travels separately).
@@ -137,7 +189,7 @@ pub struct ReplyHeader {
     pub x_dim: u64,
     pub cond_dim: u64,
     pub train_steps: u64,
-    /// 0 = cosine, 1 = linear β (`beta_start`, `beta_end`).
+    /// [`ScheduleCode`] as u32 (linear β: `beta_start`, `beta_end`).
     pub schedule_kind: u32,
     pub _pad: u32,
     pub beta_start: f64,
@@ -255,6 +307,29 @@ mod tests {
             assert_eq!(EstimatorCode::decode(c, u), Some(e));
         }
         assert_eq!(EstimatorCode::decode(9, 0), None);
+    }
+
+    #[test]
+    fn schedule_and_job_kind_codes_round_trip_and_unknown_codes_are_refused() {
+        for kind in [
+            ScheduleKind::Cosine,
+            ScheduleKind::LinearBeta {
+                beta_start: 1e-4,
+                beta_end: 0.02,
+            },
+        ] {
+            let mut r = ReplyHeader::default();
+            ScheduleCode::encode(kind, &mut r);
+            assert_eq!(ScheduleCode::decode(&r), Ok(kind));
+        }
+        let r = ReplyHeader {
+            schedule_kind: 7,
+            ..ReplyHeader::default()
+        };
+        let e = ScheduleCode::decode(&r).expect_err("code 7");
+        assert!(e.contains("`schedule_kind`"), "{e}");
+        assert_eq!(JobKind::decode(1), Some(JobKind::Info));
+        assert_eq!(JobKind::decode(2), None);
     }
 
     #[test]

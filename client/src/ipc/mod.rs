@@ -10,15 +10,19 @@
 //! iceoryx2 broadcasts a request to every connected server, so every worker has its *own* job
 //! service (`{prefix}/den/{i}` or `{prefix}/eval/{i}`) and its own wake-up event service.
 
+mod checks;
 pub mod domain;
 mod headers;
 mod layout;
 mod services;
 
+pub use checks::{
+    ChainJobView, JobFieldError, PairJobView, chain_schedule, check_chain_job, check_pair_job,
+};
 pub use domain::{Domain, ShmService, create_node, domain, init_domain, ipc_config};
 pub use headers::{
     ChainJobHeader, EstimatorCode, JobKind, MSG_CAP, PairJobHeader, ReplyHeader, ReplyStatus,
-    RequestTag, fnv1a,
+    RequestTag, ScheduleCode, fnv1a,
 };
 pub use layout::{ChainLayout, PairLayout, PayloadError, cast, cast_mut, pad8};
 pub use services::{

@@ -31,7 +31,6 @@ use jm2d_client::proto::{
     encode,
 };
 use jm2d_shared::backend::row_blocks;
-use jm2d_shared::schedule::ScheduleKind;
 use jm2d_shared::{ChainRows, NoiseSchedule};
 use tracing::{debug, error, info, info_span, warn};
 
@@ -792,12 +791,11 @@ impl Dispatcher {
     }
 
     fn set_info(&mut self, h: &jm2d_client::ipc::ReplyHeader, who: &str) {
-        let kind = if h.schedule_kind == 0 {
-            ScheduleKind::Cosine
-        } else {
-            ScheduleKind::LinearBeta {
-                beta_start: h.beta_start,
-                beta_end: h.beta_end,
+        let kind = match jm2d_client::ipc::ScheduleCode::decode(h) {
+            Ok(k) => k,
+            Err(e) => {
+                error!("{who} reports an unusable schedule: {e}");
+                return;
             }
         };
         let schedule = match NoiseSchedule::new(kind, h.train_steps as usize) {

@@ -257,7 +257,7 @@ pub enum Offer<P> {
     /// Its work's deadline passed: drop the task and fail the work.
     Expired,
     /// The job could not be written: keep the task at the head of the queue.
-    NotSent(String),
+    NotSent(super::send::SendError),
 }
 
 /// Where the supervisor finds what it appends to every worker's command line.

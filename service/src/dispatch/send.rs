@@ -4,9 +4,10 @@ use iceoryx2::pending_response::PendingResponse;
 use iceoryx2::prelude::*;
 use jm2d_client::ipc::ShmService;
 use jm2d_client::ipc::{
-    ChainJobHeader, ChainLayout, EVENT_WAKE, JobKind, PairJobHeader, PairLayout, ReplyHeader,
-    cast_mut,
+    ChainJobHeader, ChainLayout, EVENT_WAKE, IpcError, JobKind, PairJobHeader, PairLayout,
+    PayloadError, ReplyHeader, cast_mut, ipc_err,
 };
+use thiserror::Error;
 
 use jm2d_shared::ChainRows;
 
@@ -15,30 +16,48 @@ use super::pool::{Slot, TaskKind};
 
 type Pending<H, T> = PendingResponse<ShmService, [u8], H, [T], ReplyHeader>;
 
+/// A job that could not be written or its worker not woken (the task goes back to the queue).
+#[derive(Debug, Error)]
+pub enum SendError {
+    /// An iceoryx2 call failed: loaning the request, sending it or waking the worker.
+    #[error(transparent)]
+    Ipc(#[from] IpcError),
+    /// A payload section did not take its values (sizes are computed here: a bug).
+    #[error("job payload: {0}")]
+    Payload(#[from] PayloadError),
+    /// The task is not of the kind this sender writes (a bug of the caller).
+    #[error("task {task:?} is not a {expected} task")]
+    WrongTask {
+        task: TaskKind,
+        expected: &'static str,
+    },
+}
+
 fn wake<H: std::fmt::Debug + ZeroCopySend, T: std::fmt::Debug + ZeroCopySend + 'static>(
     slot: &Slot<H, T>,
-) -> Result<(), String> {
+) -> Result<(), SendError> {
     slot.wake
         .notify_with_custom_event_id(EventId::new(EVENT_WAKE))
         .map(|_| ())
-        .map_err(|e| format!("wake {} {}: {e:?}", slot.pool, slot.index))
+        .map_err(ipc_err(&format!("wake {} {}", slot.pool, slot.index)))
+        .map_err(SendError::from)
 }
 
 /// Asks a denoiser for its model info.
 pub fn info(
     slot: &Slot<ChainJobHeader, f32>,
     job_id: u64,
-) -> Result<Pending<ChainJobHeader, f32>, String> {
+) -> Result<Pending<ChainJobHeader, f32>, SendError> {
     let mut req = slot
         .client
         .loan_slice(0)
-        .map_err(|e| format!("loan: {e:?}"))?;
+        .map_err(ipc_err("loan an info job"))?;
     *req.user_header_mut() = ChainJobHeader {
         job_id,
         kind: JobKind::Info as u32,
         ..Default::default()
     };
-    let p = req.send().map_err(|e| format!("send: {e:?}"))?;
+    let p = req.send().map_err(ipc_err("send a job"))?;
     wake(slot)?;
     Ok(p)
 }
@@ -49,9 +68,12 @@ pub fn chains(
     s: &StepWork,
     kind: TaskKind,
     job_id: u64,
-) -> Result<Pending<ChainJobHeader, f32>, String> {
+) -> Result<Pending<ChainJobHeader, f32>, SendError> {
     let TaskKind::Chains { first, count } = kind else {
-        return Err("not a chain task".into());
+        return Err(SendError::WrongTask {
+            task: kind,
+            expected: "chain",
+        });
     };
     let rows = ChainRows {
         seed: s.seed,
@@ -67,7 +89,7 @@ pub fn chains(
     let mut req = slot
         .client
         .loan_slice(layout.total)
-        .map_err(|e| format!("loan {} bytes: {e:?}", layout.total))?;
+        .map_err(ipc_err(&format!("loan {} bytes", layout.total)))?;
     let h = req.user_header_mut();
     *h = ChainJobHeader {
         job_id,
@@ -85,28 +107,22 @@ pub fn chains(
     };
     h.set_spec(&s.spec);
     let p = req.payload_mut();
-    let e = |e: jm2d_client::ipc::PayloadError| e.to_string();
-    for (i, a) in cast_mut::<f64>(&mut p[layout.alphas.clone()])
-        .map_err(e)?
+    for (i, a) in cast_mut::<f64>(&mut p[layout.alphas.clone()])?
         .iter_mut()
         .enumerate()
     {
         *a = s.spec.schedule.alpha(i);
     }
-    for (i, t) in cast_mut::<u64>(&mut p[layout.timesteps.clone()])
-        .map_err(e)?
+    for (i, t) in cast_mut::<u64>(&mut p[layout.timesteps.clone()])?
         .iter_mut()
         .enumerate()
     {
         *t = s.spec.schedule.timestep(i) as u64;
     }
-    cast_mut::<f32>(&mut p[layout.x_start.clone()])
-        .map_err(e)?
+    cast_mut::<f32>(&mut p[layout.x_start.clone()])?
         .copy_from_slice(&s.x_noisy[p0 * xd..(p0 + ps) * xd]);
-    cast_mut::<f32>(&mut p[layout.cond.clone()])
-        .map_err(e)?
-        .copy_from_slice(&s.cond);
-    let pending = req.send().map_err(|e| format!("send: {e:?}"))?;
+    cast_mut::<f32>(&mut p[layout.cond.clone()])?.copy_from_slice(&s.cond);
+    let pending = req.send().map_err(ipc_err("send a job"))?;
     wake(slot)?;
     Ok(pending)
 }
@@ -117,23 +133,18 @@ fn pair_request(
     ctx: &[u8],
     xs: &[f32],
     ks: &[f32],
-) -> Result<Pending<PairJobHeader, f64>, String> {
+) -> Result<Pending<PairJobHeader, f64>, SendError> {
     let layout = PairLayout::new(ctx.len(), xs.len(), ks.len());
     let mut req = slot
         .client
         .loan_slice(layout.total)
-        .map_err(|e| format!("loan {} bytes: {e:?}", layout.total))?;
+        .map_err(ipc_err(&format!("loan {} bytes", layout.total)))?;
     *req.user_header_mut() = header;
     let p = req.payload_mut();
-    let e = |e: jm2d_client::ipc::PayloadError| e.to_string();
     p[layout.ctx.clone()].copy_from_slice(ctx);
-    cast_mut::<f32>(&mut p[layout.xs.clone()])
-        .map_err(e)?
-        .copy_from_slice(xs);
-    cast_mut::<f32>(&mut p[layout.ks.clone()])
-        .map_err(e)?
-        .copy_from_slice(ks);
-    let pending = req.send().map_err(|e| format!("send: {e:?}"))?;
+    cast_mut::<f32>(&mut p[layout.xs.clone()])?.copy_from_slice(xs);
+    cast_mut::<f32>(&mut p[layout.ks.clone()])?.copy_from_slice(ks);
+    let pending = req.send().map_err(ipc_err("send a job"))?;
     wake(slot)?;
     Ok(pending)
 }
@@ -144,9 +155,12 @@ pub fn pairs(
     s: &StepWork,
     kind: TaskKind,
     job_id: u64,
-) -> Result<Pending<PairJobHeader, f64>, String> {
+) -> Result<Pending<PairJobHeader, f64>, SendError> {
     let TaskKind::Pairs { b, begin, count } = kind else {
-        return Err("not a pair task".into());
+        return Err(SendError::WrongTask {
+            task: kind,
+            expected: "pair",
+        });
     };
     let (xd, kd, n, nk) = (s.x_dim, s.k_dim, s.n_chains, s.n_k);
     let at = (b * n + begin) * xd;
@@ -169,7 +183,7 @@ pub fn eval(
     slot: &Slot<PairJobHeader, f64>,
     e: &EvalWork,
     job_id: u64,
-) -> Result<Pending<PairJobHeader, f64>, String> {
+) -> Result<Pending<PairJobHeader, f64>, SendError> {
     let header = PairJobHeader {
         job_id,
         nx: e.nx as u64,
