@@ -100,3 +100,50 @@ fn killed_workers_cost_latency_but_no_reply_and_no_wrong_plan() {
     assert_eq!(v["answered"], v["sent"], "{v}");
     assert!(v["latency_ms"]["p999"].as_f64().is_some(), "{v}");
 }
+
+#[test]
+fn killed_controllers_and_workers_lose_no_reply_and_leave_nothing_behind() {
+    let v = load(
+        &[
+            &SMALL[..],
+            &[
+                "--seconds",
+                "9",
+                "--kill-client-every",
+                "2.5",
+                "--kill-worker-every",
+                "3",
+                "--deadline-ms",
+                "20000",
+                "--replan-every",
+                "3",
+            ],
+        ]
+        .concat(),
+        "kill-clients",
+    );
+    assert!(
+        v["client_kills"]["count"].as_u64().is_some_and(|n| n >= 2),
+        "{v}"
+    );
+    assert_eq!(v["lost"], 0, "{v}");
+    assert_eq!(v["duplicated"], 0, "{v}");
+    assert_eq!(v["mismatched"], 0, "{v}");
+    assert!(v["replanned"].as_u64().is_some_and(|n| n >= 3), "{v}");
+    // Every request has a record or was abandoned by a controller kill.
+    let (sent, abandoned) = (
+        v["sent"].as_u64().unwrap_or(0),
+        v["client_kills"]["abandoned_requests"]
+            .as_u64()
+            .unwrap_or(0),
+    );
+    assert_eq!(sent + abandoned, 2 * 5 * 9, "{v}");
+    assert_eq!(v["answered"], v["sent"], "{v}");
+    for what in ["processes", "shm_files", "root_files"] {
+        assert_eq!(
+            v["leaks"][what].as_array().map(Vec::len),
+            Some(0),
+            "left behind ({what}): {v}"
+        );
+    }
+}

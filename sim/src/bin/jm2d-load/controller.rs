@@ -69,6 +69,9 @@ pub struct Line {
     /// Responses beyond the first one (for the summary line only).
     #[serde(default)]
     pub duplicates: u64,
+    /// Replies whose request tag was not the request's, dropped by the client (summary line).
+    #[serde(default)]
+    pub stray: u64,
 }
 
 /// The hash two plans share iff their wire encodings are identical.
@@ -88,6 +91,7 @@ pub fn run(
     name: &str,
     index: usize,
     start_unix_ms: u64,
+    resume_at: usize,
 ) -> anyhow::Result<()> {
     let now_ms = crate::unix_ms_now();
     let start = if start_unix_ms >= now_ms {
@@ -103,21 +107,24 @@ pub fn run(
     let deadline = Duration::from_millis(cli.deadline_ms);
     let lost_after = deadline + Duration::from_millis(cli.lost_after_ms);
     // Orders are built ahead of time: encoding the maze context is not part of the latency.
-    let orders: Vec<_> = (0..total)
+    // A restarted controller (after a SIGKILL of the fault mode) resumes at request `resume_at`.
+    let orders: Vec<_> = (resume_at.min(total)..total)
         .map(|k| workload.order(index, k))
         .collect::<anyhow::Result<_>>()?;
     let mut orders = orders.into_iter();
     let stdout = std::io::stdout();
     let mut out = std::io::BufWriter::new(stdout.lock());
+    // One flushed line per record: a SIGKILLed controller loses no finished record.
     let mut emit = |l: &Line| -> anyhow::Result<()> {
         serde_json::to_writer(&mut out, l)?;
         out.write_all(b"\n")?;
+        out.flush()?;
         Ok(())
     };
     let sched_of = |k: usize| start + phase + period.mul_f64(k as f64);
     let ms_of = |t: Instant| t.saturating_duration_since(start).as_secs_f64() * 1e3;
     let mut pending: Vec<Out> = Vec::new();
-    let mut next = 0usize;
+    let mut next = resume_at.min(total);
     let unix_of = |t: Instant| {
         let now = Instant::now();
         let now_ms = crate::unix_ms_now();
@@ -150,6 +157,7 @@ pub fn run(
                         outcome: Outcome::Submit,
                         hash: None,
                         duplicates: 0,
+                        stray: 0,
                     })?;
                 }
             }
@@ -180,6 +188,7 @@ pub fn run(
                         outcome,
                         hash,
                         duplicates: 0,
+                        stray: 0,
                     })?;
                     pending.swap_remove(i);
                 }
@@ -206,6 +215,7 @@ pub fn run(
         outcome: Outcome::Other,
         hash: None,
         duplicates: client.duplicate_replies(),
+        stray: client.mismatched_replies(),
     })?;
     Ok(())
 }

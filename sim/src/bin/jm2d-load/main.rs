@@ -85,6 +85,11 @@ pub struct Cli {
     /// SIGKILL a random worker of the service every S seconds while the load runs.
     #[arg(long)]
     pub kill_worker_every: Option<f64>,
+    /// SIGKILL a random controller process every S seconds while the load runs, and restart it
+    /// (it resumes with the requests scheduled from 1 s after the kill on; those in flight at the
+    /// kill and those scheduled in between count as abandoned, not lost).
+    #[arg(long)]
+    pub kill_client_every: Option<f64>,
     /// Denoiser workers of the service started here (default: one per core).
     #[arg(long)]
     pub denoisers: Option<usize>,
@@ -103,6 +108,9 @@ pub struct Cli {
     /// (internal) Unix time of the schedule's start, in ms.
     #[arg(long, hide = true)]
     pub start_unix_ms: Option<u64>,
+    /// (internal) First request of a restarted controller.
+    #[arg(long, hide = true, default_value_t = 0)]
+    pub resume_at: usize,
 }
 
 fn init_tracing() {
@@ -136,6 +144,9 @@ fn main() -> anyhow::Result<()> {
     if let Some(s) = cli.kill_worker_every {
         anyhow::ensure!(s >= 0.5, "`--kill-worker-every` must be at least 0.5 s");
     }
+    if let Some(s) = cli.kill_client_every {
+        anyhow::ensure!(s >= 1.0, "`--kill-client-every` must be at least 1 s");
+    }
     let model = match &cli.model {
         Some(p) => p.clone(),
         None => jm2d_network::models::default_path("maze")
@@ -150,12 +161,64 @@ fn main() -> anyhow::Result<()> {
         let start = cli
             .start_unix_ms
             .context("a controller process needs --start-unix-ms")?;
-        return controller::run(&cli, &workload, &name, index, start);
+        return controller::run(&cli, &workload, &name, index, start, cli.resume_at);
     }
     run_parent(&cli, &workload, &model)
 }
 
+/// One controller process and the thread collecting its stdout.
+struct Running {
+    child: std::process::Child,
+    reader: std::thread::JoinHandle<Vec<String>>,
+    /// Its first request.
+    resume_at: usize,
+}
+
+fn spawn_controller(
+    cli: &Cli,
+    model: &std::path::Path,
+    name: &str,
+    c: usize,
+    start_ms: u64,
+    resume_at: usize,
+) -> anyhow::Result<Running> {
+    let exe = std::env::current_exe()?;
+    let mut cmd = Command::new(&exe);
+    cmd.args(controller_args(cli, model, name, c, start_ms))
+        .arg("--resume-at")
+        .arg(resume_at.to_string())
+        .env(
+            jm2d_client::ipc::domain::ROOT_ENV,
+            &jm2d_client::ipc::domain().root,
+        )
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit());
+    let mut child = cmd
+        .spawn()
+        .with_context(|| format!("starting controller {c}"))?;
+    let out = child.stdout.take().context("controller stdout")?;
+    let reader = std::thread::spawn(move || -> Vec<String> {
+        BufReader::new(out).lines().map_while(Result::ok).collect()
+    });
+    Ok(Running {
+        child,
+        reader,
+        resume_at,
+    })
+}
+
 fn run_parent(cli: &Cli, workload: &Workload, model: &std::path::Path) -> anyhow::Result<()> {
+    // A service of our own runs in a private iceoryx2 domain, so that what it leaves behind
+    // can be checked at the end.
+    let own_root = match &cli.connect {
+        Some(_) => None,
+        None => {
+            let root = std::env::temp_dir().join(format!("jm2d-load-{}", std::process::id()));
+            jm2d_client::ipc::init_domain(&root)?;
+            Some(root)
+        }
+    };
     let (service, name) = match &cli.connect {
         Some(n) => (None, n.clone()),
         None => {
@@ -164,41 +227,95 @@ fn run_parent(cli: &Cli, workload: &Workload, model: &std::path::Path) -> anyhow
             (Some(s), n)
         }
     };
-    let exe = std::env::current_exe()?;
+    let service_pid = service.as_ref().and_then(|s| s.pid());
     // Every controller starts on the same clock; give them time to connect.
     let start_ms = unix_ms_now() + 1500;
     let start = Instant::now() + Duration::from_millis(1500);
-    let mut children = Vec::with_capacity(cli.controllers);
+    let until = start + Duration::from_secs_f64(cli.seconds);
+    let mut running: Vec<Option<Running>> = Vec::with_capacity(cli.controllers);
     for c in 0..cli.controllers {
-        let mut cmd = Command::new(&exe);
-        cmd.args(controller_args(cli, model, &name, c, start_ms))
-            .stdin(Stdio::null())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::inherit());
-        let mut child = cmd
-            .spawn()
-            .with_context(|| format!("starting controller {c}"))?;
-        let out = child.stdout.take().context("controller stdout")?;
-        let reader = std::thread::spawn(move || -> Vec<String> {
-            BufReader::new(out).lines().map_while(Result::ok).collect()
-        });
-        children.push((child, reader));
+        running.push(Some(spawn_controller(cli, model, &name, c, start_ms, 0)?));
     }
     let stop = Arc::new(AtomicBool::new(false));
     let killer = cli.kill_worker_every.map(|every| {
         let (name, stop, seed) = (name.clone(), stop.clone(), cli.seed);
-        let until = start + Duration::from_secs_f64(cli.seconds);
         std::thread::spawn(move || report::kill_loop(&name, every, start, until, seed, &stop))
     });
-    let mut lines: Vec<Vec<Line>> = Vec::with_capacity(cli.controllers);
-    for (c, (mut child, reader)) in children.into_iter().enumerate() {
-        let status = child.wait()?;
-        let raw = reader
+    // Records per controller index, over all its incarnations, and the request ranges of the
+    // incarnations that were killed.
+    let mut lines: Vec<Vec<Line>> = vec![Vec::new(); cli.controllers];
+    let mut killed: Vec<report::ClientKill> = Vec::new();
+    let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(cli.seed ^ 0xc11e);
+    let period = 1.0 / cli.rate_hz;
+    let mut next_kill = cli
+        .kill_client_every
+        .map(|e| start + Duration::from_secs_f64(e));
+    let collect = |r: Running, was_killed: bool| -> anyhow::Result<Vec<Line>> {
+        let raw = r
+            .reader
             .join()
-            .map_err(|_| anyhow::anyhow!("controller {c} reader panicked"))?;
-        anyhow::ensure!(status.success(), "controller {c} failed: {status}");
-        let parsed: Result<Vec<Line>, _> = raw.iter().map(|l| serde_json::from_str(l)).collect();
-        lines.push(parsed.with_context(|| format!("controller {c} output"))?);
+            .map_err(|_| anyhow::anyhow!("controller reader panicked"))?;
+        let mut out = Vec::with_capacity(raw.len());
+        for l in &raw {
+            match serde_json::from_str::<Line>(l) {
+                Ok(x) => out.push(x),
+                // A SIGKILL may cut the line being written.
+                Err(_) if was_killed => {}
+                Err(e) => anyhow::bail!("controller output `{l}`: {e}"),
+            }
+        }
+        Ok(out)
+    };
+    loop {
+        let now = Instant::now();
+        if let (Some(at), Some(every)) = (next_kill, cli.kill_client_every)
+            && now >= at
+        {
+            next_kill = Some(at + Duration::from_secs_f64(every));
+            let c = rand::Rng::random_range(&mut rng, 0..cli.controllers);
+            // Kill only while the schedule has at least 2 s left (the restart has work to do).
+            if now + Duration::from_secs(2) < until
+                && let Some(mut r) = running[c].take()
+            {
+                let pid = r.child.id();
+                r.child
+                    .kill()
+                    .with_context(|| format!("SIGKILL controller {c}"))?;
+                r.child.wait()?;
+                let first = r.resume_at;
+                lines[c].extend(collect(r, true)?);
+                // The restart resumes with the requests scheduled from 1 s after the kill on.
+                let phase = period * c as f64 / cli.controllers as f64;
+                let t = (now + Duration::from_secs(1)).saturating_duration_since(start);
+                let resume = ((t.as_secs_f64() - phase) / period).ceil().max(0.0) as usize;
+                let resume = resume.max(first);
+                killed.push(report::ClientKill {
+                    at_s: now.saturating_duration_since(start).as_secs_f64(),
+                    controller: c,
+                    pid,
+                    requests: first..resume,
+                });
+                running[c] = Some(spawn_controller(cli, model, &name, c, start_ms, resume)?);
+            }
+            continue;
+        }
+        let mut all_done = true;
+        for (c, slot) in running.iter_mut().enumerate() {
+            let Some(r) = slot else { continue };
+            match r.child.try_wait()? {
+                Some(status) => {
+                    anyhow::ensure!(status.success(), "controller {c} failed: {status}");
+                    if let Some(r) = slot.take() {
+                        lines[c].extend(collect(r, false)?);
+                    }
+                }
+                None => all_done = false,
+            }
+        }
+        if all_done {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(20));
     }
     stop.store(true, Ordering::Relaxed);
     let kills = match killer {
@@ -208,8 +325,22 @@ fn run_parent(cli: &Cli, workload: &Workload, model: &std::path::Path) -> anyhow
         ),
         None => None,
     };
+    let worker_pids: Vec<u32> = kills
+        .iter()
+        .flat_map(|k| k.kills.iter().map(|x| x.pid))
+        .collect();
+    // What the service counted: cancelled requests are the killed controllers' in-flight ones.
+    let service_counts = jm2d_client::Client::connect(&name)
+        .and_then(|mut c| c.status(Duration::from_secs(5)))
+        .map(|s| (s.plans_answered, s.requests_cancelled, s.jobs_redispatched))
+        .ok();
     drop(service);
-    let mut rep = report::aggregate(cli, &lines, kills.as_ref())?;
+    let leaks = own_root
+        .as_deref()
+        .map(|root| report::leak_check(root, &name, service_pid, &worker_pids));
+    let mut rep = report::aggregate(cli, &lines, kills.as_ref(), &killed)?;
+    rep.leaks = leaks;
+    rep.service_counts = service_counts;
     rep.mismatched = replan_sample(cli, workload, &lines, &mut rep)?;
     std::fs::create_dir_all(&cli.out_dir)
         .with_context(|| format!("creating {}", cli.out_dir.display()))?;

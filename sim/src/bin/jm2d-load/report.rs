@@ -25,6 +25,97 @@ pub struct Kill {
     pub restart_ms: Option<f64>,
 }
 
+/// One SIGKILL of a controller process (fault mode `--kill-client-every`).
+#[derive(Debug, Clone)]
+pub struct ClientKill {
+    pub at_s: f64,
+    pub controller: usize,
+    pub pid: u32,
+    /// The requests of the killed incarnation and of the restart gap (those without a record
+    /// count as abandoned).
+    pub requests: std::ops::Range<usize>,
+}
+
+/// What a run left behind after its service stopped.
+#[derive(Debug, Clone, Default)]
+pub struct Leaks {
+    /// Processes of the run still alive: the service, its workers (by their command line).
+    pub processes: Vec<String>,
+    /// The run's objects in /dev/shm.
+    pub shm_files: Vec<String>,
+    /// Files under the run's IPC root (iceoryx2's persistent node counter excepted).
+    pub root_files: Vec<String>,
+}
+
+fn alive(pid: u32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .map(|s| !s.contains(") Z ") && !s.contains(") X "))
+        .unwrap_or(false)
+}
+
+fn walk(dir: &std::path::Path, out: &mut Vec<String>) {
+    if let Ok(rd) = std::fs::read_dir(dir) {
+        for e in rd.flatten() {
+            let p = e.path();
+            if e.file_type().map(|t| t.is_dir()).unwrap_or(false) {
+                walk(&p, out);
+            } else if !p.to_string_lossy().ends_with("global_mgmt") {
+                out.push(p.display().to_string());
+            }
+        }
+    }
+}
+
+/// Checks (for up to 5 s) that the service of the run, its workers and their shared memory are
+/// gone; then removes the run's IPC root and whatever it found.
+pub fn leak_check(
+    root: &std::path::Path,
+    name: &str,
+    service_pid: Option<u32>,
+    worker_pids: &[u32],
+) -> Leaks {
+    let marker = format!("--service-name\0{name}\0");
+    let domain = jm2d_client::ipc::Domain::new(root);
+    let t0 = Instant::now();
+    loop {
+        let mut l = Leaks::default();
+        for pid in service_pid.iter().chain(worker_pids) {
+            if alive(*pid) {
+                l.processes.push(format!("pid {pid}"));
+            }
+        }
+        if let Ok(rd) = std::fs::read_dir("/proc") {
+            for e in rd.flatten() {
+                let Ok(pid) = e.file_name().to_string_lossy().parse::<u32>() else {
+                    continue;
+                };
+                let cmd = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
+                if String::from_utf8_lossy(&cmd).contains(&marker) && alive(pid) {
+                    l.processes.push(format!(
+                        "pid {pid}: {}",
+                        String::from_utf8_lossy(&cmd).replace('\0', " ")
+                    ));
+                }
+            }
+        }
+        l.shm_files = domain
+            .shm_files()
+            .iter()
+            .map(|p| p.display().to_string())
+            .collect();
+        walk(root, &mut l.root_files);
+        let clean = l.processes.is_empty() && l.shm_files.is_empty() && l.root_files.is_empty();
+        if clean || t0.elapsed() > Duration::from_secs(5) {
+            for f in &l.shm_files {
+                let _ = std::fs::remove_file(f);
+            }
+            let _ = std::fs::remove_dir_all(root);
+            return l;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
 /// What the killer saw.
 #[derive(Debug, Clone, Default)]
 pub struct Kills {
@@ -132,6 +223,16 @@ pub struct Report {
     pub errors: BTreeMap<String, u64>,
     pub throughput_hz: f64,
     pub kills: Option<Kills>,
+    pub client_kills: Vec<ClientKill>,
+    /// Requests of killed controllers without a record (in flight at the kill, or scheduled
+    /// during the restart gap): abandoned, not lost.
+    pub abandoned: u64,
+    /// Replies dropped by a client because their tag was another request's.
+    pub stray: u64,
+    pub leaks: Option<Leaks>,
+    /// The service's own counts at the end: plans answered, requests cancelled, jobs
+    /// re-dispatched.
+    pub service_counts: Option<(u64, u64, u64)>,
     /// Latency of the plans scheduled within 1 s after a kill, µs.
     pub after_kill: Option<Histogram<u64>>,
     pub plots: Vec<String>,
@@ -151,19 +252,26 @@ fn quantiles_ms(h: &Histogram<u64>) -> Value {
     })
 }
 
-pub fn aggregate(cli: &Cli, lines: &[Vec<Line>], kills: Option<&Kills>) -> anyhow::Result<Report> {
+pub fn aggregate(
+    cli: &Cli,
+    lines: &[Vec<Line>],
+    kills: Option<&Kills>,
+    client_kills: &[ClientKill],
+) -> anyhow::Result<Report> {
     let new_hist = || Histogram::<u64>::new_with_bounds(1, 3_600_000_000, 3);
     let mut histogram = new_hist()?;
     let mut after_kill = kills.map(|_| new_hist()).transpose()?;
     let (mut sent, mut answered, mut lost, mut duplicated, mut misses) = (0, 0, 0, 0, 0);
     let mut errors = BTreeMap::new();
     let mut last_ms = 0.0f64;
+    let (mut abandoned, mut stray) = (0u64, 0u64);
     let expected = (cli.rate_hz * cli.seconds).floor() as usize;
-    for ls in lines {
+    for (c, ls) in lines.iter().enumerate() {
         let mut seen = vec![0u32; expected];
         for l in ls {
             if l.k == usize::MAX {
                 duplicated += l.duplicates;
+                stray += l.stray;
                 continue;
             }
             sent += 1;
@@ -201,8 +309,20 @@ pub fn aggregate(cli: &Cli, lines: &[Vec<Line>], kills: Option<&Kills>) -> anyho
                 }
             }
         }
-        // Every scheduled request must have a record.
-        lost += seen.iter().filter(|s| **s == 0).count() as u64;
+        // Every scheduled request must have a record, except those a controller kill abandoned.
+        for (k, s) in seen.iter().enumerate() {
+            if *s > 0 {
+                continue;
+            }
+            if client_kills
+                .iter()
+                .any(|x| x.controller == c && x.requests.contains(&k))
+            {
+                abandoned += 1;
+            } else {
+                lost += 1;
+            }
+        }
     }
     let span_s = (last_ms / 1e3).max(cli.seconds);
     Ok(Report {
@@ -221,6 +341,11 @@ pub fn aggregate(cli: &Cli, lines: &[Vec<Line>], kills: Option<&Kills>) -> anyho
         errors,
         throughput_hz: answered as f64 / span_s,
         kills: kills.cloned(),
+        client_kills: client_kills.to_vec(),
+        abandoned,
+        stray,
+        leaks: None,
+        service_counts: None,
         after_kill,
         plots: Vec::new(),
     })
@@ -246,8 +371,27 @@ impl Report {
                 })
             }
         };
+        let client_kills = json!({
+            "count": self.client_kills.len(),
+            "abandoned_requests": self.abandoned,
+            "killed": self.client_kills.iter().map(|x| json!({
+                "at_s": x.at_s, "controller": x.controller, "pid": x.pid,
+                "requests": [x.requests.start, x.requests.end],
+            })).collect::<Vec<_>>(),
+        });
+        let leaks = self.leaks.as_ref().map(|l| {
+            json!({
+                "processes": l.processes, "shm_files": l.shm_files, "root_files": l.root_files,
+            })
+        });
         json!({
             "latency_ms": quantiles_ms(&self.histogram),
+            "client_kills": client_kills,
+            "stray_replies_dropped": self.stray,
+            "leaks": leaks,
+            "service": self.service_counts.map(|(a, c, r)| json!({
+                "plans_answered": a, "requests_cancelled": c, "jobs_redispatched": r,
+            })),
             "sent": self.sent,
             "answered": self.answered,
             "lost": self.lost,
@@ -302,6 +446,28 @@ impl Report {
                 .map(|(k, v)| format!("{k} {v}"))
                 .collect();
             println!("errors: {}", e.join(", "));
+        }
+        if !self.client_kills.is_empty() {
+            println!(
+                "client kills: {} controllers SIGKILLed and restarted, {} requests abandoned, {} stray replies dropped",
+                self.client_kills.len(),
+                self.abandoned,
+                self.stray
+            );
+        }
+        if let Some((a, c, r)) = self.service_counts {
+            println!("service: {a} plans answered, {c} requests cancelled, {r} jobs re-dispatched");
+        }
+        if let Some(l) = &self.leaks {
+            println!(
+                "left behind: {} processes, {} shm objects, {} files under the IPC root",
+                l.processes.len(),
+                l.shm_files.len(),
+                l.root_files.len()
+            );
+            for x in l.processes.iter().chain(&l.shm_files).chain(&l.root_files) {
+                println!("  {x}");
+            }
         }
         if let Some(k) = &self.kills {
             println!(
