@@ -45,12 +45,12 @@ pub struct PlannerArgs {
     /// 64, cond_dim 10, hidden 256, 3 residual blocks, time embedding 32), `unet` the shape of
     /// `--horizon`, `--transition-dim`, `--cond-dim` and the U-Net flags (default: the shipped
     /// Avoiding planner's, 8 × 6, unconditional, down_dims 32,64,128).
-    #[arg(long, value_enum, value_delimiter = ',', default_value = "mlp,unet")]
+    #[arg(long, value_enum, value_delimiter = ',', num_args = 1.., default_value = "mlp,unet")]
     arch: Vec<ArchFlag>,
     #[command(flatten)]
     shape: UnetBenchShape,
     /// Batch sizes (rows per call), comma-separated.
-    #[arg(long, value_delimiter = ',', default_value = "1,8,32,128,512,2048")]
+    #[arg(long, value_delimiter = ',', num_args = 1.., default_value = "1,8,32,128,512,2048")]
     batches: Vec<usize>,
     /// Minimum measured time per batch size and variant, in milliseconds (best of 3 rounds).
     #[arg(long, default_value_t = 300)]

@@ -379,6 +379,15 @@ pub fn run(args: DonutArgs) -> anyhow::Result<()> {
         model_name = name;
         let reference =
             constrained::reference_samples(&c_scn.data, &c_scn.feasible, 1000, args.seed ^ 0xDF);
+        if reference.len() < 1000 {
+            tracing::warn!(
+                found = reference.len(),
+                "the feasible set has (almost) no mass on the data: {} of 1000 reference samples \
+                 found in 1e8 draws, so DF is inf (or unreliable); move the feasible region onto \
+                 the data",
+                reference.len()
+            );
+        }
         let task = ConstrainedTask {
             data: &c_scn.data,
             feasible: &c_scn.feasible,

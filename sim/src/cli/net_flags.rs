@@ -27,7 +27,7 @@ impl From<ArchFlag> for NetKind {
 pub struct UnetFlags {
     /// U-Net channels per resolution level (comma-separated; each level below the first halves
     /// the horizon).
-    #[arg(long, value_delimiter = ',')]
+    #[arg(long, value_delimiter = ',', num_args = 1..)]
     pub down_dims: Option<Vec<usize>>,
     /// U-Net convolution kernel size (odd).
     #[arg(long)]

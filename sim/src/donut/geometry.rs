@@ -26,9 +26,40 @@ impl Disc {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Aabb {
+    #[serde(with = "xy_lo")]
     pub lo: [f64; 2],
+    #[serde(with = "xy_hi")]
     pub hi: [f64; 2],
 }
+
+/// A point of the plane as a list of exactly two coordinates: serde's `[f64; 2]` takes the first
+/// two of a longer TOML list and ignores the rest, so a 3-D box would be accepted silently.
+/// (De)serialised as a length-prefixed sequence, the same in TOML and in the binary context.
+macro_rules! xy_field {
+    ($module:ident, $field:literal) => {
+        mod $module {
+            use serde::{Deserialize, Deserializer, Serializer};
+
+            pub fn serialize<S: Serializer>(p: &[f64; 2], s: S) -> Result<S::Ok, S::Error> {
+                s.collect_seq(p.iter())
+            }
+
+            pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<[f64; 2], D::Error> {
+                let v = Vec::<f64>::deserialize(d)?;
+                match v[..] {
+                    [x, y] => Ok([x, y]),
+                    _ => Err(serde::de::Error::custom(format!(
+                        "`{}` of a box needs exactly 2 coordinates (x, y), got {}",
+                        $field,
+                        v.len()
+                    ))),
+                }
+            }
+        }
+    };
+}
+xy_field!(xy_lo, "lo");
+xy_field!(xy_hi, "hi");
 
 impl Aabb {
     pub fn contains(&self, p: [f64; 2]) -> bool {
@@ -294,6 +325,34 @@ mod tests {
         };
         assert!(!d.hits_segment([0.0, 0.0], [2.0, 0.0]));
         assert!(d.hits_segment([0.0, 0.2], [2.0, 0.2]));
+    }
+
+    #[test]
+    fn a_box_with_three_coordinates_is_refused_naming_the_field() {
+        #[derive(Debug, serde::Deserialize)]
+        struct Wrap {
+            #[allow(dead_code)]
+            feasible: FeasibleSet,
+        }
+        let text = "[[feasible.boxes]]\nlo = [0.0, 0.0, 5.0]\nhi = [1.0, 1.0]\n";
+        let e = toml::from_str::<Wrap>(text).expect_err("a 3-D box");
+        assert!(
+            e.to_string().contains("`lo` of a box needs exactly 2"),
+            "{e}"
+        );
+        let text = "[[feasible.boxes]]\nlo = [0.0, 0.0]\nhi = [1.0]\n";
+        let e = toml::from_str::<Wrap>(text).expect_err("a 1-D corner");
+        assert!(e.to_string().contains("`hi` of a box"), "{e}");
+        let ok = "[[feasible.boxes]]\nlo = [0.0, 0.0]\nhi = [1.0, 1.0]\n";
+        assert!(toml::from_str::<Wrap>(ok).is_ok());
+        // The binary context encoding round-trips.
+        let set = FeasibleSet::Boxes(vec![Aabb {
+            lo: [0.0, -1.0],
+            hi: [1.0, 2.0],
+        }]);
+        let bytes = jm2d_client::proto::encode(&set).expect("encode");
+        let back: FeasibleSet = jm2d_client::proto::decode(&bytes).expect("decode");
+        assert_eq!(back, set);
     }
 
     #[test]

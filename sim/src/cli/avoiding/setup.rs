@@ -50,10 +50,10 @@ pub(super) struct EvalArgs {
     #[arg(long)]
     pub(super) episodes: Option<usize>,
     /// Scenario names (built-in) or paths of scenario TOML files; default: all four of Table 2.
-    #[arg(long, value_delimiter = ',')]
+    #[arg(long, value_delimiter = ',', num_args = 1..)]
     pub(super) scenarios: Vec<String>,
     /// Methods (planner, jm2d, dpcc, safediffuser, mpd); default: all (eval only).
-    #[arg(long, value_delimiter = ',')]
+    #[arg(long, value_delimiter = ',', num_args = 1..)]
     pub(super) methods: Vec<String>,
     /// Outer diffusion steps K (overrides the settings file).
     #[arg(long)]

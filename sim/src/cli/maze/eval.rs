@@ -326,10 +326,10 @@ pub struct EvalArgs {
     #[command(flatten)]
     pub common: CommonArgs,
     /// Wall paddings w (m).
-    #[arg(long, value_delimiter = ',', default_values_t = vec![0.0, 0.1, 0.2, 0.3])]
+    #[arg(long, value_delimiter = ',', num_args = 1.., default_values_t = vec![0.0, 0.1, 0.2, 0.3])]
     pub paddings: Vec<f64>,
     /// Methods among dp, rail, gibbs, jm2d.
-    #[arg(long, value_delimiter = ',', default_values_t = vec!["dp".to_string(), "rail".into(), "gibbs".into(), "jm2d".into()])]
+    #[arg(long, value_delimiter = ',', num_args = 1.., default_values_t = vec!["dp".to_string(), "rail".into(), "gibbs".into(), "jm2d".into()])]
     pub methods: Vec<String>,
 }
 
@@ -586,7 +586,7 @@ pub struct AblationSamplesArgs {
     #[arg(long, default_value_t = 0.2)]
     pub padding: f64,
     /// Values of N = N_K.
-    #[arg(long, value_delimiter = ',', default_values_t = vec![8, 16, 32, 64, 128])]
+    #[arg(long, value_delimiter = ',', num_args = 1.., default_values_t = vec![8, 16, 32, 64, 128])]
     pub sizes: Vec<usize>,
 }
 
@@ -690,4 +690,28 @@ pub fn run_ablation_samples(a: AblationSamplesArgs) -> anyhow::Result<()> {
         rayon::current_num_threads()
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod list_flag_tests {
+    use clap::Parser;
+
+    #[derive(Debug, Parser)]
+    struct Wrap {
+        #[command(flatten)]
+        eval: super::EvalArgs,
+    }
+
+    #[test]
+    fn list_flags_take_commas_and_spaces_alike() {
+        for argv in [
+            &["x", "--methods", "dp,jm2d", "--paddings", "0,0.1"][..],
+            &["x", "--methods", "dp", "jm2d", "--paddings", "0", "0.1"][..],
+            &["x", "--methods", "dp", "jm2d", "--paddings", "0,0.1"][..],
+        ] {
+            let w = Wrap::try_parse_from(argv).unwrap_or_else(|e| panic!("{argv:?}: {e}"));
+            assert_eq!(w.eval.methods, ["dp", "jm2d"], "{argv:?}");
+            assert_eq!(w.eval.paddings, [0.0, 0.1], "{argv:?}");
+        }
+    }
 }
