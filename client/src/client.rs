@@ -114,6 +114,17 @@ fn unix_ms(at: Instant) -> u64 {
     t.as_millis() as u64
 }
 
+/// A sleep on the plan-done event that a signal interrupted is an early wake-up, not an error:
+/// the caller polls its tickets anyway. (Linux ends a socket wait with a receive timeout with
+/// EINTR after SIGSTOP + SIGCONT even without a handler, signal(7); before, a controller that was
+/// stopped and continued failed with "wait for plan-done: InterruptSignal".)
+fn woken_by_signal(e: iceoryx2::port::listener::ListenerWaitError) -> Result<u64, IpcError> {
+    match e {
+        iceoryx2::port::listener::ListenerWaitError::InterruptSignal => Ok(0),
+        e => Err(ipc_err("wait for plan-done")(e)),
+    }
+}
+
 impl Client {
     /// Connects to the service instance `name` (the `service_name` of its `service.toml`).
     /// Fails with [`ClientError::NoService`] when none is running.
@@ -336,7 +347,7 @@ impl Client {
             // Wakes on any client's answer; the 1 s cap re-checks the connection.
             self.done
                 .timed_wait(|_| {}, wait.min(Duration::from_secs(1)))
-                .map_err(ipc_err("wait for plan-done"))?;
+                .or_else(woken_by_signal)?;
         }
     }
 
@@ -347,7 +358,7 @@ impl Client {
     pub fn wait_for_replies(&mut self, timeout: Duration) -> Result<(), ClientError> {
         self.done
             .timed_wait(|_| {}, timeout)
-            .map_err(ipc_err("wait for plan-done"))?;
+            .or_else(woken_by_signal)?;
         Ok(())
     }
 

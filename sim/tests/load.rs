@@ -130,6 +130,7 @@ fn killed_controllers_and_workers_lose_no_reply_and_leave_nothing_behind() {
     assert_eq!(v["duplicated"], 0, "{v}");
     assert_eq!(v["mismatched"], 0, "{v}");
     assert!(v["replanned"].as_u64().is_some_and(|n| n >= 3), "{v}");
+    assert_eq!(v["controller_failures"], 0, "{v}");
     // Every request has a record or was abandoned by a controller kill.
     let (sent, abandoned) = (
         v["sent"].as_u64().unwrap_or(0),

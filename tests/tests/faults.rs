@@ -369,3 +369,44 @@ fn a_service_tied_to_its_parent_exits_with_it_and_leaves_nothing() {
         .collect();
     assert!(left.is_empty(), "left behind: {left:?}");
 }
+
+#[test]
+fn a_client_stopped_and_continued_while_it_waits_still_gets_its_plans() {
+    // Linux ends a socket wait that has a receive timeout with EINTR after SIGSTOP + SIGCONT,
+    // even without a signal handler (signal(7)); the client took that for a failure ("wait for
+    // plan-done: InterruptSignal": a 600 s soak lost a controller to it).
+    let name = unique_name("stop-cont");
+    let service = start(SERVICE, &test_config(&name, EVALUATOR, 1, 1));
+    let mut child = Command::new(CLIENT)
+        .args([&name, "3", "500", "4", "strict"])
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("start the test client");
+    let mut out = BufReader::new(child.stdout.take().expect("piped stdout"));
+    let mut line = String::new();
+    out.read_line(&mut line).expect("read the test client");
+    assert_eq!(line.trim(), "submitted");
+    let pid = child.id().to_string();
+    for _ in 0..10 {
+        std::thread::sleep(Duration::from_millis(30));
+        let _ = Command::new("kill").args(["-STOP", &pid]).status();
+        std::thread::sleep(Duration::from_millis(10));
+        let _ = Command::new("kill").args(["-CONT", &pid]).status();
+    }
+    let t0 = Instant::now();
+    let status = loop {
+        if let Ok(Some(s)) = child.try_wait() {
+            break s;
+        }
+        if t0.elapsed() > Duration::from_secs(60) {
+            let _ = child.kill();
+            panic!("the stopped and continued client did not finish in 60 s");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let mut rest = String::new();
+    let _ = std::io::Read::read_to_string(&mut out, &mut rest);
+    assert!(status.success(), "the client failed: {status}");
+    assert_eq!(rest.trim(), "done");
+    drop(service);
+}

@@ -2,7 +2,8 @@
 //! named by its first argument, submits `requests` (second argument) plan orders of the heavy
 //! test config with seeds from `seed` (third argument) on and `particles` particles (fourth
 //! argument, default 4), prints `submitted` and then waits for the replies (or to be killed).
-//! Exits by itself after 120 s so that a failed test leaks nothing.
+//! Exits by itself after 120 s so that a failed test leaks nothing. With a fifth argument
+//! `strict` a failed wait is an error and it prints `done` once every plan arrived.
 //!
 //! `jm2d-test-client --spawn-service NAME SERVICE_BIN EVALUATOR_BIN` instead starts the service
 //! `NAME` tied to this process (as `jm2d-sim --via-service` does), prints `ready` and waits to
@@ -35,8 +36,17 @@ fn main() -> anyhow::Result<()> {
         .collect::<Result<Vec<_>, _>>()?;
     println!("submitted");
     std::io::stdout().flush()?;
+    // A fifth argument `strict`: every reply must arrive (else exit with the error), then
+    // print `done`.
+    let strict = args.get(5).map(String::as_str) == Some("strict");
     for t in tickets {
-        let _ = client.wait(t);
+        let r = client.wait(t);
+        if strict {
+            r?;
+        }
+    }
+    if strict {
+        println!("done");
     }
     Ok(())
 }

@@ -245,6 +245,7 @@ fn run_parent(cli: &Cli, workload: &Workload, model: &std::path::Path) -> anyhow
     // incarnations that were killed.
     let mut lines: Vec<Vec<Line>> = vec![Vec::new(); cli.controllers];
     let mut killed: Vec<report::ClientKill> = Vec::new();
+    let mut controller_failures = 0u64;
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(cli.seed ^ 0xc11e);
     let period = 1.0 / cli.rate_hz;
     let mut next_kill = cli
@@ -304,9 +305,14 @@ fn run_parent(cli: &Cli, workload: &Workload, model: &std::path::Path) -> anyhow
             let Some(r) = slot else { continue };
             match r.child.try_wait()? {
                 Some(status) => {
-                    anyhow::ensure!(status.success(), "controller {c} failed: {status}");
+                    // A failed controller is reported (its requests without a record count as
+                    // lost), not fatal to the run.
+                    if !status.success() {
+                        eprintln!("controller {c} failed: {status}");
+                        controller_failures += 1;
+                    }
                     if let Some(r) = slot.take() {
-                        lines[c].extend(collect(r, false)?);
+                        lines[c].extend(collect(r, !status.success())?);
                     }
                 }
                 None => all_done = false,
@@ -341,6 +347,7 @@ fn run_parent(cli: &Cli, workload: &Workload, model: &std::path::Path) -> anyhow
     let mut rep = report::aggregate(cli, &lines, kills.as_ref(), &killed)?;
     rep.leaks = leaks;
     rep.service_counts = service_counts;
+    rep.controller_failures = controller_failures;
     rep.mismatched = replan_sample(cli, workload, &lines, &mut rep)?;
     std::fs::create_dir_all(&cli.out_dir)
         .with_context(|| format!("creating {}", cli.out_dir.display()))?;

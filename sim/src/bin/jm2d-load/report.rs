@@ -233,6 +233,8 @@ pub struct Report {
     /// The service's own counts at the end: plans answered, requests cancelled, jobs
     /// re-dispatched.
     pub service_counts: Option<(u64, u64, u64)>,
+    /// Controller processes that exited with an error (not killed by the fault mode).
+    pub controller_failures: u64,
     /// Latency of the plans scheduled within 1 s after a kill, µs.
     pub after_kill: Option<Histogram<u64>>,
     pub plots: Vec<String>,
@@ -346,6 +348,7 @@ pub fn aggregate(
         stray,
         leaks: None,
         service_counts: None,
+        controller_failures: 0,
         after_kill,
         plots: Vec::new(),
     })
@@ -388,6 +391,7 @@ impl Report {
             "latency_ms": quantiles_ms(&self.histogram),
             "client_kills": client_kills,
             "stray_replies_dropped": self.stray,
+            "controller_failures": self.controller_failures,
             "leaks": leaks,
             "service": self.service_counts.map(|(a, c, r)| json!({
                 "plans_answered": a, "requests_cancelled": c, "jobs_redispatched": r,
@@ -454,6 +458,9 @@ impl Report {
                 self.abandoned,
                 self.stray
             );
+        }
+        if self.controller_failures > 0 {
+            println!("controller processes failed: {}", self.controller_failures);
         }
         if let Some((a, c, r)) = self.service_counts {
             println!("service: {a} plans answered, {c} requests cancelled, {r} jobs re-dispatched");
