@@ -114,6 +114,14 @@ fn unix_ms(at: Instant) -> u64 {
     t.as_millis() as u64
 }
 
+/// The timeout of a sleep on the plan-done event, at least 1 ms: iceoryx2 waits on a socket with
+/// `SO_RCVTIMEO`, whose resolution is 1 µs and where 0 means *no* timeout, so a sub-µs timeout
+/// (an open-loop controller's next send time a few ns away) blocked until the next event, that is
+/// forever once the service went quiet (seen as hung controllers in a 600 s soak).
+fn wait_bound(timeout: Duration) -> Duration {
+    timeout.max(Duration::from_millis(1))
+}
+
 /// A sleep on the plan-done event that a signal interrupted is an early wake-up, not an error:
 /// the caller polls its tickets anyway. (Linux ends a socket wait with a receive timeout with
 /// EINTR after SIGSTOP + SIGCONT even without a handler, signal(7); before, a controller that was
@@ -346,7 +354,7 @@ impl Client {
             }
             // Wakes on any client's answer; the 1 s cap re-checks the connection.
             self.done
-                .timed_wait(|_| {}, wait.min(Duration::from_secs(1)))
+                .timed_wait(|_| {}, wait_bound(wait.min(Duration::from_secs(1))))
                 .or_else(woken_by_signal)?;
         }
     }
@@ -357,7 +365,7 @@ impl Client {
     /// with several requests outstanding (an open-loop controller).
     pub fn wait_for_replies(&mut self, timeout: Duration) -> Result<(), ClientError> {
         self.done
-            .timed_wait(|_| {}, timeout)
+            .timed_wait(|_| {}, wait_bound(timeout))
             .or_else(woken_by_signal)?;
         Ok(())
     }
@@ -433,5 +441,17 @@ fn plan_of(reply: ServiceReply) -> Result<Plan, ClientError> {
             reason: "the service is shutting down".into(),
         }),
         other => Err(ClientError::Protocol(format!("{other:?}"))),
+    }
+}
+
+#[cfg(test)]
+mod wait_tests {
+    #[test]
+    fn a_tiny_wait_is_not_an_endless_one() {
+        assert_eq!(
+            super::wait_bound(std::time::Duration::from_nanos(3)).as_millis(),
+            1
+        );
+        assert_eq!(super::wait_bound(std::time::Duration::ZERO).as_millis(), 1);
     }
 }
