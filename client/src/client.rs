@@ -3,6 +3,7 @@
 use std::collections::HashMap;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
+use crate::ipc::ShmService;
 use iceoryx2::node::Node;
 use iceoryx2::pending_response::PendingResponse;
 use iceoryx2::port::listener::Listener;
@@ -23,7 +24,11 @@ use crate::proto::{
 #[derive(Debug, Error)]
 pub enum ClientError {
     /// No service of that name is running (its plan service does not exist).
-    #[error("no JM2D service named `{name}` is running")]
+    #[error(
+        "no JM2D service named `{name}` is running in the iceoryx2 domain {} (a service of \
+         another user or another JM2D_IPC_ROOT is not visible)",
+        crate::ipc::domain().root.display()
+    )]
     NoService { name: String },
     /// The deadline passed before the answer arrived (locally or as judged by the service).
     #[error("deadline passed before the plan was ready")]
@@ -56,7 +61,7 @@ pub struct Ticket(pub u64);
 /// How many times one request is sent again after losing its response channel.
 const MAX_RESENDS: u32 = 8;
 
-type PlanPending = PendingResponse<ipc::Service, [u8], RequestTag, [u8], RequestTag>;
+type PlanPending = PendingResponse<ShmService, [u8], RequestTag, [u8], RequestTag>;
 
 struct Outstanding {
     response: PlanPending,
@@ -72,10 +77,10 @@ struct Outstanding {
 /// bound to their thread): create one per controller thread.
 pub struct Client {
     name: String,
-    _node: Node<ipc::Service>,
+    _node: Node<ShmService>,
     port: PlanClient,
-    wake: Notifier<ipc::Service>,
-    done: Listener<ipc::Service>,
+    wake: Notifier<ShmService>,
+    done: Listener<ShmService>,
     outstanding: HashMap<u64, Outstanding>,
     /// This client's iceoryx2 node id: the system-wide unique half of every [`RequestTag`].
     node_id: u128,
@@ -109,16 +114,32 @@ fn unix_ms(at: Instant) -> u64 {
     t.as_millis() as u64
 }
 
+/// The timeout of a sleep on the plan-done event, at least 1 ms: iceoryx2 waits on a socket with
+/// `SO_RCVTIMEO`, whose resolution is 1 µs and where 0 means *no* timeout, so a sub-µs timeout
+/// (an open-loop controller's next send time a few ns away) blocked until the next event, that is
+/// forever once the service went quiet (seen as hung controllers in a 600 s soak).
+fn wait_bound(timeout: Duration) -> Duration {
+    timeout.max(Duration::from_millis(1))
+}
+
+/// A sleep on the plan-done event that a signal interrupted is an early wake-up, not an error:
+/// the caller polls its tickets anyway. (Linux ends a socket wait with a receive timeout with
+/// EINTR after SIGSTOP + SIGCONT even without a handler, signal(7); before, a controller that was
+/// stopped and continued failed with "wait for plan-done: InterruptSignal".)
+fn woken_by_signal(e: iceoryx2::port::listener::ListenerWaitError) -> Result<u64, IpcError> {
+    match e {
+        iceoryx2::port::listener::ListenerWaitError::InterruptSignal => Ok(0),
+        e => Err(ipc_err("wait for plan-done")(e)),
+    }
+}
+
 impl Client {
     /// Connects to the service instance `name` (the `service_name` of its `service.toml`).
     /// Fails with [`ClientError::NoService`] when none is running.
     pub fn connect(name: &str) -> Result<Self, ClientError> {
         let names = Names::new(name);
         // A controller must keep its own Ctrl-C: iceoryx2 must not install signal handlers here.
-        let node = NodeBuilder::new()
-            .signal_handling_mode(SignalHandlingMode::Disabled)
-            .create::<ipc::Service>()
-            .map_err(ipc_err("create client node"))?;
+        let node = crate::ipc::create_node("create client node", SignalHandlingMode::Disabled)?;
         // Remove what crashed processes left behind, so a dead service is not mistaken for a live one.
         let _ = node.try_cleanup_dead_nodes();
         let no_service = || ClientError::NoService {
@@ -333,8 +354,8 @@ impl Client {
             }
             // Wakes on any client's answer; the 1 s cap re-checks the connection.
             self.done
-                .timed_wait(|_| {}, wait.min(Duration::from_secs(1)))
-                .map_err(ipc_err("wait for plan-done"))?;
+                .timed_wait(|_| {}, wait_bound(wait.min(Duration::from_secs(1))))
+                .or_else(woken_by_signal)?;
         }
     }
 
@@ -344,8 +365,8 @@ impl Client {
     /// with several requests outstanding (an open-loop controller).
     pub fn wait_for_replies(&mut self, timeout: Duration) -> Result<(), ClientError> {
         self.done
-            .timed_wait(|_| {}, timeout)
-            .map_err(ipc_err("wait for plan-done"))?;
+            .timed_wait(|_| {}, wait_bound(timeout))
+            .or_else(woken_by_signal)?;
         Ok(())
     }
 
@@ -420,5 +441,17 @@ fn plan_of(reply: ServiceReply) -> Result<Plan, ClientError> {
             reason: "the service is shutting down".into(),
         }),
         other => Err(ClientError::Protocol(format!("{other:?}"))),
+    }
+}
+
+#[cfg(test)]
+mod wait_tests {
+    #[test]
+    fn a_tiny_wait_is_not_an_endless_one() {
+        assert_eq!(
+            super::wait_bound(std::time::Duration::from_nanos(3)).as_millis(),
+            1
+        );
+        assert_eq!(super::wait_bound(std::time::Duration::ZERO).as_millis(), 1);
     }
 }

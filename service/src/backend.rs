@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
-use jm2d_client::ipc::{EVENT_WAKE, SpinPoll, fnv1a};
+use jm2d_client::ipc::{EVENT_WAKE, ShmService, SpinPoll, fnv1a};
 use jm2d_shared::backend::{StepBackend, StepInput};
 use jm2d_shared::chain::ChainSpec;
 use jm2d_shared::{NoiseSchedule, SampleError};
@@ -36,7 +36,7 @@ pub enum BackendError {
 /// The channel to the dispatcher plus the event that wakes it.
 pub struct DispatchLink {
     pub tx: Sender<ToDispatcher>,
-    pub wake: Notifier<ipc::Service>,
+    pub wake: Notifier<ShmService>,
     /// Polling for a work's outcome before blocking on it.
     pub spin: SpinPoll,
 }

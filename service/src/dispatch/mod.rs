@@ -26,14 +26,13 @@ use iceoryx2::service::header::payload_header::PayloadHeader;
 use iceoryx2::waitset::WaitSetRunResult;
 use jm2d_client::ServiceConfig;
 use jm2d_client::ipc::{
-    ChainJobHeader, IpcError, Names, PairJobHeader, RequestTag, SpinPoll, ipc_err,
+    ChainJobHeader, IpcError, Names, PairJobHeader, RequestTag, ShmService, SpinPoll, ipc_err,
 };
 use jm2d_client::proto::{
     ClientMessage, InFlightStatus, PlanOrder, ServiceReply, StageTotals, StatusReport, decode,
     encode,
 };
 use jm2d_shared::backend::row_blocks;
-use jm2d_shared::schedule::ScheduleKind;
 use jm2d_shared::{ChainRows, NoiseSchedule};
 use tracing::{debug, error, info, info_span, warn};
 
@@ -43,7 +42,7 @@ use ports::Ports;
 
 use crate::sampler_thread::sampler_thread;
 
-type PlanActive = ActiveRequest<ipc::Service, [u8], RequestTag, [u8], RequestTag>;
+type PlanActive = ActiveRequest<ShmService, [u8], RequestTag, [u8], RequestTag>;
 
 /// A work the dispatcher is running: its buffers and how many tasks are still out.
 enum WorkBody {
@@ -287,7 +286,7 @@ pub fn serve(cfg: ServiceConfig) -> Result<(), ServeError> {
     info!(service = %disp.cfg.service_name, denoisers = d, evaluators = e, "service up");
 
     let waitset = WaitSetBuilder::new()
-        .create::<ipc::Service>()
+        .create::<ShmService>()
         .map_err(ipc_err("create waitset"))?;
     let _guard = waitset
         .attach_notification(&listener)
@@ -332,9 +331,9 @@ pub fn serve(cfg: ServiceConfig) -> Result<(), ServeError> {
 }
 
 /// Removes what dead processes (a crashed sampler, killed workers) left in shared memory.
-pub fn clean_dead_nodes(node: &Node<ipc::Service>) {
+pub fn clean_dead_nodes(node: &Node<ShmService>) {
     let mut dead = 0usize;
-    let _ = Node::<ipc::Service>::list(node.config(), |state| {
+    let _ = Node::<ShmService>::list(node.config(), |state| {
         if let NodeState::Dead(_) = state {
             dead += 1;
         }
@@ -357,7 +356,7 @@ impl Dispatcher {
     /// `poll_spin_us` window after the last one; returns when idle or the window passes.
     fn poll_while_busy(
         &mut self,
-        listener: &Listener<ipc::Service>,
+        listener: &Listener<ShmService>,
         ids: &mut Vec<usize>,
     ) -> Result<(), IpcError> {
         // `held`: requests not answered yet (between two steps of a plan no work is in flight,
@@ -833,12 +832,11 @@ impl Dispatcher {
     }
 
     fn set_info(&mut self, h: &jm2d_client::ipc::ReplyHeader, who: &str) {
-        let kind = if h.schedule_kind == 0 {
-            ScheduleKind::Cosine
-        } else {
-            ScheduleKind::LinearBeta {
-                beta_start: h.beta_start,
-                beta_end: h.beta_end,
+        let kind = match jm2d_client::ipc::ScheduleCode::decode(h) {
+            Ok(k) => k,
+            Err(e) => {
+                error!("{who} reports an unusable schedule: {e}");
+                return;
             }
         };
         let schedule = match NoiseSchedule::new(kind, h.train_steps as usize) {
@@ -884,7 +882,7 @@ impl Dispatcher {
         let mut present = HashSet::new();
         let listed = if now - self.last_liveness >= LIVENESS_PERIOD {
             self.last_liveness = now;
-            Node::<ipc::Service>::list(self.ports.node.config(), |state| {
+            Node::<ShmService>::list(self.ports.node.config(), |state| {
                 if !matches!(state, NodeState::Dead(_)) {
                     present.insert(state.node_id().value());
                 }
