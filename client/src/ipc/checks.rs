@@ -78,14 +78,7 @@ pub fn check_chain_job<'a>(
             cond: &[],
         });
     }
-    if bytes.len() > max_bytes {
-        return Err(PayloadError::TooLarge {
-            field: "limits.max_request_bytes",
-            bytes: bytes.len(),
-            limit: max_bytes,
-        }
-        .into());
-    }
+    check_request_size(bytes, max_bytes)?;
     let max_values = (max_bytes / 4) as u64;
     let layout = ChainLayout::checked(
         h.levels,
@@ -229,12 +222,8 @@ pub struct PairJobView<'a> {
     pub nk: usize,
 }
 
-/// Checks a pair job's header against the payload and the request size limit.
-pub fn check_pair_job<'a>(
-    h: &PairJobHeader,
-    bytes: &'a [u8],
-    max_bytes: usize,
-) -> Result<PairJobView<'a>, JobFieldError> {
+/// Refuses a job payload over the service's request size limit (`limits.max_request_bytes`).
+fn check_request_size(bytes: &[u8], max_bytes: usize) -> Result<(), JobFieldError> {
     if bytes.len() > max_bytes {
         return Err(PayloadError::TooLarge {
             field: "limits.max_request_bytes",
@@ -243,6 +232,16 @@ pub fn check_pair_job<'a>(
         }
         .into());
     }
+    Ok(())
+}
+
+/// Checks a pair job's header against the payload and the request size limit.
+pub fn check_pair_job<'a>(
+    h: &PairJobHeader,
+    bytes: &'a [u8],
+    max_bytes: usize,
+) -> Result<PairJobView<'a>, JobFieldError> {
+    check_request_size(bytes, max_bytes)?;
     let max_values = (max_bytes / 4) as u64;
     let layout = PairLayout::checked(
         h.ctx_len,
