@@ -40,8 +40,9 @@ fn gradient_check(activation: Activation) {
     tape.input_mut()
         .copy_from_slice(&values(rows * a.in_dim(), 9));
     let target = values(rows * a.x_dim, 10);
-    // Coordinate 1 inpainted: excluded from the loss.
-    let free = [true, false, true];
+    // Coordinate 1 inpainted (excluded from the loss), coordinate 0 weighted 10 as Diffuser's
+    // action weight: the gradient must carry both.
+    let free = [10.0f32, 0.0, 1.0];
     let mut dy = vec![0.0f32; rows * a.x_dim];
     forward(&a, &w, &mut tape, rows);
     mse(&a, &tape, rows, &target, &free, Some(&mut dy));
@@ -359,4 +360,89 @@ fn early_stopping_keeps_the_best_validation_loss() {
         .fold(f64::INFINITY, f64::min);
     assert_eq!(r.best_val_loss, Some(min));
     assert_eq!(r.val_history.len(), r.steps_run);
+}
+
+#[test]
+fn loss_weights_scale_their_coordinates_and_are_validated() {
+    use jm2d_network::train::{LossWeight, weighted_mse};
+    // Two rows of x_dim 3: errors (1, 2, 3) and (−1, 0, 2); weights 10 / 0 (inpainted) / 1.
+    let y = [1.0f32, 2.0, 3.0, -1.0, 0.0, 2.0];
+    let t = [0.0f32; 6];
+    let mut dy = [0.0f32; 6];
+    let l = weighted_mse(&y, &t, &[10.0, 0.0, 1.0], Some(&mut dy));
+    // (10·1 + 9 + 10·1 + 4) / (2 rows × 2 weighted coordinates)
+    assert!((l - 33.0 / 4.0).abs() < 1e-12, "{l}");
+    // dL/dŷ = 2 w (ŷ − y) / 4
+    assert_eq!(dy, [5.0, 0.0, 1.5, -5.0, 0.0, 1.0]);
+
+    let with = |w: Vec<LossWeight>, inpaint: Vec<usize>| TrainConfig {
+        loss_weights: w,
+        inpaint,
+        ..TrainConfig::default()
+    };
+    let lw = |coords: Vec<usize>, weight: f64| LossWeight { coords, weight };
+    for (c, field) in [
+        (with(vec![lw(vec![3], 10.0)], vec![]), "loss_weights.coords"),
+        (
+            with(vec![lw(vec![1], 10.0)], vec![1]),
+            "loss_weights.coords",
+        ),
+        (
+            with(vec![lw(vec![0], 2.0), lw(vec![0], 3.0)], vec![]),
+            "loss_weights.coords",
+        ),
+        (with(vec![lw(vec![0], 0.0)], vec![]), "loss_weights.weight"),
+        (
+            with(vec![lw(vec![0], f64::NAN)], vec![]),
+            "loss_weights.weight",
+        ),
+    ] {
+        let err = c.validate(3).unwrap_err();
+        assert!(
+            matches!(err, TrainError::Config { field: f, .. } if f == field),
+            "{err}"
+        );
+    }
+    with(vec![lw(vec![0, 2], 10.0)], vec![1])
+        .validate(3)
+        .expect("valid");
+    // TOML spelling, and an empty list stays out of the serialised config (checkpoints of runs
+    // without weights keep their key).
+    let c: TrainConfig =
+        toml::from_str("[[loss_weights]]\ncoords = [4, 5]\nweight = 10.0\n").unwrap();
+    assert_eq!(c.loss_weights, vec![lw(vec![4, 5], 10.0)]);
+    let plain = serde_json::to_string(&TrainConfig::default()).unwrap();
+    assert!(!plain.contains("loss_weights"), "{plain}");
+}
+
+#[test]
+fn a_unit_loss_weight_trains_the_same_model_as_none() {
+    let (_, data) = ring(200, 4);
+    let plain = train_with_report(&quick(50), &data).expect("trains").1;
+    let unit = train_with_report(
+        &TrainConfig {
+            loss_weights: vec![jm2d_network::train::LossWeight {
+                coords: vec![0, 1],
+                weight: 1.0,
+            }],
+            ..quick(50)
+        },
+        &data,
+    )
+    .expect("trains")
+    .1;
+    assert_eq!(plain.final_train_loss, unit.final_train_loss);
+    let heavy = train_with_report(
+        &TrainConfig {
+            loss_weights: vec![jm2d_network::train::LossWeight {
+                coords: vec![0],
+                weight: 10.0,
+            }],
+            ..quick(50)
+        },
+        &data,
+    )
+    .expect("trains")
+    .1;
+    assert_ne!(plain.final_train_loss, heavy.final_train_loss);
 }

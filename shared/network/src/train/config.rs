@@ -58,11 +58,27 @@ pub struct TrainConfig {
     /// x coordinates conditioned by inpainting (Diffuser style): in the noisy input they are
     /// replaced by their clean values, and they are excluded from the loss.
     pub inpaint: Vec<usize>,
+    /// Extra loss weights on chosen coordinates (Diffuser's `action_weight`: 10 on a_0); every
+    /// other free coordinate weighs 1. The loss stays a mean over rows × free coordinates, so
+    /// without entries it is the plain masked MSE. Omitted from the serialised config when empty
+    /// so checkpoints of runs without weights keep resuming.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub loss_weights: Vec<LossWeight>,
     /// Fit min-max statistics on the training rows (Diffusion Policy style). `false` stores the
     /// identity map (min −1, max 1), for data already in the sampler's units (e.g. the Donut).
     pub normalize: bool,
     /// Show an indicatif progress bar (stderr).
     pub progress: bool,
+}
+
+/// A loss weight on some x coordinates (TOML: `[[loss_weights]] coords = [4, 5]  weight = 10.0`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LossWeight {
+    /// x coordinates (each < x_dim, not inpainted).
+    pub coords: Vec<usize>,
+    /// Weight of their squared error (finite, > 0).
+    pub weight: f64,
 }
 
 /// The trainable architectures.
@@ -127,6 +143,7 @@ impl Default for TrainConfig {
             patience: 0,
             seed: 0,
             inpaint: Vec::new(),
+            loss_weights: Vec::new(),
             normalize: true,
             progress: true,
         }
@@ -215,6 +232,30 @@ impl TrainConfig {
                 return bad("inpaint", d.to_string(), "listed twice");
             }
             seen[d] = true;
+        }
+        let mut weighted = vec![false; x_dim];
+        for w in &self.loss_weights {
+            unit("loss_weights.weight", w.weight, 0.0, 1e6, true, false)?;
+            for &d in &w.coords {
+                if d >= x_dim {
+                    return bad(
+                        "loss_weights.coords",
+                        d.to_string(),
+                        &format!("coordinate must be < x_dim = {x_dim}"),
+                    );
+                }
+                if seen[d] {
+                    return bad(
+                        "loss_weights.coords",
+                        d.to_string(),
+                        "is inpainted (excluded from the loss), so it cannot carry a weight",
+                    );
+                }
+                if weighted[d] {
+                    return bad("loss_weights.coords", d.to_string(), "weighted twice");
+                }
+                weighted[d] = true;
+            }
         }
         if self.inpaint.len() == x_dim {
             return bad(

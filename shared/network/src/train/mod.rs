@@ -29,7 +29,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
-pub use config::{NetKind, TrainConfig, TrainError, UnetShape};
+pub use config::{LossWeight, NetKind, TrainConfig, TrainError, UnetShape};
 pub use data::Dataset;
 
 use crate::arch::Architecture;
@@ -241,25 +241,44 @@ impl BatchBuilder<'_> {
     }
 }
 
-/// Mean of (ŷ − y)² over rows × free coordinates; dL/dŷ into `dy` when given.
-pub fn masked_mse(y: &[f32], target: &[f32], free: &[bool], dy: Option<&mut [f32]>) -> f64 {
-    let xd = free.len();
+/// Σ w_d (ŷ − y)² over rows × coordinates, divided by rows × (coordinates with w_d > 0);
+/// dL/dŷ into `dy` when given. `weights` has one entry per coordinate (x_dim): 0 excludes it
+/// (inpainted), 1 is the plain MSE (so all-0/1 weights give the masked MSE exactly).
+pub fn weighted_mse(y: &[f32], target: &[f32], weights: &[f32], dy: Option<&mut [f32]>) -> f64 {
+    let xd = weights.len();
     let rows = y.len() / xd.max(1);
-    let count = (rows * free.iter().filter(|f| **f).count()).max(1) as f64;
+    let count = (rows * weights.iter().filter(|w| **w > 0.0).count()).max(1) as f64;
     let mut sum = 0.0f64;
     for (i, (p, t)) in y.iter().zip(target).enumerate() {
-        if free[i % xd] {
+        let w = weights[i % xd];
+        if w > 0.0 {
             let d = (*p - *t) as f64;
-            sum += d * d;
+            sum += w as f64 * d * d;
         }
     }
     if let Some(dy) = dy {
         let s = (2.0 / count) as f32;
         for (i, ((g, p), t)) in dy.iter_mut().zip(y).zip(target).enumerate() {
-            *g = if free[i % xd] { s * (*p - *t) } else { 0.0 };
+            let w = weights[i % xd];
+            *g = if w > 0.0 { s * w * (*p - *t) } else { 0.0 };
         }
     }
     sum / count
+}
+
+/// Per-coordinate loss weights (x_dim): 0 on inpainted coordinates, the config's
+/// `loss_weights` where given, 1 elsewhere.
+fn coordinate_weights(config: &TrainConfig, x_dim: usize) -> Vec<f32> {
+    let mut w = vec![1.0f32; x_dim];
+    for lw in &config.loss_weights {
+        for &d in &lw.coords {
+            w[d] = lw.weight as f32;
+        }
+    }
+    for &d in &config.inpaint {
+        w[d] = 0.0;
+    }
+    w
 }
 
 /// Everything that evolves during a run (checkpointed).
@@ -386,10 +405,7 @@ fn run<N: TrainNet>(
     let sqrt_1mab: Vec<f32> = (0..t_max)
         .map(|t| (1.0 - schedule.alpha_bar(t)).sqrt() as f32)
         .collect();
-    let mut free = vec![true; xd];
-    for &d in &config.inpaint {
-        free[d] = false;
-    }
+    let loss_weights = coordinate_weights(config, xd);
     let builder = |x, cond| BatchBuilder {
         x_dim: xd,
         cond_dim: cd,
@@ -485,7 +501,7 @@ fn run<N: TrainNet>(
                 );
             }
             let y = net.forward(w, val_tape, rows, &vx, &vc, &val_t[start..start + rows]);
-            total += masked_mse(y, &vt[..rows * xd], &free, None) * rows as f64;
+            total += weighted_mse(y, &vt[..rows * xd], &loss_weights, None) * rows as f64;
             start += rows;
         }
         total / n_val.max(1) as f64
@@ -526,7 +542,7 @@ fn run<N: TrainNet>(
             );
         }
         let y = net.forward(&run.params, &mut tape, bs, &bx, &bc, &taus);
-        let loss = masked_mse(y, &target, &free, Some(&mut dy));
+        let loss = weighted_mse(y, &target, &loss_weights, Some(&mut dy));
         if !loss.is_finite() {
             bar.abandon();
             return Err(TrainError::Diverged { step });

@@ -179,16 +179,16 @@ pub fn backward(
     col_sum(&tape.g[..n], hd, &mut gi.bias);
 }
 
-/// Masked MSE between `tape.y` and `target` (rows × x_dim) over the coordinates with
-/// `free[d] = true`, mean over rows × free coordinates; writes dL/dy into `dy` when given.
+/// Weighted MSE between `tape.y` and `target` (rows × x_dim) with per-coordinate `weights`
+/// (see [`super::weighted_mse`]); writes dL/dy into `dy` when given.
 pub fn mse(
     arch: &Architecture,
     tape: &Tape,
     rows: usize,
     target: &[f32],
-    free: &[bool],
+    weights: &[f32],
     dy: Option<&mut [f32]>,
 ) -> f64 {
     let n = rows * arch.x_dim;
-    super::masked_mse(&tape.y[..n], &target[..n], free, dy.map(|d| &mut d[..n]))
+    super::weighted_mse(&tape.y[..n], &target[..n], weights, dy.map(|d| &mut d[..n]))
 }

@@ -1,6 +1,6 @@
 //! The scripted expert that generates Avoiding demonstrations in all 24 modes.
 //!
-//! For a mode (g1, g2, g3) it picks a pass-through x in each level's gap (uniformly in a range) and
+//! For a mode (g1, g2, g3) it picks a pass-through x in each level's gap (from [`pass_x`]) and
 //! follows the path x(y): x is held constant in a band of ±`BAND` around each obstacle level (so
 //! the lagging current position passes the obstacles straight), and moves between bands along a
 //! smoothstep (zero slope at both ends, so the actions change smoothly). The desired position
@@ -22,6 +22,26 @@ pub const GAP_X: [&[(f64, f64)]; 3] = [
     &[(0.33, 0.375), (0.475, 0.525), (0.625, 0.67)],
     &[(0.26, 0.30), (0.405, 0.445), (0.555, 0.595), (0.70, 0.74)],
 ];
+/// The centre line of the arena (m): the start's x is near it, so a gap's side nearer to it is
+/// the shorter way round.
+pub const CENTRE_X: f64 = 0.5;
+
+/// A pass-through x in the gap `(lo, hi)`: the whole gap is covered, but the density falls
+/// linearly from the side nearer the centre line to zero at the far side (triangular), as a
+/// human demonstrator takes the shorter way round an obstacle more often than the long one; a
+/// gap containing the centre line is drawn uniformly. `u` is a uniform draw in [0, 1].
+pub fn pass_x((lo, hi): (f64, f64), u: f64) -> f64 {
+    // Inverse CDF of the density 2(1 − d/L)/L at distance d from the near side.
+    let d = (hi - lo) * (1.0 - (1.0 - u).sqrt());
+    if hi <= CENTRE_X {
+        hi - d
+    } else if lo >= CENTRE_X {
+        lo + d
+    } else {
+        lo + (hi - lo) * u
+    }
+}
+
 /// Half-height of the constant-x band around each level (m).
 pub const BAND: f64 = 0.05;
 /// Largest lateral step the expert takes (m), under MAX_DX = 0.012.
@@ -53,8 +73,7 @@ impl ExpertPath {
     pub fn sample(mode: Mode, rng: &mut impl Rng) -> Self {
         let mut knots = vec![(env::START[1], env::START[0])];
         for (level, &g) in mode.0.iter().enumerate() {
-            let (lo, hi) = GAP_X[level][g];
-            let x = rng.random_range(lo..=hi);
+            let x = pass_x(GAP_X[level][g], rng.random_range(0.0..=1.0));
             knots.push((LEVEL_Y[level] - BAND, x));
             knots.push((LEVEL_Y[level] + BAND, x));
         }
@@ -237,5 +256,27 @@ mod scenario_tests {
             assert!(modes.len() >= 2, "{name}: safe modes {modes:?}");
             assert!(share > 0.005 && share < 0.5, "{name}: safe share {share}");
         }
+    }
+
+    #[test]
+    fn pass_through_x_covers_each_gap_and_favours_the_side_nearer_the_centre() {
+        let n = 10_000;
+        let draws = |gap| -> Vec<f64> {
+            (0..n)
+                .map(|i| pass_x(gap, (i as f64 + 0.5) / n as f64))
+                .collect()
+        };
+        for (gap, near_is_hi) in [((0.38, 0.45), true), ((0.55, 0.62), false)] {
+            let xs = draws(gap);
+            assert!(xs.iter().all(|x| (gap.0..=gap.1).contains(x)));
+            let mid = 0.5 * (gap.0 + gap.1);
+            let near = xs.iter().filter(|x| (**x > mid) == near_is_hi).count();
+            // Triangular density: 3/4 of the mass in the near half.
+            assert!((near as f64 / n as f64 - 0.75).abs() < 0.01, "{near}");
+        }
+        // A gap across the centre line stays uniform.
+        let xs = draws((0.475, 0.525));
+        let low = xs.iter().filter(|x| **x < 0.5).count();
+        assert!((low as f64 / n as f64 - 0.5).abs() < 0.01, "{low}");
     }
 }

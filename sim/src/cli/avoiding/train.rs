@@ -8,11 +8,12 @@ use anyhow::Context;
 use clap::Args;
 use jm2d_avoiding::kde::demo_windows;
 use jm2d_avoiding::methods::{Method, MethodSettings};
-use jm2d_avoiding::plan::{COND_COORDS, H, Inpainting, PlanCodec, X_DIM};
+use jm2d_avoiding::plan::{COND_COORDS, H, Inpainting, PlanCodec, X_DIM, a_idx};
 use jm2d_avoiding::scenario::Scenario;
 use jm2d_network::PlannerNet;
+use jm2d_network::io::ScheduleMeta;
 use jm2d_network::train::{
-    Dataset, NetKind, RunOptions, Selector, TrainConfig, UnetShape, train_planner,
+    Dataset, LossWeight, NetKind, RunOptions, Selector, TrainConfig, UnetShape, train_planner,
 };
 use serde_json::json;
 
@@ -91,6 +92,12 @@ pub(super) fn default_train_config(arch: ArchFlag) -> TrainConfig {
                 film_scale: true,
             },
             time_embed_dim: 32,
+            // As released: trained (and sampled) on 20 cosine levels, a_0's error weighted 10.
+            schedule: ScheduleMeta::Cosine { train_steps: 20 },
+            loss_weights: vec![LossWeight {
+                coords: vec![a_idx(0, 0), a_idx(0, 1)],
+                weight: 10.0,
+            }],
             steps: 80_000,
             batch_size: 128,
             lr: 1e-3,
