@@ -5,6 +5,7 @@
 use std::io::Write;
 use std::time::{Duration, Instant};
 
+use anyhow::Context;
 use jm2d_client::{Client, ClientError, Ticket};
 use jm2d_shared::Plan;
 use serde::{Deserialize, Serialize};
@@ -72,6 +73,21 @@ pub struct Line {
     /// Replies whose request tag was not the request's, dropped by the client (summary line).
     #[serde(default)]
     pub stray: u64,
+    /// Unix time the request was actually submitted, ms (0: not submitted). The parent checks
+    /// it against the shared schedule: a controller whose clock origin is off sends late.
+    #[serde(default)]
+    pub sent_unix_ms: u64,
+}
+
+/// The `Instant` of the schedule's origin, given as Unix ms: in the future for controllers
+/// started before it, in the past for one restarted after a kill (whose resumed requests must
+/// keep their places on the shared schedule, not start a schedule of their own now).
+pub fn schedule_origin(start_unix_ms: u64, now_unix_ms: u64, now: Instant) -> Option<Instant> {
+    if start_unix_ms >= now_unix_ms {
+        now.checked_add(Duration::from_millis(start_unix_ms - now_unix_ms))
+    } else {
+        now.checked_sub(Duration::from_millis(now_unix_ms - start_unix_ms))
+    }
 }
 
 /// The hash two plans share iff their wire encodings are identical.
@@ -83,6 +99,7 @@ struct Out {
     k: usize,
     sched: Instant,
     ticket: Ticket,
+    sent_unix_ms: u64,
 }
 
 pub fn run(
@@ -93,12 +110,8 @@ pub fn run(
     start_unix_ms: u64,
     resume_at: usize,
 ) -> anyhow::Result<()> {
-    let now_ms = crate::unix_ms_now();
-    let start = if start_unix_ms >= now_ms {
-        Instant::now() + Duration::from_millis(start_unix_ms - now_ms)
-    } else {
-        Instant::now()
-    };
+    let start = schedule_origin(start_unix_ms, crate::unix_ms_now(), Instant::now())
+        .context("the schedule's start is not representable on this clock")?;
     let mut client = Client::connect(name)?;
     let period = Duration::from_secs_f64(1.0 / cli.rate_hz);
     // Controllers are phase-shifted over the period so the load is spread, not bursty.
@@ -142,11 +155,13 @@ pub fn run(
                 break;
             };
             order.deadline_unix_ms = Some(unix_of(sched + deadline));
+            let sent_unix_ms = crate::unix_ms_now();
             match client.submit(order, None) {
                 Ok(ticket) => pending.push(Out {
                     k: next,
                     sched,
                     ticket,
+                    sent_unix_ms,
                 }),
                 Err(e) => {
                     tracing::warn!(controller = index, k = next, "submit failed: {e}");
@@ -158,6 +173,7 @@ pub fn run(
                         hash: None,
                         duplicates: 0,
                         stray: 0,
+                        sent_unix_ms: 0,
                     })?;
                 }
             }
@@ -189,6 +205,7 @@ pub fn run(
                         hash,
                         duplicates: 0,
                         stray: 0,
+                        sent_unix_ms: p.sent_unix_ms,
                     })?;
                     pending.swap_remove(i);
                 }
@@ -216,6 +233,25 @@ pub fn run(
         hash: None,
         duplicates: client.duplicate_replies(),
         stray: client.mismatched_replies(),
+        sent_unix_ms: 0,
     })?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_restarted_controller_keeps_the_shared_schedule() {
+        let now = Instant::now();
+        // Started 1.5 s before the schedule: its origin is 1.5 s ahead.
+        let ahead = schedule_origin(10_000, 8_500, now).expect("representable");
+        assert_eq!(ahead - now, Duration::from_millis(1500));
+        // Restarted 40 s into the schedule: the origin is 40 s ago, so request k is still due
+        // at origin + k·period (a restart must not start a schedule of its own now).
+        if let Some(ago) = schedule_origin(10_000, 50_000, now) {
+            assert_eq!(now - ago, Duration::from_secs(40));
+        }
+    }
 }

@@ -194,6 +194,7 @@ fn spawn_controller(
         .stdin(Stdio::null())
         .stdout(Stdio::piped())
         .stderr(Stdio::inherit());
+    die_with_parent(&mut cmd);
     let mut child = cmd
         .spawn()
         .with_context(|| format!("starting controller {c}"))?;
@@ -208,7 +209,37 @@ fn spawn_controller(
     })
 }
 
+/// Controllers are disposable: SIGKILL when this process dies (even by SIGKILL), so an
+/// interrupted run leaves no controller sending into a dead service.
+fn die_with_parent(cmd: &mut Command) {
+    use std::os::unix::process::CommandExt;
+    let parent = std::process::id();
+    // SAFETY: the closure runs in the forked child before exec and calls only
+    // async-signal-safe functions (prctl, getppid); it allocates nothing.
+    unsafe {
+        cmd.pre_exec(move || {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            // The parent may have died before the prctl: then nobody would signal.
+            if libc::getppid() as u32 != parent {
+                return Err(std::io::Error::other("the parent exited during the spawn"));
+            }
+            Ok(())
+        });
+    }
+}
+
 fn run_parent(cli: &Cli, workload: &Workload, model: &std::path::Path) -> anyhow::Result<()> {
+    // SIGINT/SIGTERM end the run early but cleanly: controllers killed, the service stopped,
+    // the private IPC root removed (the service and controllers also die with this process
+    // if it is SIGKILLed: parent-death signals).
+    let interrupted = Arc::new(AtomicBool::new(false));
+    {
+        let flag = interrupted.clone();
+        ctrlc::set_handler(move || flag.store(true, Ordering::Relaxed))
+            .context("installing the SIGINT/SIGTERM handler")?;
+    }
     // A service of our own runs in a private iceoryx2 domain, so that what it leaves behind
     // can be checked at the end.
     let own_root = match &cli.connect {
@@ -268,6 +299,28 @@ fn run_parent(cli: &Cli, workload: &Workload, model: &std::path::Path) -> anyhow
         Ok(out)
     };
     loop {
+        if interrupted.load(Ordering::Relaxed) {
+            for slot in running.iter_mut() {
+                if let Some(mut r) = slot.take() {
+                    let _ = r.child.kill();
+                    let _ = r.child.wait();
+                }
+            }
+            stop.store(true, Ordering::Relaxed);
+            if let Some(h) = killer {
+                let _ = h.join();
+            }
+            drop(service);
+            if let Some(root) = &own_root {
+                let l = report::leak_check(root, &name, service_pid, &[]);
+                eprintln!(
+                    "interrupted: controllers killed, service stopped ({} processes, {} shm objects left)",
+                    l.processes.len(),
+                    l.shm_files.len()
+                );
+            }
+            anyhow::bail!("interrupted by a signal before the schedule ended; no report");
+        }
         let now = Instant::now();
         if let (Some(at), Some(every)) = (next_kill, cli.kill_client_every)
             && now >= at
@@ -344,7 +397,7 @@ fn run_parent(cli: &Cli, workload: &Workload, model: &std::path::Path) -> anyhow
     let leaks = own_root
         .as_deref()
         .map(|root| report::leak_check(root, &name, service_pid, &worker_pids));
-    let mut rep = report::aggregate(cli, &lines, kills.as_ref(), &killed)?;
+    let mut rep = report::aggregate(cli, start_ms, &lines, kills.as_ref(), &killed)?;
     rep.leaks = leaks;
     rep.service_counts = service_counts;
     rep.controller_failures = controller_failures;
@@ -440,7 +493,8 @@ fn start_service(
         ..defaults
     };
     let log = std::env::var("JM2D_LOG").unwrap_or_else(|_| "error".into());
-    let s = ServiceProcess::spawn_with_env(
+    // Called from the main thread (the parent-death signal follows the spawning thread).
+    let s = ServiceProcess::spawn_tied_to_parent(
         &service,
         &config,
         Duration::from_secs(60),

@@ -229,6 +229,9 @@ pub struct Report {
     pub abandoned: u64,
     /// Replies dropped by a client because their tag was another request's.
     pub stray: u64,
+    /// Largest (actual − scheduled) submit time over all requests, ms: how far behind the
+    /// shared schedule a controller fell (start-up of a restarted one, a starved CPU).
+    pub max_send_lag_ms: f64,
     pub leaks: Option<Leaks>,
     /// The service's own counts at the end: plans answered, requests cancelled, jobs
     /// re-dispatched.
@@ -256,6 +259,7 @@ fn quantiles_ms(h: &Histogram<u64>) -> Value {
 
 pub fn aggregate(
     cli: &Cli,
+    start_unix_ms: u64,
     lines: &[Vec<Line>],
     kills: Option<&Kills>,
     client_kills: &[ClientKill],
@@ -267,6 +271,7 @@ pub fn aggregate(
     let mut errors = BTreeMap::new();
     let mut last_ms = 0.0f64;
     let (mut abandoned, mut stray) = (0u64, 0u64);
+    let mut max_send_lag_ms = 0.0f64;
     let expected = (cli.rate_hz * cli.seconds).floor() as usize;
     for (c, ls) in lines.iter().enumerate() {
         let mut seen = vec![0u32; expected];
@@ -277,6 +282,10 @@ pub fn aggregate(
                 continue;
             }
             sent += 1;
+            if l.sent_unix_ms > 0 {
+                let lag = l.sent_unix_ms as f64 - (start_unix_ms as f64 + l.sched_ms);
+                max_send_lag_ms = max_send_lag_ms.max(lag);
+            }
             match seen.get_mut(l.k) {
                 Some(s) => {
                     *s += 1;
@@ -346,6 +355,7 @@ pub fn aggregate(
         client_kills: client_kills.to_vec(),
         abandoned,
         stray,
+        max_send_lag_ms,
         leaks: None,
         service_counts: None,
         controller_failures: 0,
@@ -391,6 +401,7 @@ impl Report {
             "latency_ms": quantiles_ms(&self.histogram),
             "client_kills": client_kills,
             "stray_replies_dropped": self.stray,
+            "max_send_lag_ms": self.max_send_lag_ms,
             "controller_failures": self.controller_failures,
             "leaks": leaks,
             "service": self.service_counts.map(|(a, c, r)| json!({
@@ -440,6 +451,10 @@ impl Report {
         println!(
             "lost {}  duplicated {}  mismatched {} (of {} re-planned in-process)  deadline misses {}",
             self.lost, self.duplicated, self.mismatched, self.replanned, self.deadline_misses
+        );
+        println!(
+            "largest send lag behind the schedule: {:.1} ms",
+            self.max_send_lag_ms
         );
         if self.errors.is_empty() {
             println!("errors: none");
