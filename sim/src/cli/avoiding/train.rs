@@ -56,7 +56,8 @@ pub struct TrainArgs {
     /// Steps between checkpoints.
     #[arg(long, default_value_t = 2000)]
     pub(super) checkpoint_every: usize,
-    /// End this session after this many steps in total (resume later with the same command).
+    /// End this session after this many steps in total (resume later with the same command);
+    /// the EMA weights at that step are written to `--model`.
     #[arg(long)]
     pub(super) stop_after: Option<usize>,
     /// Closed-loop checkpoint selection: every this many steps, roll the EMA planner out
@@ -159,20 +160,22 @@ pub fn train(a: &TrainArgs) -> anyhow::Result<()> {
     };
     let (model, report) = train_planner(&config, &data, opts)?;
     if let Some(step) = report.paused_at {
+        // The EMA at the pause is written too (metadata `paused_at`), so a session that must stop
+        // early still leaves a usable planner; the run resumes from the checkpoint.
         println!(
-            "paused at step {step} of {}: checkpoint {} (run the same command again to continue)",
+            "paused at step {step} of {}: checkpoint {} (run the same command again to continue); the EMA at step {step} goes to {}",
             config.steps,
             a.checkpoint
                 .as_ref()
                 .map(|p| p.display().to_string())
-                .unwrap_or_default()
+                .unwrap_or_default(),
+            a.model.display()
         );
-        return Ok(());
     }
     if let Some(dir) = a.model.parent() {
         std::fs::create_dir_all(dir)?;
     }
-    let meta = json!({"scenario": "avoiding", "demos": demos.len(), "per_mode": a.demos.per_mode,
+    let meta = json!({"scenario": "avoiding", "paused_at": report.paused_at, "demos": demos.len(), "per_mode": a.demos.per_mode,
         "expert_seed": a.demos.seed, "windows": n, "config": config, "report": report,
         "selection": {"every": a.select_every, "episodes": a.select_episodes,
                       "score": "success + 0.25 × D3IL mode entropy, unconstrained, planner alone"}});
