@@ -31,6 +31,31 @@ pub const CENTRE_X: f64 = 0.5;
 /// human demonstrator takes the shorter way round an obstacle more often than the long one; a
 /// gap containing the centre line is drawn uniformly. `u` is a uniform draw in [0, 1].
 pub fn pass_x((lo, hi): (f64, f64), u: f64) -> f64 {
+    PassDensity::NearCentre.pass_x((lo, hi), u)
+}
+
+/// How the pass-through x of a gap is drawn.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PassDensity {
+    /// Triangular, densest on the side nearer the centre line ([`pass_x`]); the shipped planner's.
+    #[default]
+    NearCentre,
+    /// Uniform over the gap (the planners before the release-settings retraining).
+    Uniform,
+}
+
+impl PassDensity {
+    /// A pass-through x in the gap `(lo, hi)` from the uniform draw `u` ∈ [0, 1].
+    pub fn pass_x(self, (lo, hi): (f64, f64), u: f64) -> f64 {
+        match self {
+            Self::NearCentre => near_centre_x((lo, hi), u),
+            Self::Uniform => lo + (hi - lo) * u,
+        }
+    }
+}
+
+fn near_centre_x((lo, hi): (f64, f64), u: f64) -> f64 {
     // Inverse CDF of the density 2(1 − d/L)/L at distance d from the near side.
     let d = (hi - lo) * (1.0 - (1.0 - u).sqrt());
     if hi <= CENTRE_X {
@@ -69,11 +94,16 @@ pub struct ExpertPath {
 }
 
 impl ExpertPath {
-    /// A path for `mode` with jitter and speed drawn from `rng`.
+    /// A path for `mode` with jitter and speed drawn from `rng` (near-centre passes).
     pub fn sample(mode: Mode, rng: &mut impl Rng) -> Self {
+        Self::sample_with(mode, PassDensity::NearCentre, rng)
+    }
+
+    /// A path for `mode` with its pass-through x drawn with `density`.
+    pub fn sample_with(mode: Mode, density: PassDensity, rng: &mut impl Rng) -> Self {
         let mut knots = vec![(env::START[1], env::START[0])];
         for (level, &g) in mode.0.iter().enumerate() {
-            let x = pass_x(GAP_X[level][g], rng.random_range(0.0..=1.0));
+            let x = density.pass_x(GAP_X[level][g], rng.random_range(0.0..=1.0));
             knots.push((LEVEL_Y[level] - BAND, x));
             knots.push((LEVEL_Y[level] + BAND, x));
         }
@@ -181,12 +211,21 @@ pub fn rollout(path: &ExpertPath) -> Result<Demo, env::EnvError> {
     })
 }
 
-/// `per_mode` demonstrations of each of the 24 modes.
+/// `per_mode` demonstrations of each of the 24 modes (near-centre passes).
 pub fn demonstrations(per_mode: usize, rng: &mut impl Rng) -> Result<Vec<Demo>, env::EnvError> {
+    demonstrations_with(per_mode, PassDensity::NearCentre, rng)
+}
+
+/// `per_mode` demonstrations of each of the 24 modes, passes drawn with `density`.
+pub fn demonstrations_with(
+    per_mode: usize,
+    density: PassDensity,
+    rng: &mut impl Rng,
+) -> Result<Vec<Demo>, env::EnvError> {
     let mut demos = Vec::with_capacity(per_mode * 24);
     for mode in Mode::all() {
         for _ in 0..per_mode {
-            demos.push(rollout(&ExpertPath::sample(mode, rng))?);
+            demos.push(rollout(&ExpertPath::sample_with(mode, density, rng))?);
         }
     }
     Ok(demos)
@@ -274,6 +313,13 @@ mod scenario_tests {
             // Triangular density: 3/4 of the mass in the near half.
             assert!((near as f64 / n as f64 - 0.75).abs() < 0.01, "{near}");
         }
+        // Uniform passes: half the mass in each half.
+        let n_low = (0..n)
+            .filter(|i| {
+                PassDensity::Uniform.pass_x((0.38, 0.45), (*i as f64 + 0.5) / n as f64) < 0.415
+            })
+            .count();
+        assert!((n_low as f64 / n as f64 - 0.5).abs() < 0.01, "{n_low}");
         // A gap across the centre line stays uniform.
         let xs = draws((0.475, 0.525));
         let low = xs.iter().filter(|x| **x < 0.5).count();

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use anyhow::bail;
 use clap::Args;
 use jm2d_avoiding::env::{self};
-use jm2d_avoiding::expert::{Demo, demonstrations};
+use jm2d_avoiding::expert::{Demo, PassDensity, demonstrations_with};
 use jm2d_avoiding::kde::demo_windows;
 use jm2d_avoiding::modes::{Mode, N_MODES, mode_entropy};
 use jm2d_avoiding::plan::X_DIM;
@@ -24,6 +24,9 @@ pub(super) struct DemoArgs {
     /// Seed of the expert's random choices (pass-through x and speed).
     #[arg(long, default_value_t = 0)]
     pub(super) seed: u64,
+    /// Density of the expert's pass-through x in each gap.
+    #[arg(long, value_enum, default_value_t = PassesFlag::NearCentre)]
+    pub(super) passes: PassesFlag,
     /// Print one JSON object instead of the table.
     #[arg(long)]
     pub(super) json: bool,
@@ -32,12 +35,30 @@ pub(super) struct DemoArgs {
     pub(super) out_dir: PathBuf,
 }
 
+/// `--passes`: how the expert draws a gap's pass-through x.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub(super) enum PassesFlag {
+    /// Densest on the side nearer the centre line (triangular); the shipped planner's data.
+    NearCentre,
+    /// Uniform over each gap (the data of the planners before it).
+    Uniform,
+}
+
+impl From<PassesFlag> for PassDensity {
+    fn from(p: PassesFlag) -> Self {
+        match p {
+            PassesFlag::NearCentre => Self::NearCentre,
+            PassesFlag::Uniform => Self::Uniform,
+        }
+    }
+}
+
 pub(super) fn make_demos(a: &DemoArgs) -> anyhow::Result<Vec<Demo>> {
     if a.per_mode == 0 {
         bail!("`--per-mode` must be at least 1");
     }
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(a.seed);
-    Ok(demonstrations(a.per_mode, &mut rng)?)
+    Ok(demonstrations_with(a.per_mode, a.passes.into(), &mut rng)?)
 }
 
 pub(super) fn demos_cmd(a: &DemoArgs) -> anyhow::Result<()> {

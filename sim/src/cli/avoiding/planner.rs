@@ -62,6 +62,7 @@ pub(super) fn load_planner(a: &EvalArgs) -> anyhow::Result<LoadedPlanner> {
             let demos = make_demos(&DemoArgs {
                 per_mode: a.kde_per_mode,
                 seed: 0,
+                passes: super::demos::PassesFlag::NearCentre,
                 json: false,
                 out_dir: a.out_dir.clone(),
             })?;
