@@ -76,5 +76,5 @@ pub use proto::{
     ClientMessage, PlanOrder, ServiceReply, StatusReport, WorkerStatus, decode_context,
     encode_context,
 };
-pub use spawn::{ServiceProcess, SpawnError, locate_binary};
+pub use spawn::{ServiceProcess, SpawnError, die_with_parent, locate_binary};
 pub use worker::{DenoiserWorker, EvaluatorWorker, PotentialFactory, WorkerArgs, WorkerError};

@@ -57,6 +57,27 @@ pub fn locate_binary(name: &str) -> Option<PathBuf> {
 
 /// A running `jm2d-service serve` child process. Dropping it shuts the service down (in-band
 /// shutdown request, then SIGTERM, then SIGKILL as last resorts).
+/// Makes the child spawned by `cmd` receive `signal` when the spawning *thread* of this process
+/// dies, even by SIGKILL, when no `Drop` runs (Linux `PR_SET_PDEATHSIG`); the spawn fails if this
+/// process died before the child could arm it.
+pub fn die_with_parent(cmd: &mut Command, signal: libc::c_int) {
+    let parent = std::process::id();
+    // SAFETY: the closure runs in the forked child before exec and calls only
+    // async-signal-safe functions (prctl, getppid); it allocates nothing.
+    unsafe {
+        cmd.pre_exec(move || {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, signal) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            // The parent may have died before the prctl: then nobody would signal.
+            if libc::getppid() as u32 != parent {
+                return Err(std::io::Error::other("the parent exited during the spawn"));
+            }
+            Ok(())
+        });
+    }
+}
+
 #[derive(Debug)]
 pub struct ServiceProcess {
     child: Option<Child>,
@@ -118,21 +139,7 @@ impl ServiceProcess {
             .envs(env.iter().copied())
             .stdin(Stdio::piped());
         if tied {
-            let parent = std::process::id();
-            // SAFETY: the closure runs in the forked child before exec and calls only
-            // async-signal-safe functions (prctl, getppid); it allocates nothing.
-            unsafe {
-                cmd.pre_exec(move || {
-                    if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
-                        return Err(std::io::Error::last_os_error());
-                    }
-                    // The parent may have died before the prctl: then nobody would signal.
-                    if libc::getppid() as u32 != parent {
-                        return Err(std::io::Error::other("the parent exited during the spawn"));
-                    }
-                    Ok(())
-                });
-            }
+            die_with_parent(&mut cmd, libc::SIGTERM);
         }
         let mut child = cmd.spawn().map_err(|source| SpawnError::Start {
             program: program.to_path_buf(),

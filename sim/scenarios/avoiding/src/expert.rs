@@ -1,6 +1,6 @@
 //! The scripted expert that generates Avoiding demonstrations in all 24 modes.
 //!
-//! For a mode (g1, g2, g3) it picks a pass-through x in each level's gap (from [`pass_x`]) and
+//! For a mode (g1, g2, g3) it picks a pass-through x in each level's gap (from [`PassDensity::pass_x`]) and
 //! follows the path x(y): x is held constant in a band of ±`BAND` around each obstacle level (so
 //! the lagging current position passes the obstacles straight), and moves between bands along a
 //! smoothstep (zero slope at both ends, so the actions change smoothly). The desired position
@@ -26,19 +26,14 @@ pub const GAP_X: [&[(f64, f64)]; 3] = [
 /// the shorter way round.
 pub const CENTRE_X: f64 = 0.5;
 
-/// A pass-through x in the gap `(lo, hi)`: the whole gap is covered, but the density falls
-/// linearly from the side nearer the centre line to zero at the far side (triangular), as a
-/// human demonstrator takes the shorter way round an obstacle more often than the long one; a
-/// gap containing the centre line is drawn uniformly. `u` is a uniform draw in [0, 1].
-pub fn pass_x((lo, hi): (f64, f64), u: f64) -> f64 {
-    PassDensity::NearCentre.pass_x((lo, hi), u)
-}
-
 /// How the pass-through x of a gap is drawn.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum PassDensity {
-    /// Triangular, densest on the side nearer the centre line ([`pass_x`]); the shipped planner's.
+    /// The whole gap is covered, but the density falls linearly from the side nearer the
+    /// centre line to zero at the far side (triangular), as a human demonstrator takes the
+    /// shorter way round an obstacle more often than the long one; a gap containing the centre
+    /// line is drawn uniformly. The shipped planner's data.
     #[default]
     NearCentre,
     /// Uniform over the gap (the planners before the release-settings retraining).
@@ -49,21 +44,11 @@ impl PassDensity {
     /// A pass-through x in the gap `(lo, hi)` from the uniform draw `u` ∈ [0, 1].
     pub fn pass_x(self, (lo, hi): (f64, f64), u: f64) -> f64 {
         match self {
-            Self::NearCentre => near_centre_x((lo, hi), u),
-            Self::Uniform => lo + (hi - lo) * u,
+            // Inverse CDF of the density 2(1 − d/L)/L at distance d from the near side.
+            Self::NearCentre if hi <= CENTRE_X => hi - (hi - lo) * (1.0 - (1.0 - u).sqrt()),
+            Self::NearCentre if lo >= CENTRE_X => lo + (hi - lo) * (1.0 - (1.0 - u).sqrt()),
+            Self::NearCentre | Self::Uniform => lo + (hi - lo) * u,
         }
-    }
-}
-
-fn near_centre_x((lo, hi): (f64, f64), u: f64) -> f64 {
-    // Inverse CDF of the density 2(1 − d/L)/L at distance d from the near side.
-    let d = (hi - lo) * (1.0 - (1.0 - u).sqrt());
-    if hi <= CENTRE_X {
-        hi - d
-    } else if lo >= CENTRE_X {
-        lo + d
-    } else {
-        lo + (hi - lo) * u
     }
 }
 
@@ -302,7 +287,7 @@ mod scenario_tests {
         let n = 10_000;
         let draws = |gap| -> Vec<f64> {
             (0..n)
-                .map(|i| pass_x(gap, (i as f64 + 0.5) / n as f64))
+                .map(|i| PassDensity::NearCentre.pass_x(gap, (i as f64 + 0.5) / n as f64))
                 .collect()
         };
         for (gap, near_is_hi) in [((0.38, 0.45), true), ((0.55, 0.62), false)] {

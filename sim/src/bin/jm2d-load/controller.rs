@@ -250,8 +250,7 @@ mod tests {
         assert_eq!(ahead - now, Duration::from_millis(1500));
         // Restarted 40 s into the schedule: the origin is 40 s ago, so request k is still due
         // at origin + k·period (a restart must not start a schedule of its own now).
-        if let Some(ago) = schedule_origin(10_000, 50_000, now) {
-            assert_eq!(now - ago, Duration::from_secs(40));
-        }
+        let ago = schedule_origin(10_000, 50_000, now).expect("the machine is up > 40 s");
+        assert_eq!(now - ago, Duration::from_secs(40));
     }
 }

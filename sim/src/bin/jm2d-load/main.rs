@@ -194,7 +194,9 @@ fn spawn_controller(
         .stdin(Stdio::null())
         .stdout(Stdio::piped())
         .stderr(Stdio::inherit());
-    die_with_parent(&mut cmd);
+    // Controllers are disposable: SIGKILL when this process dies (even by SIGKILL), so an
+    // interrupted run leaves no controller sending into a dead service.
+    jm2d_client::die_with_parent(&mut cmd, libc::SIGKILL);
     let mut child = cmd
         .spawn()
         .with_context(|| format!("starting controller {c}"))?;
@@ -207,27 +209,6 @@ fn spawn_controller(
         reader,
         resume_at,
     })
-}
-
-/// Controllers are disposable: SIGKILL when this process dies (even by SIGKILL), so an
-/// interrupted run leaves no controller sending into a dead service.
-fn die_with_parent(cmd: &mut Command) {
-    use std::os::unix::process::CommandExt;
-    let parent = std::process::id();
-    // SAFETY: the closure runs in the forked child before exec and calls only
-    // async-signal-safe functions (prctl, getppid); it allocates nothing.
-    unsafe {
-        cmd.pre_exec(move || {
-            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL) != 0 {
-                return Err(std::io::Error::last_os_error());
-            }
-            // The parent may have died before the prctl: then nobody would signal.
-            if libc::getppid() as u32 != parent {
-                return Err(std::io::Error::other("the parent exited during the spawn"));
-            }
-            Ok(())
-        });
-    }
 }
 
 fn run_parent(cli: &Cli, workload: &Workload, model: &std::path::Path) -> anyhow::Result<()> {
