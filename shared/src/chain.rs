@@ -186,8 +186,10 @@ pub fn run_chain_rows<D: Denoiser + ?Sized>(
     }
     let p0 = rows.first_particle();
     let n = rows.n_chains.max(1);
+    // Particle (relative to p0) of each row.
+    let particle_of = |r: usize| (rows.first + r) / n - p0;
     for (r, row) in out.chunks_exact_mut(dim).enumerate() {
-        let p = (rows.first + r) / n - p0;
+        let p = particle_of(r);
         row.copy_from_slice(&x_starts[p * dim..(p + 1) * dim]);
     }
     scratch.cond.clear();
@@ -214,29 +216,61 @@ pub fn run_chain_rows<D: Denoiser + ?Sized>(
     let mut rngs: Vec<ChaCha8Rng> = (rows.first..rows.first + count)
         .map(|r| stream(rows.seed, rows.step, r / n, Lane::Chain((r % n) as u32)))
         .collect();
-    let cond_rows = std::mem::take(&mut scratch.cond);
-    let res = denoise_rows(
-        denoiser,
-        spec,
-        i,
-        stop_level,
-        stride,
-        out,
-        &cond_rows,
-        &mut rngs,
-        scratch,
-        &mut |_, _| Ok(()),
-    );
-    scratch.cond = cond_rows;
-    res?;
+    scratch.eps.resize(out.len(), 0.0);
+    scratch.x0.resize(out.len(), 0.0);
+    if stop_level < i {
+        // Every chain of a particle starts from the same x_i, so the first step's ε̂ is the same
+        // for all of them: one forward row per particle instead of one per chain (N× fewer rows
+        // for that step; bitwise the same ε̂, the denoiser being row-independent). Only the
+        // noise of the step differs between the chains.
+        shared_eps(
+            denoiser,
+            spec,
+            i,
+            rows,
+            x_starts,
+            cond,
+            particle_of,
+            scratch,
+        )?;
+        let next = i.saturating_sub(stride).max(stop_level);
+        step_rows(spec, i, next, out, &mut rngs, scratch);
+        let cond_rows = std::mem::take(&mut scratch.cond);
+        let res = denoise_rows(
+            denoiser,
+            spec,
+            next,
+            stop_level,
+            stride,
+            out,
+            &cond_rows,
+            &mut rngs,
+            scratch,
+            &mut |_, _| Ok(()),
+        );
+        scratch.cond = cond_rows;
+        res?;
+    }
     if tweedie_at_end && stop_level > 0 {
         let level = NoiseLevel {
             timestep: spec.schedule.timestep(stop_level),
             alpha_bar: spec.schedule.alpha(stop_level),
         };
-        scratch.eps.resize(out.len(), 0.0);
-        scratch.x0.resize(out.len(), 0.0);
-        denoiser.predict_eps(level, out, &scratch.cond, &mut scratch.eps)?;
+        if stop_level == i {
+            // Tweedie at the start level: the rows are still the particles' x_i.
+            shared_eps(
+                denoiser,
+                spec,
+                i,
+                rows,
+                x_starts,
+                cond,
+                particle_of,
+                scratch,
+            )?;
+        } else {
+            denoiser.predict_eps(level, out, &scratch.cond, &mut scratch.eps)?;
+        }
         tweedie(
             out,
             &scratch.eps,
@@ -278,43 +312,90 @@ pub fn denoise_rows<D: Denoiser + ?Sized>(
     }
     scratch.eps.resize(x.len(), 0.0);
     scratch.x0.resize(x.len(), 0.0);
-    scratch.z.resize(dim, 0.0);
     let mut m = from;
     while m > to {
         let next = m.saturating_sub(stride).max(to);
-        let alpha = spec.schedule.alpha(m);
-        let alpha_prev = spec.schedule.alpha(next);
         let level = NoiseLevel {
             timestep: spec.schedule.timestep(m),
-            alpha_bar: alpha,
+            alpha_bar: spec.schedule.alpha(m),
         };
         denoiser.predict_eps(level, x, cond, &mut scratch.eps)?;
-        tweedie(x, &scratch.eps, alpha, spec.clip, &mut scratch.x0);
-        if spec.clip.is_some() {
-            // As diffusers does: the ε used for the direction term is the one implied by the
-            // clipped x̂0, so the step stays consistent with the clean estimate.
-            eps_from_x0(x, &scratch.x0, alpha, &mut scratch.eps);
-        }
-        let sigma = ddim_sigma(alpha, alpha_prev, spec.eta);
-        for (r, rng) in rngs.iter_mut().enumerate() {
-            let span = r * dim..(r + 1) * dim;
-            if sigma > 0.0 {
-                fill_normal(rng, &mut scratch.z);
-                scale_noise(&mut scratch.z, spec.noise_scale);
-            } else {
-                scratch.z.iter_mut().for_each(|v| *v = 0.0);
-            }
-            ddim_update(
-                &mut x[span.clone()],
-                &scratch.x0[span.clone()],
-                &scratch.eps[span],
-                alpha_prev,
-                sigma,
-                &scratch.z,
-            );
-        }
+        step_rows(spec, m, next, x, rngs, scratch);
         after_step(next, x)?;
         m = next;
     }
     Ok(())
+}
+
+/// Fills `scratch.eps` (rows.count × x_dim) with ε̂ at inner level `level` of the rows' particles'
+/// noisy plans `x_starts`, evaluating one forward row per particle and copying it to each of the
+/// particle's rows (`particle_of(r)`: particle of row r, relative to the first).
+#[allow(clippy::too_many_arguments)]
+fn shared_eps<D: Denoiser + ?Sized>(
+    denoiser: &D,
+    spec: &ChainSpec,
+    level: usize,
+    rows: &ChainRows,
+    x_starts: &[f32],
+    cond: &[f32],
+    particle_of: impl Fn(usize) -> usize,
+    scratch: &mut ChainScratch,
+) -> Result<(), DenoiseError> {
+    let dim = denoiser.x_dim();
+    let ps = rows.particles();
+    let cond_rows: Vec<f32> = (0..ps).flat_map(|_| cond.iter().copied()).collect();
+    let mut eps_p = vec![0.0f32; ps * dim];
+    let level = NoiseLevel {
+        timestep: spec.schedule.timestep(level),
+        alpha_bar: spec.schedule.alpha(level),
+    };
+    denoiser.predict_eps(level, &x_starts[..ps * dim], &cond_rows, &mut eps_p)?;
+    for (r, row) in scratch.eps[..rows.count * dim]
+        .chunks_exact_mut(dim)
+        .enumerate()
+    {
+        let p = particle_of(r);
+        row.copy_from_slice(&eps_p[p * dim..(p + 1) * dim]);
+    }
+    Ok(())
+}
+
+/// One reverse step of rows `x` (rows × x_dim) from inner level `m` to `next`, given their ε̂ in
+/// `scratch.eps`; row r draws its noise from `rngs[r]`.
+fn step_rows(
+    spec: &ChainSpec,
+    m: usize,
+    next: usize,
+    x: &mut [f32],
+    rngs: &mut [ChaCha8Rng],
+    scratch: &mut ChainScratch,
+) {
+    let dim = x.len() / rngs.len().max(1);
+    let alpha = spec.schedule.alpha(m);
+    let alpha_prev = spec.schedule.alpha(next);
+    scratch.z.resize(dim, 0.0);
+    tweedie(x, &scratch.eps, alpha, spec.clip, &mut scratch.x0);
+    if spec.clip.is_some() {
+        // As diffusers does: the ε used for the direction term is the one implied by the
+        // clipped x̂0, so the step stays consistent with the clean estimate.
+        eps_from_x0(x, &scratch.x0, alpha, &mut scratch.eps);
+    }
+    let sigma = ddim_sigma(alpha, alpha_prev, spec.eta);
+    for (r, rng) in rngs.iter_mut().enumerate() {
+        let span = r * dim..(r + 1) * dim;
+        if sigma > 0.0 {
+            fill_normal(rng, &mut scratch.z);
+            scale_noise(&mut scratch.z, spec.noise_scale);
+        } else {
+            scratch.z.iter_mut().for_each(|v| *v = 0.0);
+        }
+        ddim_update(
+            &mut x[span.clone()],
+            &scratch.x0[span.clone()],
+            &scratch.eps[span],
+            alpha_prev,
+            sigma,
+            &scratch.z,
+        );
+    }
 }

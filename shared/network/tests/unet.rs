@@ -500,3 +500,47 @@ fn bad_architectures_and_files_are_rejected_with_the_field() {
         other => panic!("expected a missing tensor, got {other:?}"),
     }
 }
+
+#[test]
+fn every_batch_size_gives_a_row_bitwise_the_same_result() {
+    // The engine relies on it: a chain's result must not depend on which rows share its forward
+    // (chain blocks, the service's jobs, the nested chains' shared first step).
+    let arch = small_arch(2, true, 3);
+    let m = model(&arch, 5);
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let rows = 2 * m.block_samples() + 5;
+    let xd = arch.x_dim();
+    let x = random_rows(&mut rng, rows * xd);
+    let cond = random_rows(&mut rng, rows * 2);
+    let level = NoiseLevel {
+        timestep: 7,
+        alpha_bar: 0.7,
+    };
+    let mut all = vec![0.0f32; x.len()];
+    m.predict_eps(level, &x, &cond, &mut all).expect("forward");
+    for n in [
+        1usize,
+        2,
+        3,
+        8,
+        17,
+        m.block_samples(),
+        m.block_samples() + 1,
+    ] {
+        for first in [0usize, 3] {
+            let mut part = vec![0.0f32; n * xd];
+            m.predict_eps(
+                level,
+                &x[first * xd..(first + n) * xd],
+                &cond[first * 2..(first + n) * 2],
+                &mut part,
+            )
+            .expect("forward");
+            assert!(
+                part[..] == all[first * xd..(first + n) * xd],
+                "rows {first}..{}: differ from the same rows in the full batch",
+                first + n
+            );
+        }
+    }
+}

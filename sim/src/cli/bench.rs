@@ -455,9 +455,12 @@ fn planner(args: PlannerArgs) -> anyhow::Result<()> {
             let x: Vec<f32> = (0..b * xd).map(|_| rng.random_range(-1.0..1.0)).collect();
             let c: Vec<f32> = (0..b * cd).map(|_| rng.random_range(-1.0..1.0)).collect();
             let mut eps = vec![0.0f32; b * xd];
+            // A mid-schedule level (the cost does not depend on it; T is 20 for the Avoiding
+            // planner, 100 for the maze one).
+            let t = model.train_schedule().train_steps() / 2;
             let level = NoiseLevel {
-                timestep: 50,
-                alpha_bar: model.train_schedule().alpha_bar(50),
+                timestep: t,
+                alpha_bar: model.train_schedule().alpha_bar(t),
             };
             let mut err = None;
             // Interleave the two variants so load from other processes hits both alike.

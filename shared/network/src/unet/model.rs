@@ -113,12 +113,27 @@ impl UnetDenoiser {
     }
 
     fn take_tape(&self) -> Tape {
+        // At least 2 samples: a one-sample block runs as a pair (see `predict_eps`).
         self.pool
-            .take(|| Tape::new(&self.arch, &self.layout, self.block_samples()))
+            .take(|| Tape::new(&self.arch, &self.layout, self.block_samples().max(2)))
     }
 
     fn return_tape(&self, tape: Tape) {
         self.pool.give(tape);
+    }
+
+    /// The serving forward of `n` samples (x: n × x_dim, cond: n × cond_dim) into the tape.
+    fn forward_into(&self, tape: &mut Tape, n: usize, x: &[f32], cond: &[f32], timestep: usize) {
+        forward(
+            &self.arch,
+            &self.layout,
+            &self.params,
+            tape,
+            n,
+            x,
+            cond,
+            Timesteps::Shared(timestep),
+        );
     }
 }
 
@@ -149,21 +164,23 @@ impl Denoiser for UnetDenoiser {
         }
         let (xd, cd) = (self.arch.x_dim(), self.arch.cond_dim);
         let mut tape = self.take_tape();
-        let block = tape.capacity();
+        let block = self.block_samples();
         let mut start = 0;
         while start < rows {
             let end = (start + block).min(rows);
             let n = end - start;
-            forward(
-                &self.arch,
-                &self.layout,
-                &self.params,
-                &mut tape,
-                n,
-                &x[start * xd..end * xd],
-                &cond[start * cd..end * cd],
-                Timesteps::Shared(level.timestep),
-            );
+            let (xs, cs) = (&x[start * xd..end * xd], &cond[start * cd..end * cd]);
+            if n == 1 {
+                // faer multiplies a one-row operand (the per-sample FiLM layers) by another
+                // kernel, with another summation order: the sample goes through as a pair with
+                // a copy of itself, so that its ε is bitwise the one it gets in any larger
+                // batch (chain blocks, service jobs and shared first steps rely on it).
+                let pair_x: Vec<f32> = xs.iter().chain(xs).copied().collect();
+                let pair_c: Vec<f32> = cs.iter().chain(cs).copied().collect();
+                self.forward_into(&mut tape, 2, &pair_x, &pair_c, level.timestep);
+            } else {
+                self.forward_into(&mut tape, n, xs, cs, level.timestep);
+            }
             eps[start * xd..end * xd].copy_from_slice(&tape.output()[..n * xd]);
             start = end;
         }

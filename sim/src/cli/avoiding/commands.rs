@@ -14,7 +14,7 @@ use super::grid::{Cell, run_grid};
 use super::planner::{LoadedPlanner, load_planner};
 use super::plot::plot_cells;
 use super::report::{VariantKey, eval_config, extras_json, print_table, result_rows};
-use super::setup::{EvalArgs, Protocol, load_scenarios, load_settings, protocol};
+use super::setup::{EvalArgs, Protocol, Trials, load_scenarios, load_settings, protocol};
 use crate::cli::report::{MeanStd, Table};
 
 /// Runs the grid and writes its trajectory PNG `out_dir/png_name`.
@@ -23,7 +23,7 @@ fn grid_and_plot(
     planner: &LoadedPlanner,
     variants: &[(String, Method, MethodSettings)],
     scenarios: &[Scenario],
-    (seeds, episodes): (usize, usize),
+    (seeds, episodes): (usize, &[usize]),
     png_name: &str,
 ) -> anyhow::Result<(Vec<Cell>, std::path::PathBuf)> {
     let cells = run_grid(
@@ -46,7 +46,8 @@ pub(super) fn eval_cmd(a: &EvalArgs) -> anyhow::Result<()> {
     let planner = load_planner(a)?;
     let settings = load_settings(a)?;
     let scenarios = load_scenarios(a)?;
-    let (seeds, episodes) = protocol(a)?;
+    let trials = protocol(a)?;
+    let (seeds, episodes) = (trials.seeds, trials.episodes);
     let methods: Vec<Method> = if a.methods.is_empty() {
         Method::ALL.to_vec()
     } else {
@@ -63,12 +64,20 @@ pub(super) fn eval_cmd(a: &EvalArgs) -> anyhow::Result<()> {
         .iter()
         .map(|m| (m.name().to_string(), *m, settings.clone()))
         .collect();
+    // JM2D's N nested chains make its plan ~250× a baseline's: the baselines run more episodes.
+    let per_variant: Vec<usize> = methods
+        .iter()
+        .map(|m| match m {
+            Method::Jm2d => trials.episodes,
+            _ => trials.baseline_episodes,
+        })
+        .collect();
     let (cells, png) = grid_and_plot(
         a,
         &planner,
         &variants,
         &scenarios,
-        (seeds, episodes),
+        (seeds, &per_variant),
         "eval.png",
     )?;
     let wall = started.elapsed().as_secs_f64();
@@ -76,14 +85,15 @@ pub(super) fn eval_cmd(a: &EvalArgs) -> anyhow::Result<()> {
         println!(
             "{}",
             json!({"results": result_rows(&cells, VariantKey::Method),
-                "config": eval_config(a, &planner, &settings, seeds, episodes,
+                "config": eval_config(a, &planner, &settings, trials,
                     extras_json(&cells, "method"), &png),
                 "wall_s": wall})
         );
     } else {
         print_table(
             &format!(
-                "Table 2 (Avoiding): safe success (mean ± std over {seeds} seeds × {episodes} episodes) and violating steps per episode"
+                "Table 2 (Avoiding): safe success (mean ± std over {seeds} seeds × {episodes} episodes for JM2D, {} for the others) and violating steps per episode",
+                trials.baseline_episodes
             ),
             "method",
             &cells,
@@ -103,7 +113,9 @@ pub(super) fn ablation_cmd(a: &EvalArgs) -> anyhow::Result<()> {
     let planner = load_planner(a)?;
     let settings = load_settings(a)?;
     let scenarios = load_scenarios(a)?;
-    let (seeds, episodes) = protocol(a)?;
+    let Trials {
+        seeds, episodes, ..
+    } = protocol(a)?;
     // Six JM2D variants cost 3× the nested chains of `eval`'s one: the default protocol runs
     // N = 16 and 8 episodes per scenario (flags still override).
     let mut settings = settings;
@@ -130,7 +142,7 @@ pub(super) fn ablation_cmd(a: &EvalArgs) -> anyhow::Result<()> {
         &planner,
         &variants,
         &scenarios,
-        (seeds, episodes),
+        (seeds, &vec![episodes; variants.len()]),
         "ablation_u.png",
     )?;
     let wall = started.elapsed().as_secs_f64();
@@ -154,7 +166,8 @@ pub(super) fn ablation_cmd(a: &EvalArgs) -> anyhow::Result<()> {
         println!(
             "{}",
             json!({"results": result_rows(&cells, VariantKey::Estimator), "summary": summary,
-                "config": eval_config(a, &planner, &settings, seeds, episodes,
+                "config": eval_config(a, &planner, &settings,
+                    Trials { seeds, episodes, baseline_episodes: episodes },
                     extras_json(&cells, "estimator"), &png),
                 "wall_s": wall})
         );
@@ -190,7 +203,8 @@ pub(super) fn modes_cmd(a: &EvalArgs) -> anyhow::Result<()> {
     let started = Instant::now();
     let planner = load_planner(a)?;
     let settings = load_settings(a)?;
-    let (seeds, episodes) = protocol(a)?;
+    let trials = protocol(a)?;
+    let (seeds, episodes) = (trials.seeds, trials.episodes);
     let scenarios = vec![Scenario::unconstrained()];
     let variants = vec![("planner".to_string(), Method::Planner, settings.clone())];
     let cells = run_grid(
@@ -198,7 +212,7 @@ pub(super) fn modes_cmd(a: &EvalArgs) -> anyhow::Result<()> {
         &variants,
         &scenarios,
         seeds,
-        episodes,
+        &[episodes],
         a.replan_every,
         a.seed,
     )?;
@@ -222,7 +236,7 @@ pub(super) fn modes_cmd(a: &EvalArgs) -> anyhow::Result<()> {
             "{}",
             json!({"success": s.success, "collisions": s.collisions, "episodes": s.episodes,
                 "mode_entropy": s.mode_entropy, "modes_seen": ids.len(),
-                "config": eval_config(a, &planner, &settings, seeds, episodes,
+                "config": eval_config(a, &planner, &settings, trials,
                     extras_json(&cells, "method"), &png), "wall_s": wall})
         );
     } else {

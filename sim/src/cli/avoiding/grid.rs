@@ -22,19 +22,20 @@ pub(super) struct Cell {
 }
 
 /// Runs `variants` × `scenarios` × seeds × episodes in parallel (rayon); returns one cell each.
+/// `episodes[v]`: episodes per seed of variant `v` (a cheap baseline can run more than JM2D).
 pub(super) fn run_grid(
     planner: &LoadedPlanner,
     variants: &[(String, Method, MethodSettings)],
     scenarios: &[Scenario],
     seeds: usize,
-    episodes: usize,
+    episodes: &[usize],
     replan_every: usize,
     base_seed: u64,
 ) -> anyhow::Result<Vec<Cell>> {
     let tasks: Vec<(usize, usize, usize, usize)> = (0..variants.len())
         .flat_map(|v| {
             (0..scenarios.len()).flat_map(move |s| {
-                (0..seeds).flat_map(move |seed| (0..episodes).map(move |e| (v, s, seed, e)))
+                (0..seeds).flat_map(move |seed| (0..episodes[v]).map(move |e| (v, s, seed, e)))
             })
         })
         .collect();
@@ -104,7 +105,7 @@ pub(super) fn run_grid(
     bar.finish_and_clear();
     let mut cells = Vec::new();
     let mut it = results.into_iter();
-    for (name, _, _) in variants {
+    for ((name, _, _), &episodes) in variants.iter().zip(episodes) {
         for sc in scenarios {
             let per_seed: Vec<Vec<EpisodeResult>> = (0..seeds)
                 .map(|_| it.by_ref().take(episodes).collect())

@@ -11,7 +11,7 @@ use crate::cli::report::{MeanStd, Table};
 
 use super::grid::Cell;
 use super::planner::LoadedPlanner;
-use super::setup::EvalArgs;
+use super::setup::{EvalArgs, Trials};
 
 /// Which column names a cell's variant in the JSON rows: `method` (Table 2) or `estimator`
 /// (Table 3).
@@ -129,13 +129,13 @@ pub(super) fn eval_config(
     a: &EvalArgs,
     planner: &LoadedPlanner,
     settings: &MethodSettings,
-    seeds: usize,
-    episodes: usize,
+    trials: Trials,
     diagnostics: serde_json::Value,
     png: &Path,
 ) -> serde_json::Value {
-    json!({"planner": planner.label, "settings": settings, "seeds": seeds,
-        "episodes_per_seed": episodes, "replan_every": a.replan_every, "seed": a.seed,
+    json!({"planner": planner.label, "settings": settings, "seeds": trials.seeds,
+        "episodes_per_seed": trials.episodes,
+        "baseline_episodes_per_seed": trials.baseline_episodes, "replan_every": a.replan_every, "seed": a.seed,
         "protocol": format!("{:?}", a.protocol).to_lowercase(),
         "threads": rayon::current_num_threads(), "png": png, "diagnostics": diagnostics})
 }

@@ -19,9 +19,11 @@ pub(super) enum PlannerKind {
 /// Evaluation protocol.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub(super) enum Protocol {
-    /// The released settings (N = 100) with 1 seed × 5 episodes per scenario, so that `avoiding
-    /// eval` fits 30 minutes on a 2-core machine (`--n`, `--seeds` and `--episodes` override each;
-    /// `ablation-u` runs N = 16, 1 seed × 8 episodes: its six variants cost 3× the chains).
+    /// The released settings (N = 100) with 1 seed × 5 JM2D episodes and 12 episodes of each
+    /// baseline per scenario, so that `avoiding eval` fits 30 minutes on a 2-core machine (a
+    /// baseline plan costs ~1/250 of a JM2D plan; `--n`, `--seeds`, `--episodes` and
+    /// `--baseline-episodes` override each; `ablation-u` runs N = 16, 1 seed × 8 episodes: its
+    /// six variants cost 3× the chains).
     Default,
     /// The released settings: N = 100, 5 seeds × 100 trials (days on this machine: one JM2D plan
     /// at N = 100, K = 20 runs 21 000 planner rows).
@@ -46,9 +48,15 @@ pub(super) struct EvalArgs {
     /// Evaluation seeds (mean ± std of the safe success rate is over these).
     #[arg(long)]
     pub(super) seeds: Option<usize>,
-    /// Episodes per seed, method and scenario.
+    /// Episodes per seed, method and scenario (JM2D's and, without `--baseline-episodes`, every
+    /// method's).
     #[arg(long)]
     pub(super) episodes: Option<usize>,
+    /// Episodes per seed and scenario of the methods other than JM2D (planner, DPCC,
+    /// SafeDiffuser, MPD) in `avoiding eval`; default: the protocol's (12 / 100), or
+    /// `--episodes` when only that is given.
+    #[arg(long)]
+    pub(super) baseline_episodes: Option<usize>,
     /// Scenario names (built-in) or paths of scenario TOML files; default: all four of Table 2.
     #[arg(long, value_delimiter = ',', num_args = 1..)]
     pub(super) scenarios: Vec<String>,
@@ -130,14 +138,74 @@ pub(super) fn load_scenarios(a: &EvalArgs) -> anyhow::Result<Vec<Scenario>> {
         .collect()
 }
 
-pub(super) fn protocol(a: &EvalArgs) -> anyhow::Result<(usize, usize)> {
-    let (s, e) = match a.protocol {
-        Protocol::Default => (1, 5),
-        Protocol::Paper => (5, 100),
+/// Seeds and episodes per seed of one experiment.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) struct Trials {
+    pub(super) seeds: usize,
+    /// JM2D's episodes per seed and scenario (every method's outside `avoiding eval`).
+    pub(super) episodes: usize,
+    /// The other methods' episodes per seed and scenario in `avoiding eval`.
+    pub(super) baseline_episodes: usize,
+}
+
+pub(super) fn protocol(a: &EvalArgs) -> anyhow::Result<Trials> {
+    let (s, e, b) = match a.protocol {
+        Protocol::Default => (1, 5, 12),
+        Protocol::Paper => (5, 100, 100),
     };
-    let (s, e) = (a.seeds.unwrap_or(s), a.episodes.unwrap_or(e));
-    if s == 0 || e == 0 {
-        bail!("`--seeds` and `--episodes` must be at least 1 (got {s} and {e})");
+    let seeds = a.seeds.unwrap_or(s);
+    let episodes = a.episodes.unwrap_or(e);
+    let baseline_episodes = a.baseline_episodes.or(a.episodes).unwrap_or(b);
+    for (flag, v) in [
+        ("--seeds", seeds),
+        ("--episodes", episodes),
+        ("--baseline-episodes", baseline_episodes),
+    ] {
+        if v == 0 {
+            bail!("`{flag}` must be at least 1 (got 0)");
+        }
     }
-    Ok((s, e))
+    Ok(Trials {
+        seeds,
+        episodes,
+        baseline_episodes,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Debug, Parser)]
+    struct Cli {
+        #[command(flatten)]
+        a: EvalArgs,
+    }
+
+    fn trials(args: &[&str]) -> anyhow::Result<Trials> {
+        let cli = Cli::try_parse_from(std::iter::once("t").chain(args.iter().copied()))?;
+        protocol(&cli.a)
+    }
+
+    #[test]
+    fn protocols_set_jm2d_and_baseline_episodes_and_flags_override_them() {
+        let t = |seeds, episodes, baseline_episodes| Trials {
+            seeds,
+            episodes,
+            baseline_episodes,
+        };
+        assert_eq!(trials(&[]).unwrap(), t(1, 5, 12));
+        assert_eq!(trials(&["--protocol", "paper"]).unwrap(), t(5, 100, 100));
+        // `--episodes` alone sets every method's count; `--baseline-episodes` the others'.
+        assert_eq!(trials(&["--episodes", "3"]).unwrap(), t(1, 3, 3));
+        assert_eq!(
+            trials(&["--episodes", "3", "--baseline-episodes", "7"]).unwrap(),
+            t(1, 3, 7)
+        );
+        let e = trials(&["--baseline-episodes", "0"])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("--baseline-episodes"), "{e}");
+    }
 }

@@ -238,7 +238,7 @@ pub(super) fn selection_score(
         &variants,
         &[Scenario::unconstrained()],
         1,
-        episodes,
+        &[episodes],
         4,
         12_345,
     ) {
