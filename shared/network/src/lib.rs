@@ -43,6 +43,7 @@
 //!   [`MlpDenoiser::normalize_x`] / [`MlpDenoiser::normalize_cond`] before sampling and
 //!   [`MlpDenoiser::denormalize_x`] the result.
 
+mod aligned;
 pub mod arch;
 pub mod embed;
 pub mod error;

@@ -4,6 +4,7 @@
 use crate::pool::{ScratchPool, check_call};
 use jm2d_shared::{DenoiseError, Denoiser, NoiseLevel, NoiseSchedule};
 
+use crate::aligned::AlignedVec;
 use crate::arch::Architecture;
 use crate::embed::sinusoidal;
 use crate::error::{LoadError, NormError};
@@ -21,11 +22,11 @@ pub const BLOCK_ROWS: usize = 256;
 #[derive(Debug)]
 struct Workspace {
     /// Residual stream h, BLOCK_ROWS × hidden.
-    h: Vec<f32>,
+    h: AlignedVec,
     /// act(h), BLOCK_ROWS × hidden.
-    a: Vec<f32>,
+    a: AlignedVec,
     /// Inner activation of a block, BLOCK_ROWS × hidden.
-    u: Vec<f32>,
+    u: AlignedVec,
     /// temb(τ), time_embed_dim.
     temb: Vec<f32>,
     /// b_in + W_in[:, temb]·temb(τ): the input bias with the (row-independent) timestep folded in.
@@ -38,9 +39,9 @@ impl Workspace {
     fn new(arch: &Architecture) -> Self {
         let n = BLOCK_ROWS * arch.hidden;
         Self {
-            h: vec![0.0; n],
-            a: vec![0.0; n],
-            u: vec![0.0; n],
+            h: AlignedVec::zeroed(n),
+            a: AlignedVec::zeroed(n),
+            u: AlignedVec::zeroed(n),
             temb: vec![0.0; arch.time_embed_dim],
             bias_in: vec![0.0; arch.hidden],
             pair: Vec::new(),
@@ -56,19 +57,19 @@ impl Workspace {
 #[derive(Debug, Clone)]
 struct ServingWeights {
     /// W_in's x columns, x_dim × hidden.
-    input_x: Vec<f32>,
+    input_x: AlignedVec,
     /// W_in's cond columns, cond_dim × hidden.
-    input_cond: Vec<f32>,
+    input_cond: AlignedVec,
     /// (fc1ᵀ, fc2ᵀ) of every residual block, hidden × hidden each.
-    blocks: Vec<(Vec<f32>, Vec<f32>)>,
+    blocks: Vec<(AlignedVec, AlignedVec)>,
     /// W_outᵀ, hidden × x_dim.
-    output: Vec<f32>,
+    output: AlignedVec,
 }
 
 /// Columns `first .. first + count` of the row-major `out × inp` matrix `w`, transposed:
 /// `count × out` row-major.
-fn transposed_columns(w: &[f32], out: usize, inp: usize, first: usize, count: usize) -> Vec<f32> {
-    let mut t = vec![0.0; count * out];
+fn transposed_columns(w: &[f32], out: usize, inp: usize, first: usize, count: usize) -> AlignedVec {
+    let mut t = AlignedVec::zeroed(count * out);
     for o in 0..out {
         for i in 0..count {
             t[i * out + o] = w[o * inp + first + i];

@@ -10,7 +10,7 @@ use jm2d_avoiding::scenario::{BUILTIN, Scenario};
 /// Which planner the methods share.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub(super) enum PlannerKind {
-    /// The trained MLP ε-network (`--model`).
+    /// The trained ε-network of `--model` (U-Net or residual MLP).
     Model,
     /// The exact denoiser of a kernel density estimate of the demonstrations (no training).
     Kde,
@@ -26,7 +26,7 @@ pub(super) enum Protocol {
     /// six variants cost 3× the chains).
     Default,
     /// The released settings: N = 100, 5 seeds × 100 trials (days on this machine: one JM2D plan
-    /// at N = 100, K = 20 runs 21 000 planner rows).
+    /// at N = 100, K = 20 runs 19 020 planner rows).
     Paper,
 }
 
