@@ -78,6 +78,8 @@ pub struct ChainScratch {
     x0: Vec<f32>,
     z: Vec<f32>,
     cond: Vec<f32>,
+    /// ε̂ of the particles' x_i (particles × x_dim) for a shared first step.
+    particle_eps: Vec<f32>,
 }
 
 /// Runs the chains of `job` from the particle's noisy row `x_start` (x_dim) with condition `cond`
@@ -133,6 +135,11 @@ impl ChainRows {
         let n = self.n_chains.max(1);
         (self.first + self.count - 1) / n - self.first / n + 1
     }
+    /// The particle of the rows' `r`-th row, counted from [`ChainRows::first_particle`].
+    pub fn particle_of(&self, r: usize) -> usize {
+        let n = self.n_chains.max(1);
+        (self.first + r) / n - self.first / n
+    }
     /// Splits the rows at particle boundaries: (particle, first row, count) of each run.
     pub fn segments(&self) -> impl Iterator<Item = (usize, usize, usize)> + '_ {
         let n = self.n_chains.max(1);
@@ -184,12 +191,9 @@ pub fn run_chain_rows<D: Denoiser + ?Sized>(
     if dim == 0 || count == 0 {
         return Ok(());
     }
-    let p0 = rows.first_particle();
     let n = rows.n_chains.max(1);
-    // Particle (relative to p0) of each row.
-    let particle_of = |r: usize| (rows.first + r) / n - p0;
     for (r, row) in out.chunks_exact_mut(dim).enumerate() {
-        let p = particle_of(r);
+        let p = rows.particle_of(r);
         row.copy_from_slice(&x_starts[p * dim..(p + 1) * dim]);
     }
     scratch.cond.clear();
@@ -223,16 +227,7 @@ pub fn run_chain_rows<D: Denoiser + ?Sized>(
         // for all of them: one forward row per particle instead of one per chain (N× fewer rows
         // for that step; bitwise the same ε̂, the denoiser being row-independent). Only the
         // noise of the step differs between the chains.
-        shared_eps(
-            denoiser,
-            spec,
-            i,
-            rows,
-            x_starts,
-            cond,
-            particle_of,
-            scratch,
-        )?;
+        shared_eps(denoiser, spec, i, rows, x_starts, scratch)?;
         let next = i.saturating_sub(stride).max(stop_level);
         step_rows(spec, i, next, out, &mut rngs, scratch);
         let cond_rows = std::mem::take(&mut scratch.cond);
@@ -258,16 +253,7 @@ pub fn run_chain_rows<D: Denoiser + ?Sized>(
         };
         if stop_level == i {
             // Tweedie at the start level: the rows are still the particles' x_i.
-            shared_eps(
-                denoiser,
-                spec,
-                i,
-                rows,
-                x_starts,
-                cond,
-                particle_of,
-                scratch,
-            )?;
+            shared_eps(denoiser, spec, i, rows, x_starts, scratch)?;
         } else {
             denoiser.predict_eps(level, out, &scratch.cond, &mut scratch.eps)?;
         }
@@ -329,33 +315,34 @@ pub fn denoise_rows<D: Denoiser + ?Sized>(
 
 /// Fills `scratch.eps` (rows.count × x_dim) with ε̂ at inner level `level` of the rows' particles'
 /// noisy plans `x_starts`, evaluating one forward row per particle and copying it to each of the
-/// particle's rows (`particle_of(r)`: particle of row r, relative to the first).
-#[allow(clippy::too_many_arguments)]
+/// particle's rows. `scratch.cond` holds the rows' conditions (the same for every row).
 fn shared_eps<D: Denoiser + ?Sized>(
     denoiser: &D,
     spec: &ChainSpec,
     level: usize,
     rows: &ChainRows,
     x_starts: &[f32],
-    cond: &[f32],
-    particle_of: impl Fn(usize) -> usize,
     scratch: &mut ChainScratch,
 ) -> Result<(), DenoiseError> {
-    let dim = denoiser.x_dim();
+    let (dim, cd) = (denoiser.x_dim(), denoiser.cond_dim());
     let ps = rows.particles();
-    let cond_rows: Vec<f32> = (0..ps).flat_map(|_| cond.iter().copied()).collect();
-    let mut eps_p = vec![0.0f32; ps * dim];
+    scratch.particle_eps.resize(ps * dim, 0.0);
     let level = NoiseLevel {
         timestep: spec.schedule.timestep(level),
         alpha_bar: spec.schedule.alpha(level),
     };
-    denoiser.predict_eps(level, &x_starts[..ps * dim], &cond_rows, &mut eps_p)?;
+    denoiser.predict_eps(
+        level,
+        &x_starts[..ps * dim],
+        &scratch.cond[..ps * cd],
+        &mut scratch.particle_eps,
+    )?;
     for (r, row) in scratch.eps[..rows.count * dim]
         .chunks_exact_mut(dim)
         .enumerate()
     {
-        let p = particle_of(r);
-        row.copy_from_slice(&eps_p[p * dim..(p + 1) * dim]);
+        let p = rows.particle_of(r);
+        row.copy_from_slice(&scratch.particle_eps[p * dim..(p + 1) * dim]);
     }
     Ok(())
 }

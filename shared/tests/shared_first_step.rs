@@ -1,45 +1,14 @@
 //! The nested chains' first step evaluates one forward row per particle (all of a particle's
 //! chains start from the same x_i) and gives bitwise the plan of one row per chain.
 
-use std::sync::atomic::{AtomicUsize, Ordering};
-
 use jm2d_shared::chain::{ChainScratch, denoise_rows, run_chain_rows};
+use jm2d_shared::denoiser::Metered;
 use jm2d_shared::gmm::{Component, Gmm, GmmDenoiser};
 use jm2d_shared::reverse::tweedie;
 use jm2d_shared::rng::{Lane, stream};
-use jm2d_shared::{
-    ChainRows, ChainSpec, CleanEstimator, DenoiseError, Denoiser, NoiseLevel, NoiseSchedule,
-};
+use jm2d_shared::{ChainRows, ChainSpec, CleanEstimator, Denoiser, NoiseLevel, NoiseSchedule};
 
-/// Counts the rows it is asked to denoise.
-struct Counting {
-    inner: GmmDenoiser,
-    rows: AtomicUsize,
-}
-
-impl Denoiser for Counting {
-    fn x_dim(&self) -> usize {
-        self.inner.x_dim()
-    }
-    fn cond_dim(&self) -> usize {
-        0
-    }
-    fn train_schedule(&self) -> &NoiseSchedule {
-        self.inner.train_schedule()
-    }
-    fn predict_eps(
-        &self,
-        level: NoiseLevel,
-        x: &[f32],
-        cond: &[f32],
-        eps: &mut [f32],
-    ) -> Result<(), DenoiseError> {
-        self.rows.fetch_add(x.len() / 2, Ordering::Relaxed);
-        self.inner.predict_eps(level, x, cond, eps)
-    }
-}
-
-fn denoiser() -> Counting {
+fn denoiser() -> GmmDenoiser {
     let gmm = Gmm::new(vec![
         Component {
             weight: 1.0,
@@ -53,13 +22,10 @@ fn denoiser() -> Counting {
         },
     ])
     .expect("valid");
-    Counting {
-        inner: GmmDenoiser::new(gmm, NoiseSchedule::cosine(100).expect("valid")),
-        rows: AtomicUsize::new(0),
-    }
+    GmmDenoiser::new(gmm, NoiseSchedule::cosine(100).expect("valid"))
 }
 
-fn spec(d: &Counting, estimator: CleanEstimator) -> ChainSpec {
+fn spec(d: &GmmDenoiser, estimator: CleanEstimator) -> ChainSpec {
     ChainSpec {
         schedule: d.train_schedule().strided(10).expect("valid"),
         substeps: 1,
@@ -72,7 +38,7 @@ fn spec(d: &Counting, estimator: CleanEstimator) -> ChainSpec {
 }
 
 /// The chains the textbook way: one forward row per chain at every step, the first included.
-fn reference(d: &Counting, spec: &ChainSpec, rows: &ChainRows, x_starts: &[f32]) -> Vec<f32> {
+fn reference(d: &GmmDenoiser, spec: &ChainSpec, rows: &ChainRows, x_starts: &[f32]) -> Vec<f32> {
     let (n, p0) = (rows.n_chains, rows.first_particle());
     let mut x: Vec<f32> = (rows.first..rows.first + rows.count)
         .flat_map(|r| x_starts[(r / n - p0) * 2..(r / n - p0 + 1) * 2].to_vec())
@@ -137,10 +103,10 @@ fn the_first_step_runs_one_row_per_particle_and_changes_no_bit() {
     ] {
         let spec = spec(&d, estimator);
         let want = reference(&d, &spec, &rows, &x_starts);
-        d.rows.store(0, Ordering::Relaxed);
+        let metered = Metered::new(&d);
         let mut got = vec![0.0f32; rows.count * 2];
         run_chain_rows(
-            &d,
+            &metered,
             &spec,
             &rows,
             &x_starts,
@@ -151,7 +117,7 @@ fn the_first_step_runs_one_row_per_particle_and_changes_no_bit() {
         .expect("chains");
         assert_eq!(got, want, "{estimator:?}: plans differ");
         assert_eq!(
-            d.rows.load(Ordering::Relaxed),
+            metered.reading().rows,
             shared_rows,
             "{estimator:?}: forward rows"
         );

@@ -27,7 +27,15 @@ pub struct UnetDenoiser {
     params: Vec<f32>,
     norm: Normalization,
     schedule: NoiseSchedule,
-    pool: ScratchPool<Tape>,
+    pool: ScratchPool<Serving>,
+}
+
+/// Scratch of one serving call: its tape and the inputs of a one-sample block run as a pair.
+#[derive(Debug)]
+struct Serving {
+    tape: Tape,
+    /// x (2 × x_dim) then cond (2 × cond_dim) of the pair.
+    pair: Vec<f32>,
 }
 
 impl std::fmt::Debug for UnetDenoiser {
@@ -112,14 +120,12 @@ impl UnetDenoiser {
         self.layout.conv_flops() + film
     }
 
-    fn take_tape(&self) -> Tape {
+    fn take_scratch(&self) -> Serving {
         // At least 2 samples: a one-sample block runs as a pair (see `predict_eps`).
-        self.pool
-            .take(|| Tape::new(&self.arch, &self.layout, self.block_samples().max(2)))
-    }
-
-    fn return_tape(&self, tape: Tape) {
-        self.pool.give(tape);
+        self.pool.take(|| Serving {
+            tape: Tape::new(&self.arch, &self.layout, self.block_samples().max(2)),
+            pair: Vec::new(),
+        })
     }
 
     /// The serving forward of `n` samples (x: n × x_dim, cond: n × cond_dim) into the tape.
@@ -163,7 +169,7 @@ impl Denoiser for UnetDenoiser {
             return Ok(());
         }
         let (xd, cd) = (self.arch.x_dim(), self.arch.cond_dim);
-        let mut tape = self.take_tape();
+        let Serving { mut tape, mut pair } = self.take_scratch();
         let block = self.block_samples();
         let mut start = 0;
         while start < rows {
@@ -175,16 +181,17 @@ impl Denoiser for UnetDenoiser {
                 // kernel, with another summation order: the sample goes through as a pair with
                 // a copy of itself, so that its ε is bitwise the one it gets in any larger
                 // batch (chain blocks, service jobs and shared first steps rely on it).
-                let pair_x: Vec<f32> = xs.iter().chain(xs).copied().collect();
-                let pair_c: Vec<f32> = cs.iter().chain(cs).copied().collect();
-                self.forward_into(&mut tape, 2, &pair_x, &pair_c, level.timestep);
+                pair.clear();
+                pair.extend(xs.iter().chain(xs).chain(cs).chain(cs));
+                let (px, pc) = pair.split_at(2 * xd);
+                self.forward_into(&mut tape, 2, px, pc, level.timestep);
             } else {
                 self.forward_into(&mut tape, n, xs, cs, level.timestep);
             }
             eps[start * xd..end * xd].copy_from_slice(&tape.output()[..n * xd]);
             start = end;
         }
-        self.return_tape(tape);
+        self.pool.give(Serving { tape, pair });
         Ok(())
     }
 }

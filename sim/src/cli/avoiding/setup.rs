@@ -26,7 +26,7 @@ pub(super) enum Protocol {
     /// six variants cost 3× the chains).
     Default,
     /// The released settings: N = 100, 5 seeds × 100 trials (days on this machine: one JM2D plan
-    /// at N = 100, K = 20 runs 19 020 planner rows).
+    /// at N = 100, K = 20 runs 19 040 planner rows).
     Paper,
 }
 
