@@ -11,56 +11,85 @@
 
 use crate::arch::Activation;
 
+/// How a kernel forms a·b + c: [`Fused`] (one rounding: the FMA instruction, in the AVX2+FMA and
+/// AVX-512 builds of each kernel) or [`Separate`] (a product and a sum, in the baseline build,
+/// where `mul_add` would be a slow software call). Why it matters: the activation passes are
+/// bound by their arithmetic, and FMA cuts the polynomial exp's instruction count by a third.
+pub trait MulAdd {
+    fn mul_add(a: f32, b: f32, c: f32) -> f32;
+}
+
+/// One rounding (FMA).
+#[derive(Debug)]
+pub struct Fused;
+/// Two roundings (multiply, then add).
+#[derive(Debug)]
+pub struct Separate;
+
+impl MulAdd for Fused {
+    #[inline(always)]
+    fn mul_add(a: f32, b: f32, c: f32) -> f32 {
+        a.mul_add(b, c)
+    }
+}
+
+impl MulAdd for Separate {
+    #[inline(always)]
+    fn mul_add(a: f32, b: f32, c: f32) -> f32 {
+        a * b + c
+    }
+}
+
 /// e^y for y ∈ [−87.3, 88.3] (inputs are clamped to that range; the callers only use e^{−x} inside
 /// σ(x), where the clamp changes σ by < 1e−38), relative error ≈ 2e−7 (Cephes `expf` polynomial).
 /// Written without `as` casts or branches so that it vectorises: n = round(y·log2 e) by the
 /// 1.5·2²³ magic constant, 2ⁿ by shifting the magic sum's low bits into the exponent field.
 #[inline(always)]
-fn exp_poly(y: f32) -> f32 {
+fn exp_poly<M: MulAdd>(y: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     const LN2_HI: f32 = 0.693_359_4;
     const LN2_LO: f32 = -2.121_944_4e-4;
     // 1.5·2²³ + 127: adding it rounds to an integer and leaves n + 127 in the low mantissa bits.
     const MAGIC: f32 = 12_582_912.0 + 127.0;
     let y = y.clamp(-87.3, 88.3);
-    let t = y * LOG2E + MAGIC;
+    let t = M::mul_add(y, LOG2E, MAGIC);
     let n = t - MAGIC;
-    let r = y - n * LN2_HI - n * LN2_LO;
+    let r = M::mul_add(-n, LN2_LO, M::mul_add(-n, LN2_HI, y));
     let mut p = 1.987_569_2e-4f32;
-    p = p * r + 1.398_2e-3;
-    p = p * r + 8.333_452e-3;
-    p = p * r + 4.166_579_6e-2;
-    p = p * r + 0.166_666_65;
-    p = p * r + 0.5;
-    let er = p * r * r + r + 1.0;
+    p = M::mul_add(p, r, 1.398_2e-3);
+    p = M::mul_add(p, r, 8.333_452e-3);
+    p = M::mul_add(p, r, 4.166_579_6e-2);
+    p = M::mul_add(p, r, 0.166_666_65);
+    p = M::mul_add(p, r, 0.5);
+    let er = M::mul_add(p * r, r, r) + 1.0;
     // (n + 127) sits in bits 0..22 of t; shifting by 23 drops the magic's own exponent bits.
     er * f32::from_bits(t.to_bits() << 23)
 }
 
 /// σ(v) = 1/(1 + e^{−v}).
 #[inline(always)]
-fn sigmoid(v: f32) -> f32 {
-    1.0 / (1.0 + exp_poly(-v))
+fn sigmoid<M: MulAdd>(v: f32) -> f32 {
+    1.0 / (1.0 + exp_poly::<M>(-v))
 }
 
-/// SiLU(v) = v·σ(v).
+/// SiLU(v) = v·σ(v) = v/(1 + e^{−v}) (one division).
 #[inline(always)]
-pub fn silu(v: f32) -> f32 {
-    v * sigmoid(v)
+fn silu_with<M: MulAdd>(v: f32) -> f32 {
+    v / (1.0 + exp_poly::<M>(-v))
 }
 
 /// d SiLU / dv = σ(v)·(1 + v·(1 − σ(v))).
 #[inline(always)]
-pub fn silu_grad(v: f32) -> f32 {
-    let s = sigmoid(v);
-    s * (1.0 + v * (1.0 - s))
+fn silu_grad_with<M: MulAdd>(v: f32) -> f32 {
+    let s = sigmoid::<M>(v);
+    s * M::mul_add(v, 1.0 - s, 1.0)
 }
 
 /// Mish(v) = v·tanh(softplus(v)) with one exp: for e = eᵛ and n = e(e + 2),
 /// tanh(ln(1 + e)) = n/(n + 2). Above v = 20 Mish(v) = v to f32 precision (and e² would overflow).
 #[inline(always)]
-pub fn mish(v: f32) -> f32 {
-    let e = exp_poly(v.min(20.0));
+fn mish_with<M: MulAdd>(v: f32) -> f32 {
+    let e = exp_poly::<M>(v.min(20.0));
     let n = e * (e + 2.0);
     let m = v * n / (n + 2.0);
     if v > 20.0 { v } else { m }
@@ -68,18 +97,43 @@ pub fn mish(v: f32) -> f32 {
 
 /// d Mish / dv = tanh(sp) + v·(1 − tanh²(sp))·σ(v), sp = softplus(v).
 #[inline(always)]
-pub fn mish_grad(v: f32) -> f32 {
-    let e = exp_poly(v.min(20.0));
+fn mish_grad_with<M: MulAdd>(v: f32) -> f32 {
+    let e = exp_poly::<M>(v.min(20.0));
     let n = e * (e + 2.0);
     let w = n / (n + 2.0);
-    let g = w + v * (1.0 - w * w) * (e / (1.0 + e));
+    let g = M::mul_add(v * (1.0 - w * w), e / (1.0 + e), w);
     if v > 20.0 { 1.0 } else { g }
+}
+
+/// SiLU(v) = v·σ(v) (scalar, [`Separate`] arithmetic; the vector kernels below use FMA where the
+/// CPU has it, so they may differ from this in the last bit).
+#[inline(always)]
+pub fn silu(v: f32) -> f32 {
+    silu_with::<Separate>(v)
+}
+
+/// d SiLU / dv (scalar, see [`silu`]).
+#[inline(always)]
+pub fn silu_grad(v: f32) -> f32 {
+    silu_grad_with::<Separate>(v)
+}
+
+/// Mish(v) (scalar, see [`silu`]).
+#[inline(always)]
+pub fn mish(v: f32) -> f32 {
+    mish_with::<Separate>(v)
+}
+
+/// d Mish / dv (scalar, see [`silu`]).
+#[inline(always)]
+pub fn mish_grad(v: f32) -> f32 {
+    mish_grad_with::<Separate>(v)
 }
 
 /// An elementwise nonlinearity with its derivative, monomorphised into the loops below.
 trait Act {
-    fn f(v: f32) -> f32;
-    fn grad(v: f32) -> f32;
+    fn f<M: MulAdd>(v: f32) -> f32;
+    fn grad<M: MulAdd>(v: f32) -> f32;
 }
 
 struct SiluAct;
@@ -87,120 +141,125 @@ struct MishAct;
 
 impl Act for SiluAct {
     #[inline(always)]
-    fn f(v: f32) -> f32 {
-        silu(v)
+    fn f<M: MulAdd>(v: f32) -> f32 {
+        silu_with::<M>(v)
     }
     #[inline(always)]
-    fn grad(v: f32) -> f32 {
-        silu_grad(v)
+    fn grad<M: MulAdd>(v: f32) -> f32 {
+        silu_grad_with::<M>(v)
     }
 }
 
 impl Act for MishAct {
     #[inline(always)]
-    fn f(v: f32) -> f32 {
-        mish(v)
+    fn f<M: MulAdd>(v: f32) -> f32 {
+        mish_with::<M>(v)
     }
     #[inline(always)]
-    fn grad(v: f32) -> f32 {
-        mish_grad(v)
+    fn grad<M: MulAdd>(v: f32) -> f32 {
+        mish_grad_with::<M>(v)
     }
 }
 
 /// Calls the generic kernel `$k` monomorphised for `$act`.
 macro_rules! by_act {
-    ($act:expr, $k:ident ($($arg:expr),*)) => {
+    ($act:expr, $m:ty, $k:ident ($($arg:expr),*)) => {
         match $act {
-            Activation::Silu => $k::<SiluAct>($($arg),*),
-            Activation::Mish => $k::<MishAct>($($arg),*),
+            Activation::Silu => $k::<SiluAct, $m>($($arg),*),
+            Activation::Mish => $k::<MishAct, $m>($($arg),*),
         }
     };
 }
 
 #[inline(always)]
-fn g_bias_act<A: Act>(buf: &mut [f32], bias: &[f32]) {
+fn g_bias_act<A: Act, M: MulAdd>(buf: &mut [f32], bias: &[f32]) {
     for row in buf.chunks_exact_mut(bias.len()) {
         for (v, b) in row.iter_mut().zip(bias) {
-            *v = A::f(*v + *b);
+            *v = A::f::<M>(*v + *b);
         }
     }
 }
 
 #[inline(always)]
-fn g_bias_act_split<A: Act>(pre: &mut [f32], bias: &[f32], act: &mut [f32]) {
+fn g_bias_act_split<A: Act, M: MulAdd>(pre: &mut [f32], bias: &[f32], act: &mut [f32]) {
     let c = bias.len();
     for (p, a) in pre.chunks_exact_mut(c).zip(act.chunks_exact_mut(c)) {
         for ((p, a), b) in p.iter_mut().zip(a.iter_mut()).zip(bias) {
             let v = *p + *b;
             *p = v;
-            *a = A::f(v);
+            *a = A::f::<M>(v);
         }
     }
 }
 
 #[inline(always)]
-fn g_residual_bias_act<A: Act>(pre: &mut [f32], resid: &[f32], bias: &[f32], act: &mut [f32]) {
+fn g_residual_bias_act<A: Act, M: MulAdd>(
+    pre: &mut [f32],
+    resid: &[f32],
+    bias: &[f32],
+    act: &mut [f32],
+) {
     let c = bias.len();
     let rows = pre.chunks_exact_mut(c).zip(resid.chunks_exact(c));
     for ((p, r), a) in rows.zip(act.chunks_exact_mut(c)) {
         for (((p, r), a), b) in p.iter_mut().zip(r).zip(a.iter_mut()).zip(bias) {
             let v = *p + *r + *b;
             *p = v;
-            *a = A::f(v);
+            *a = A::f::<M>(v);
         }
     }
 }
 
 #[inline(always)]
-fn g_mul_act_grad<A: Act>(pre: &[f32], grad: &mut [f32]) {
+fn g_mul_act_grad<A: Act, M: MulAdd>(pre: &[f32], grad: &mut [f32]) {
     for (g, p) in grad.iter_mut().zip(pre) {
-        *g *= A::grad(*p);
+        *g *= A::grad::<M>(*p);
     }
 }
 
 #[inline(always)]
-fn k_bias_act(buf: &mut [f32], bias: &[f32], act: Activation) {
-    by_act!(act, g_bias_act(buf, bias))
+fn k_bias_act<M: MulAdd>(buf: &mut [f32], bias: &[f32], act: Activation) {
+    by_act!(act, M, g_bias_act(buf, bias))
 }
 
 #[inline(always)]
-fn k_bias_act_split(pre: &mut [f32], bias: &[f32], out: &mut [f32], act: Activation) {
-    by_act!(act, g_bias_act_split(pre, bias, out))
+fn k_bias_act_split<M: MulAdd>(pre: &mut [f32], bias: &[f32], out: &mut [f32], act: Activation) {
+    by_act!(act, M, g_bias_act_split(pre, bias, out))
 }
 
 #[inline(always)]
-fn k_residual_bias_act(
+fn k_residual_bias_act<M: MulAdd>(
     pre: &mut [f32],
     resid: &[f32],
     bias: &[f32],
     out: &mut [f32],
     act: Activation,
 ) {
-    by_act!(act, g_residual_bias_act(pre, resid, bias, out))
+    by_act!(act, M, g_residual_bias_act(pre, resid, bias, out))
 }
 
 #[inline(always)]
-fn k_mul_act_grad(pre: &[f32], grad: &mut [f32], act: Activation) {
-    by_act!(act, g_mul_act_grad(pre, grad))
+fn k_mul_act_grad<M: MulAdd>(pre: &[f32], grad: &mut [f32], act: Activation) {
+    by_act!(act, M, g_mul_act_grad(pre, grad))
 }
 
 #[inline(always)]
-fn k_bias_silu(buf: &mut [f32], bias: &[f32]) {
+fn k_bias_silu<M: MulAdd>(buf: &mut [f32], bias: &[f32]) {
     for row in buf.chunks_exact_mut(bias.len()) {
         for (v, b) in row.iter_mut().zip(bias) {
-            *v = silu(*v + *b);
+            *v = silu_with::<M>(*v + *b);
         }
     }
 }
 
 #[inline(always)]
-fn k_bias_silu_split(pre: &mut [f32], bias: &[f32], act: &mut [f32]) {
+fn k_bias_silu_split<M: MulAdd>(pre: &mut [f32], bias: &[f32], act: &mut [f32]) {
     let c = bias.len();
     for (p, a) in pre.chunks_exact_mut(c).zip(act.chunks_exact_mut(c)) {
         for ((p, a), b) in p.iter_mut().zip(a.iter_mut()).zip(bias) {
             let v = *p + *b;
             *p = v;
-            *a = silu(v);
+            *a = silu_with::<M>(v);
         }
     }
 }
@@ -215,28 +274,28 @@ fn k_add_bias(buf: &mut [f32], bias: &[f32]) {
 }
 
 #[inline(always)]
-fn k_mul_silu_grad(pre: &[f32], grad: &mut [f32]) {
+fn k_mul_silu_grad<M: MulAdd>(pre: &[f32], grad: &mut [f32]) {
     for (g, p) in grad.iter_mut().zip(pre) {
-        *g *= silu_grad(*p);
+        *g *= silu_grad_with::<M>(*p);
     }
 }
 
 #[inline(always)]
-fn k_silu(pre: &[f32], act: &mut [f32]) {
+fn k_silu<M: MulAdd>(pre: &[f32], act: &mut [f32]) {
     for (a, p) in act.iter_mut().zip(pre) {
-        *a = silu(*p);
+        *a = silu_with::<M>(*p);
     }
 }
 
 #[inline(always)]
-fn k_residual_bias_silu(pre: &mut [f32], resid: &[f32], bias: &[f32], act: &mut [f32]) {
+fn k_residual_bias_silu<M: MulAdd>(pre: &mut [f32], resid: &[f32], bias: &[f32], act: &mut [f32]) {
     let c = bias.len();
     let rows = pre.chunks_exact_mut(c).zip(resid.chunks_exact(c));
     for ((p, r), a) in rows.zip(act.chunks_exact_mut(c)) {
         for (((p, r), a), b) in p.iter_mut().zip(r).zip(a.iter_mut()).zip(bias) {
             let v = *p + *r + *b;
             *p = v;
-            *a = silu(v);
+            *a = silu_with::<M>(v);
         }
     }
 }
@@ -280,18 +339,25 @@ fn k_adamw_ema(
     }
 }
 
-/// Defines a public dispatcher `$name` over the generic body `$body`, compiled for AVX-512F,
-/// AVX2+FMA and the baseline.
+/// Defines a public dispatcher `$name` over the generic body `$body`, compiled for AVX-512F and
+/// AVX2+FMA (with [`Fused`] multiply-adds) and for the baseline (with [`Separate`] ones).
 macro_rules! dispatch {
     ($(#[$doc:meta])* $name:ident => $body:ident ($($arg:ident : $ty:ty),*)) => {
+        dispatch!(@emit $(#[$doc])* $name => [$body::<Fused>, $body::<Separate>] ($($arg: $ty),*));
+    };
+    // A body without multiply-adds to choose (not generic over `MulAdd`).
+    ($(#[$doc:meta])* plain $name:ident => $body:ident ($($arg:ident : $ty:ty),*)) => {
+        dispatch!(@emit $(#[$doc])* $name => [$body, $body] ($($arg: $ty),*));
+    };
+    (@emit $(#[$doc:meta])* $name:ident => [$fused:path, $separate:path] ($($arg:ident : $ty:ty),*)) => {
         $(#[$doc])*
         pub fn $name($($arg: $ty),*) {
             #[cfg(target_arch = "x86_64")]
             {
                 #[target_feature(enable = "avx512f")]
-                unsafe fn avx512($($arg: $ty),*) { $body($($arg),*) }
+                unsafe fn avx512($($arg: $ty),*) { $fused($($arg),*) }
                 #[target_feature(enable = "avx2,fma")]
-                unsafe fn avx2($($arg: $ty),*) { $body($($arg),*) }
+                unsafe fn avx2($($arg: $ty),*) { $fused($($arg),*) }
                 if std::is_x86_feature_detected!("avx512f") {
                     // SAFETY: the CPU supports AVX-512F (checked just above).
                     return unsafe { avx512($($arg),*) };
@@ -301,7 +367,7 @@ macro_rules! dispatch {
                     return unsafe { avx2($($arg),*) };
                 }
             }
-            $body($($arg),*)
+            $separate($($arg),*)
         }
     };
 }
@@ -316,7 +382,7 @@ dispatch!(
 );
 dispatch!(
     /// `buf[r, c] += bias[c]`.
-    add_bias => k_add_bias(buf: &mut [f32], bias: &[f32])
+    plain add_bias => k_add_bias(buf: &mut [f32], bias: &[f32])
 );
 dispatch!(
     /// `grad[i] *= SiLU'(pre[i])` (backprop through the activation).
@@ -334,7 +400,7 @@ dispatch!(
 dispatch!(
     /// One AdamW step of parameters `p` with gradient `g` and moments `m`, `v` (PyTorch AdamW:
     /// p ← p·decay − lr·m̂/(√v̂ + ε)), followed by the EMA update of `e` towards the new `p`.
-    adamw_ema => k_adamw_ema(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], e: &mut [f32], k: &AdamCoeffs)
+    plain adamw_ema => k_adamw_ema(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], e: &mut [f32], k: &AdamCoeffs)
 );
 
 dispatch!(
@@ -355,24 +421,24 @@ dispatch!(
 );
 
 #[inline(always)]
-fn k_affine_mish(x: &[f32], a: &[f32], s: &[f32], pre: &mut [f32], out: &mut [f32]) {
+fn k_affine_mish<M: MulAdd>(x: &[f32], a: &[f32], s: &[f32], pre: &mut [f32], out: &mut [f32]) {
     let c = a.len();
     let rows = x.chunks_exact(c).zip(pre.chunks_exact_mut(c));
     for ((x, p), o) in rows.zip(out.chunks_exact_mut(c)) {
         for ((((x, p), o), a), s) in x.iter().zip(p.iter_mut()).zip(o.iter_mut()).zip(a).zip(s) {
             let v = *a * *x + *s;
             *p = v;
-            *o = mish(v);
+            *o = mish_with::<M>(v);
         }
     }
 }
 
 #[inline(always)]
-fn k_affine_mish_out(x: &[f32], a: &[f32], s: &[f32], out: &mut [f32]) {
+fn k_affine_mish_out<M: MulAdd>(x: &[f32], a: &[f32], s: &[f32], out: &mut [f32]) {
     let c = a.len();
     for (x, o) in x.chunks_exact(c).zip(out.chunks_exact_mut(c)) {
         for (((x, o), a), s) in x.iter().zip(o.iter_mut()).zip(a).zip(s) {
-            *o = mish(*a * *x + *s);
+            *o = mish_with::<M>(*a * *x + *s);
         }
     }
 }
@@ -417,8 +483,10 @@ mod tests {
         let mut worst = 0.0f64;
         let mut y = -87.0f32;
         while y < 88.0 {
-            let rel = ((exp_poly(y) as f64) - (y as f64).exp()).abs() / (y as f64).exp();
-            worst = worst.max(rel);
+            for got in [exp_poly::<Separate>(y), exp_poly::<Fused>(y)] {
+                let rel = ((got as f64) - (y as f64).exp()).abs() / (y as f64).exp();
+                worst = worst.max(rel);
+            }
             y += 0.0137;
         }
         assert!(worst < 5e-7, "worst relative error {worst}");

@@ -69,7 +69,7 @@ fn resumed_run_is_bit_identical_to_an_uninterrupted_one() {
         checkpoint_every: 7,
         resume: true,
         stop_after: stop,
-        selector: None,
+        ..RunOptions::default()
     };
     let (_, paused) = train_planner(&c, &data, opts(Some(33))).expect("first session");
     assert_eq!(paused.paused_at, Some(33));
@@ -168,4 +168,101 @@ fn selector_returns_the_best_scoring_snapshot_and_the_net_learns() {
     let first = report.val_history[0].1;
     let best = report.best_val_loss.expect("validation ran");
     assert!(best < 0.5 * first.max(0.5), "val loss {first} → {best}");
+}
+
+#[test]
+fn fine_tuning_starts_from_another_runs_weights_and_inpaint_noise_acts() {
+    let data = two_mode_data(200);
+    let dir = std::env::temp_dir().join(format!("jm2d-finetune-{}", std::process::id()));
+    let ckpt = dir.join("base.ckpt");
+    let _ = std::fs::remove_file(&ckpt);
+    // A short EMA, so that 200 steps leave EMA weights well away from the initialisation.
+    let base = TrainConfig {
+        ema_decay: 0.9,
+        ..config(200)
+    };
+    let (_, r0) = train_planner(
+        &base,
+        &data,
+        RunOptions {
+            checkpoint: Some(ckpt.clone()),
+            resume: true,
+            ..RunOptions::default()
+        },
+    )
+    .expect("base run");
+    let base_val = r0.val_history.last().expect("evaluated").1;
+    // Other settings (a learning rate too small to move the weights): the first validation loss
+    // is the base run's EMA's, far below a fresh start's.
+    let tune = TrainConfig {
+        steps: 1,
+        eval_every: 1,
+        lr: 1e-12,
+        min_lr: 0.0,
+        warmup_steps: 0,
+        ..base.clone()
+    };
+    let (_, tuned) = train_planner(
+        &tune,
+        &data,
+        RunOptions {
+            init_from: Some(ckpt.clone()),
+            ..RunOptions::default()
+        },
+    )
+    .expect("fine-tune");
+    let (_, fresh) = train_planner(&tune, &data, RunOptions::default()).expect("fresh");
+    let (t, f) = (tuned.val_history[0].1, fresh.val_history[0].1);
+    assert!(
+        (t - base_val).abs() <= 0.02 * base_val,
+        "{t} vs base {base_val}"
+    );
+    assert!(f > 2.0 * t, "fresh {f} vs tuned {t}");
+    // Another architecture cannot start from these weights.
+    let wider = TrainConfig {
+        unet: UnetShape {
+            down_dims: vec![8, 32],
+            ..base.unet.clone()
+        },
+        ..tune.clone()
+    };
+    match train_planner(
+        &wider,
+        &data,
+        RunOptions {
+            init_from: Some(ckpt.clone()),
+            ..RunOptions::default()
+        },
+    ) {
+        Err(TrainError::Checkpoint { reason, .. }) => {
+            assert!(reason.contains("do not fit"), "{reason}")
+        }
+        other => panic!(
+            "expected a checkpoint error, got {:?}",
+            other.map(|(_, r)| r)
+        ),
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+
+    // Noise on the inpainted coordinates changes what is learned; without inpainting it is refused.
+    let inpainted = TrainConfig {
+        steps: 20,
+        inpaint: vec![0, 1],
+        ..base.clone()
+    };
+    let (clean, _) = train_planner(&inpainted, &data, RunOptions::default()).expect("clean");
+    let noisy_cfg = TrainConfig {
+        inpaint_noise: 0.1,
+        ..inpainted.clone()
+    };
+    let (noisy, _) = train_planner(&noisy_cfg, &data, RunOptions::default()).expect("noisy");
+    assert_ne!(params(&clean), params(&noisy));
+    let refused = TrainConfig {
+        inpaint_noise: 0.1,
+        ..base
+    };
+    match train_planner(&refused, &data, RunOptions::default()) {
+        Err(TrainError::Config { field, .. }) => assert_eq!(field, "inpaint_noise"),
+        other => panic!("expected a config error, got {:?}", other.map(|(_, r)| r)),
+    }
 }

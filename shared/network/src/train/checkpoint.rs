@@ -102,6 +102,43 @@ pub fn save(
     std::fs::rename(&tmp, path).map_err(|e| err(path, e))
 }
 
+/// The weights of a checkpoint written by [`save`] by any configuration (to fine-tune from):
+/// `params` and `ema`; the optimiser moments are not read.
+#[derive(Debug)]
+pub struct Weights {
+    pub params: Vec<f32>,
+    pub ema: Vec<f32>,
+}
+
+/// Reads the weights of a checkpoint whatever configuration wrote it (shapes are the caller's to
+/// check).
+pub fn load_weights(path: &Path) -> Result<Weights, TrainError> {
+    let bytes = std::fs::read(path).map_err(|e| err(path, e))?;
+    let (_, header) = SafeTensors::read_metadata(&bytes).map_err(|e| err(path, e))?;
+    let st = SafeTensors::deserialize(&bytes).map_err(|e| err(path, e))?;
+    let md = header.metadata().clone().unwrap_or_default();
+    if md.get("format").map(String::as_str) != Some(FORMAT_NAME) {
+        return Err(err(path, format!("not a {FORMAT_NAME} file")));
+    }
+    Ok(Weights {
+        params: read_f32(path, &st, "params")?,
+        ema: read_f32(path, &st, "ema")?,
+    })
+}
+
+fn read_f32(path: &Path, st: &SafeTensors<'_>, name: &str) -> Result<Vec<f32>, TrainError> {
+    let v = st
+        .tensor(name)
+        .map_err(|_| err(path, format!("lacks tensor `{name}`")))?;
+    if v.dtype() != Dtype::F32 {
+        return Err(err(path, format!("tensor `{name}` is not F32")));
+    }
+    Ok(v.data()
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect())
+}
+
 /// Reads a checkpoint written by [`save`] for the same configuration.
 pub fn load(path: &Path, config: &TrainConfig) -> Result<(RunState, Tensors), TrainError> {
     let bytes = std::fs::read(path).map_err(|e| err(path, e))?;
@@ -120,18 +157,7 @@ pub fn load(path: &Path, config: &TrainConfig) -> Result<(RunState, Tensors), Tr
     }
     let state: RunState = serde_json::from_str(md.get("state").map(String::as_str).unwrap_or(""))
         .map_err(|e| err(path, format!("metadata `state`: {e}")))?;
-    let read = |name: &str| -> Result<Vec<f32>, TrainError> {
-        let v = st
-            .tensor(name)
-            .map_err(|_| err(path, format!("lacks tensor `{name}`")))?;
-        if v.dtype() != Dtype::F32 {
-            return Err(err(path, format!("tensor `{name}` is not F32")));
-        }
-        Ok(v.data()
-            .chunks_exact(4)
-            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-            .collect())
-    };
+    let read = |name: &str| read_f32(path, &st, name);
     let t = Tensors {
         params: read("params")?,
         ema: read("ema")?,

@@ -58,6 +58,14 @@ pub struct TrainConfig {
     /// x coordinates conditioned by inpainting (Diffuser style): in the noisy input they are
     /// replaced by their clean values, and they are excluded from the loss.
     pub inpaint: Vec<usize>,
+    /// Std of Gaussian noise (normalised units) added to the inpainted coordinates in the
+    /// network's input during training only; sampling still inpaints the clean values. The
+    /// network then learns the plans of every demonstrated state within ~this distance of the
+    /// given one (noise-augmented conditioning), a broader conditional than the demonstrations'
+    /// exact one. 0 (the default, Diffuser's and the release's) inpaints them clean. Omitted
+    /// from the serialised config when 0 so older checkpoints keep resuming.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub inpaint_noise: f64,
     /// Extra loss weights on chosen coordinates (Diffuser's `action_weight`: 10 on a_0); every
     /// other free coordinate weighs 1. The loss stays a mean over rows × free coordinates, so
     /// without entries it is the plain masked MSE. Omitted from the serialised config when empty
@@ -69,6 +77,10 @@ pub struct TrainConfig {
     pub normalize: bool,
     /// Show an indicatif progress bar (stderr).
     pub progress: bool,
+}
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
 }
 
 /// A loss weight on some x coordinates (TOML: `[[loss_weights]] coords = [4, 5]  weight = 10.0`).
@@ -143,6 +155,7 @@ impl Default for TrainConfig {
             patience: 0,
             seed: 0,
             inpaint: Vec::new(),
+            inpaint_noise: 0.0,
             loss_weights: Vec::new(),
             normalize: true,
             progress: true,
@@ -219,6 +232,14 @@ impl TrainConfig {
         unit("adam_eps", self.adam_eps, 0.0, 1.0, true, false)?;
         unit("ema_decay", self.ema_decay, 0.0, 1.0, false, true)?;
         unit("val_fraction", self.val_fraction, 0.0, 0.5, false, false)?;
+        unit("inpaint_noise", self.inpaint_noise, 0.0, 1.0, false, false)?;
+        if self.inpaint_noise > 0.0 && self.inpaint.is_empty() {
+            return bad(
+                "inpaint_noise",
+                self.inpaint_noise.to_string(),
+                "needs inpainted coordinates (`inpaint`) to act on",
+            );
+        }
         let mut seen = vec![false; x_dim];
         for &d in &self.inpaint {
             if d >= x_dim {

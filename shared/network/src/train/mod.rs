@@ -100,6 +100,10 @@ pub struct RunOptions<'a> {
     pub resume: bool,
     /// End this session once this many steps in total have run (a run spread over sessions).
     pub stop_after: Option<usize>,
+    /// Fine-tuning: start from the weights (and EMA weights) of this checkpoint, written by a run
+    /// of the same architecture but possibly other settings, with a fresh optimiser at step 0.
+    /// Ignored when `resume` continues this run's own checkpoint.
+    pub init_from: Option<PathBuf>,
     pub selector: Option<Selector<'a>>,
 }
 
@@ -214,6 +218,8 @@ struct BatchBuilder<'a> {
     sqrt_ab: &'a [f32],
     sqrt_1mab: &'a [f32],
     inpaint: &'a [usize],
+    /// Std of the noise on the inpainted coordinates (0: clean; validation rows always clean).
+    inpaint_noise: f32,
 }
 
 impl BatchBuilder<'_> {
@@ -236,6 +242,10 @@ impl BatchBuilder<'_> {
         }
         for &d in self.inpaint {
             xt[d] = x0[d];
+            if self.inpaint_noise > 0.0 {
+                let e: f32 = rng.sample(StandardNormal);
+                xt[d] += self.inpaint_noise * e;
+            }
         }
         cond.copy_from_slice(&self.cond[i * cd..(i + 1) * cd]);
     }
@@ -406,7 +416,7 @@ fn run<N: TrainNet>(
         .map(|t| (1.0 - schedule.alpha_bar(t)).sqrt() as f32)
         .collect();
     let loss_weights = coordinate_weights(config, xd);
-    let builder = |x, cond| BatchBuilder {
+    let builder = |x, cond, inpaint_noise| BatchBuilder {
         x_dim: xd,
         cond_dim: cd,
         x,
@@ -414,9 +424,11 @@ fn run<N: TrainNet>(
         sqrt_ab: &sqrt_ab,
         sqrt_1mab: &sqrt_1mab,
         inpaint: &config.inpaint,
+        inpaint_noise,
     };
-    let train_b = builder(&xt, &ct);
-    let val_b = builder(&xv, &cv);
+    let train_b = builder(&xt, &ct, config.inpaint_noise as f32);
+    // Validation measures the network as it samples: with the conditioning clean.
+    let val_b = builder(&xv, &cv, 0.0);
 
     let params = net.init(&mut rng);
     let bs = config.batch_size;
@@ -474,6 +486,19 @@ fn run<N: TrainNet>(
         run.report.resumed_from = Some(start_step);
         run.report.paused_at = None;
         tracing::info!(step = start_step, path = %path.display(), "resuming training");
+    } else if let Some(path) = &opts.init_from {
+        let t = checkpoint::load_weights(path)?;
+        let ok = run.params.set_flat(&t.params)
+            && run.ema.set_flat(&t.ema)
+            && run.best_val.set_flat(&t.ema)
+            && run.best_score.set_flat(&t.ema);
+        if !ok {
+            return Err(TrainError::Checkpoint {
+                path: path.clone(),
+                reason: "its weights do not fit this architecture (fine-tuning keeps the network's shape)".into(),
+            });
+        }
+        tracing::info!(path = %path.display(), "fine-tuning from the checkpoint's weights");
     }
 
     // Fixed validation noise: one (τ, ε) per validation row, drawn once, so that evaluations

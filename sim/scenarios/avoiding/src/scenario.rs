@@ -152,6 +152,29 @@ impl Scenario {
     pub fn violated(&self, p: [f64; 2]) -> bool {
         self.constraints.iter().any(|c| c.violated(p))
     }
+
+    /// Whether no point of `path` (current xy, m) violates a constraint: the path would be safe here.
+    pub fn admits(&self, path: &[[f64; 2]]) -> bool {
+        path.iter().all(|p| !self.violated(*p))
+    }
+}
+
+/// For each Table 2 scenario (table order), the share of `total` rollouts whose path is among
+/// `paths` and admitted there ([`Scenario::admits`]): how much of a path distribution an exact
+/// reweighting could keep per scenario. `paths` are the rollouts that count (e.g. the successful
+/// ones); `total` ≥ `paths.len()` is the denominator (0 gives shares of 0).
+pub fn admitted_shares(
+    paths: &[&[[f64; 2]]],
+    total: usize,
+) -> Result<Vec<(String, f64)>, ScenarioError> {
+    BUILTIN
+        .iter()
+        .map(|name| {
+            let s = Scenario::builtin(name)?;
+            let kept = paths.iter().filter(|p| s.admits(p)).count();
+            Ok((name.to_string(), kept as f64 / total.max(1) as f64))
+        })
+        .collect()
 }
 
 #[cfg(test)]
@@ -171,6 +194,21 @@ mod tests {
             assert_eq!(s.name, name);
             assert!(!s.constraints.is_empty());
         }
+    }
+
+    #[test]
+    fn both_admits_a_path_round_its_disc_and_not_one_through_it() {
+        let both = Scenario::builtin("both").expect("shipped");
+        let line =
+            |x: f64| -> Vec<[f64; 2]> { (0..60).map(|i| [x, -0.28 + 0.01 * i as f64]).collect() };
+        // The disc (0.5, −0.09) r 0.08 blocks x = 0.5; x = 0.40 clears it and stays inside
+        // both half-planes up to y = 0.31.
+        assert!(!both.admits(&line(0.5)));
+        assert!(both.admits(&line(0.40)));
+        let (through, round) = (line(0.5), line(0.40));
+        let shares = admitted_shares(&[&through, &round], 2).expect("shipped");
+        let both_share = shares.iter().find(|(n, _)| n == "both").expect("in table");
+        assert!((both_share.1 - 0.5).abs() < 1e-12);
     }
 
     #[test]

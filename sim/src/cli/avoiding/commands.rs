@@ -6,14 +6,16 @@ use anyhow::Context;
 use jm2d_avoiding::env::{self};
 use jm2d_avoiding::methods::{Method, MethodSettings};
 use jm2d_avoiding::modes::{Mode, N_MODES};
-use jm2d_avoiding::scenario::Scenario;
+use jm2d_avoiding::scenario::{Scenario, admitted_shares};
 use jm2d_shared::CleanEstimator;
 use serde_json::json;
 
 use super::grid::{Cell, run_grid};
 use super::planner::{LoadedPlanner, load_planner};
 use super::plot::plot_cells;
-use super::report::{VariantKey, eval_config, extras_json, print_table, result_rows};
+use super::report::{
+    VariantKey, admitted_json, admitted_line, eval_config, extras_json, print_table, result_rows,
+};
 use super::setup::{EvalArgs, Protocol, Trials, load_scenarios, load_settings, protocol};
 use crate::cli::report::{MeanStd, Table};
 
@@ -230,12 +232,23 @@ pub(super) fn modes_cmd(a: &EvalArgs) -> anyhow::Result<()> {
     let mut ids: Vec<usize> = modes.iter().map(|m| m.id()).collect();
     ids.sort_unstable();
     ids.dedup();
+    // Successful rollouts a Table 2 scenario admits, over all rollouts: the most an exact
+    // reweighting of this planner's own plans could keep there (compare `avoiding demos`).
+    let successful: Vec<&[[f64; 2]]> = cells[0]
+        .episodes
+        .iter()
+        .flatten()
+        .filter(|e| e.termination == env::Termination::Success)
+        .map(|e| e.path.as_slice())
+        .collect();
+    let admitted = admitted_shares(&successful, s.episodes)?;
     let wall = started.elapsed().as_secs_f64();
     if a.json {
         println!(
             "{}",
             json!({"success": s.success, "collisions": s.collisions, "episodes": s.episodes,
                 "mode_entropy": s.mode_entropy, "modes_seen": ids.len(),
+                "admitted": admitted_json(&admitted),
                 "config": eval_config(a, &planner, &settings, trials,
                     extras_json(&cells, "method"), &png), "wall_s": wall})
         );
@@ -248,6 +261,7 @@ pub(super) fn modes_cmd(a: &EvalArgs) -> anyhow::Result<()> {
             s.mode_entropy,
             ids.len()
         );
+        println!("{}", admitted_line(&admitted));
         println!(
             "planner {}; wall {wall:.1} s; figure {}",
             planner.label,

@@ -9,11 +9,12 @@ use jm2d_avoiding::expert::{Demo, PassDensity, demonstrations_with};
 use jm2d_avoiding::kde::demo_windows;
 use jm2d_avoiding::modes::{Mode, N_MODES, mode_entropy};
 use jm2d_avoiding::plan::X_DIM;
-use jm2d_avoiding::scenario::Scenario;
+use jm2d_avoiding::scenario::{Scenario, admitted_shares};
 use rand::SeedableRng;
 use serde_json::json;
 
 use super::plot::{PanelData, draw_panels};
+use super::report::{admitted_json, admitted_line};
 
 /// Options of the demonstrations.
 #[derive(Debug, Args, Clone)]
@@ -102,13 +103,15 @@ pub(super) fn demos_cmd(a: &DemoArgs) -> anyhow::Result<()> {
         1,
     )?;
     let entropy = mode_entropy(&modes);
+    let paths_ref: Vec<&[[f64; 2]]> = demos.iter().map(|d| d.path.as_slice()).collect();
+    let admitted = admitted_shares(&paths_ref, demos.len())?;
     if a.json {
         println!(
             "{}",
             json!({"demos": demos.len(), "windows": windows, "modes_covered": covered,
                 "mode_entropy": entropy, "steps_min": lens.iter().min(), "steps_max": lens.iter().max(),
                 "max_abs_dx": max_dx, "max_dy": max_dy, "in_bounds": in_bounds,
-                "collision_free": collision_free, "png": png})
+                "collision_free": collision_free, "admitted": admitted_json(&admitted), "png": png})
         );
     } else {
         println!("demonstrations      {}", demos.len());
@@ -126,6 +129,7 @@ pub(super) fn demos_cmd(a: &DemoArgs) -> anyhow::Result<()> {
         );
         println!("in bounds           {in_bounds}");
         println!("collision-free      {collision_free}");
+        println!("{}", admitted_line(&admitted));
         println!("figure              {}", png.display());
     }
     Ok(())

@@ -41,6 +41,27 @@ pub(super) struct ResultRow<'a> {
     plan_ms: f64,
 }
 
+/// The `admitted` JSON object: scenario name → share of rollouts it admits.
+pub(super) fn admitted_json(shares: &[(String, f64)]) -> serde_json::Value {
+    shares
+        .iter()
+        .map(|(name, share)| (name.clone(), json!(share)))
+        .collect::<serde_json::Map<_, _>>()
+        .into()
+}
+
+/// One line: the share of rollouts each Table 2 scenario admits.
+pub(super) fn admitted_line(shares: &[(String, f64)]) -> String {
+    let cells: Vec<String> = shares
+        .iter()
+        .map(|(name, share)| format!("{name} {share:.3}"))
+        .collect();
+    format!(
+        "admitted by the Table 2 scenarios (share of rollouts safe there): {}",
+        cells.join(", ")
+    )
+}
+
 pub(super) fn result_rows(cells: &[Cell], key: VariantKey) -> Vec<ResultRow<'_>> {
     cells
         .iter()

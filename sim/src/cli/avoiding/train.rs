@@ -65,6 +65,17 @@ pub struct TrainArgs {
     /// keep the best validation loss).
     #[arg(long, default_value_t = 5000)]
     pub(super) select_every: usize,
+    /// Fine-tune: start from the weights of this training checkpoint (same architecture, any
+    /// settings) with a fresh optimiser; e.g. the shipped planner's run with `--inpaint-noise`.
+    #[arg(long)]
+    pub(super) init_from: Option<PathBuf>,
+    /// Std (normalised units) of training-time noise on the inpainted state s_0 in the network's
+    /// input (noise-augmented conditioning; sampling inpaints s_0 clean); default: the config's, 0.
+    #[arg(long)]
+    pub(super) inpaint_noise: Option<f64>,
+    /// Peak learning rate (default: the config's; lower it to fine-tune).
+    #[arg(long)]
+    pub(super) lr: Option<f64>,
     /// Episodes of each selection check.
     #[arg(long, default_value_t = 24)]
     pub(super) select_episodes: usize,
@@ -137,6 +148,13 @@ pub fn train(a: &TrainArgs) -> anyhow::Result<()> {
     }
     a.unet.apply(&mut config, H);
     config.inpaint = COND_COORDS.to_vec();
+    if let Some(v) = a.inpaint_noise {
+        config.inpaint_noise = v;
+    }
+    if let Some(lr) = a.lr {
+        config.lr = lr;
+        config.min_lr = config.min_lr.min(lr);
+    }
     config.seed = a.demos.seed;
     let data = Dataset::new(rows, X_DIM, Vec::new(), 0)?;
     tracing::info!(
@@ -156,6 +174,7 @@ pub fn train(a: &TrainArgs) -> anyhow::Result<()> {
         checkpoint_every: a.checkpoint_every,
         resume: a.checkpoint.is_some(),
         stop_after: a.stop_after,
+        init_from: a.init_from.clone(),
         selector,
     };
     let (model, report) = train_planner(&config, &data, opts)?;
@@ -176,7 +195,7 @@ pub fn train(a: &TrainArgs) -> anyhow::Result<()> {
         std::fs::create_dir_all(dir)?;
     }
     let meta = json!({"scenario": "avoiding", "paused_at": report.paused_at, "demos": demos.len(), "per_mode": a.demos.per_mode, "passes": jm2d_avoiding::expert::PassDensity::from(a.demos.passes),
-        "expert_seed": a.demos.seed, "windows": n, "config": config, "report": report,
+        "expert_seed": a.demos.seed, "windows": n, "init_from": a.init_from, "config": config, "report": report,
         "selection": {"every": a.select_every, "episodes": a.select_episodes,
                       "score": "success + 0.25 × D3IL mode entropy, unconstrained, planner alone"}});
     model.save(&a.model, Some(&meta))?;
