@@ -213,6 +213,30 @@ fn fine_tuning_starts_from_another_runs_weights_and_inpaint_noise_acts() {
     .expect("fine-tune");
     let (_, fresh) = train_planner(&tune, &data, RunOptions::default()).expect("fresh");
     let (t, f) = (tuned.val_history[0].1, fresh.val_history[0].1);
+    // The same from the base run's model file (its weights seed both the weights and the EMA).
+    let (base_model, _) = train_planner(
+        &base,
+        &data,
+        RunOptions {
+            checkpoint: Some(ckpt.clone()),
+            resume: true,
+            ..RunOptions::default()
+        },
+    )
+    .expect("base run, resumed at its end");
+    let model_file = dir.join("base.safetensors");
+    base_model.save(&model_file, None).expect("saves");
+    let (_, from_model) = train_planner(
+        &tune,
+        &data,
+        RunOptions {
+            init_from: Some(model_file.clone()),
+            ..RunOptions::default()
+        },
+    )
+    .expect("fine-tune from the model file");
+    let m = from_model.val_history[0].1;
+    assert!(f > 2.0 * m, "fresh {f} vs from the model file {m}");
     assert!(
         (t - base_val).abs() <= 0.02 * base_val,
         "{t} vs base {base_val}"

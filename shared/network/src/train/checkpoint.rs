@@ -110,6 +110,19 @@ pub struct Weights {
     pub ema: Vec<f32>,
 }
 
+/// Whether `path` is a file written by [`save`] (read from its metadata only).
+pub fn is_checkpoint(path: &Path) -> Result<bool, TrainError> {
+    let bytes = std::fs::read(path).map_err(|e| err(path, e))?;
+    Ok(match SafeTensors::read_metadata(&bytes) {
+        Ok((_, header)) => header
+            .metadata()
+            .as_ref()
+            .and_then(|m| m.get("format"))
+            .is_some_and(|f| f == FORMAT_NAME),
+        Err(_) => false,
+    })
+}
+
 /// Reads the weights of a checkpoint whatever configuration wrote it (shapes are the caller's to
 /// check).
 pub fn load_weights(path: &Path) -> Result<Weights, TrainError> {

@@ -100,9 +100,10 @@ pub struct RunOptions<'a> {
     pub resume: bool,
     /// End this session once this many steps in total have run (a run spread over sessions).
     pub stop_after: Option<usize>,
-    /// Fine-tuning: start from the weights (and EMA weights) of this checkpoint, written by a run
-    /// of the same architecture but possibly other settings, with a fresh optimiser at step 0.
-    /// Ignored when `resume` continues this run's own checkpoint.
+    /// Fine-tuning: start from the weights (and EMA weights) of this training checkpoint, or from
+    /// the weights of this U-Net model file, of the same architecture but possibly other settings
+    /// and data, with a fresh optimiser at step 0 (the normalisation is fitted to this run's data
+    /// as usual). Ignored when `resume` continues this run's own checkpoint.
     pub init_from: Option<PathBuf>,
     pub selector: Option<Selector<'a>>,
 }
@@ -205,6 +206,30 @@ pub fn train_planner(
             let arch = unet_architecture(config, data)?;
             run(&UnetNet::new(arch), config, data, schedule, opts)
         }
+    }
+}
+
+/// The starting weights of a fine-tuning run: a training checkpoint's params and EMA, or a U-Net
+/// model file's weights for both.
+fn init_weights(path: &std::path::Path) -> Result<checkpoint::Weights, TrainError> {
+    if checkpoint::is_checkpoint(path)? {
+        return checkpoint::load_weights(path);
+    }
+    let not_usable = |reason: String| TrainError::Checkpoint {
+        path: path.to_path_buf(),
+        reason,
+    };
+    match crate::planner::load_denoiser(path) {
+        Ok(PlannerNet::Unet(u)) => Ok(checkpoint::Weights {
+            params: u.params().to_vec(),
+            ema: u.params().to_vec(),
+        }),
+        Ok(PlannerNet::Mlp(_)) => Err(not_usable(
+            "an MLP model file cannot seed fine-tuning (its serving layout is not the trainer's); pass the run's training checkpoint".into(),
+        )),
+        Err(e) => Err(not_usable(format!(
+            "neither a training checkpoint nor a model file: {e}"
+        ))),
     }
 }
 
@@ -487,7 +512,7 @@ fn run<N: TrainNet>(
         run.report.paused_at = None;
         tracing::info!(step = start_step, path = %path.display(), "resuming training");
     } else if let Some(path) = &opts.init_from {
-        let t = checkpoint::load_weights(path)?;
+        let t = init_weights(path)?;
         let ok = run.params.set_flat(&t.params)
             && run.ema.set_flat(&t.ema)
             && run.best_val.set_flat(&t.ema)
@@ -498,7 +523,7 @@ fn run<N: TrainNet>(
                 reason: "its weights do not fit this architecture (fine-tuning keeps the network's shape)".into(),
             });
         }
-        tracing::info!(path = %path.display(), "fine-tuning from the checkpoint's weights");
+        tracing::info!(path = %path.display(), "fine-tuning from these weights");
     }
 
     // Fixed validation noise: one (τ, ε) per validation row, drawn once, so that evaluations

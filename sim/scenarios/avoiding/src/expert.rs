@@ -52,6 +52,63 @@ impl PassDensity {
     }
 }
 
+/// How the demonstrator approaches the first obstacle level.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ExpertStyle {
+    /// How each gap's pass-through x is drawn.
+    pub passes: PassDensity,
+    /// Share of level approaches (0..=1, drawn per level) decided late: the path heads for a
+    /// provisional pass-through x (drawn like the final one; in the same gap at the first level,
+    /// in any gap at later ones) and on the way turns towards the final one, as a human
+    /// demonstrator corrects course (see `late_knot`). Why: with only direct approaches the state the robot is in fixes its pass-through
+    /// x, so a planner offers no other continuation from there; late decisions make the data
+    /// show several continuations from one state. 0: every approach is direct (the shipped data).
+    pub late_share: f64,
+}
+
+impl Default for ExpertStyle {
+    fn default() -> Self {
+        Self {
+            passes: PassDensity::NearCentre,
+            late_share: 0.0,
+        }
+    }
+}
+
+/// Range of the height (m) at which a late first-level approach turns towards its final
+/// pass-through x (the start is at y = −0.28, the first band begins at −0.15).
+pub const LATE_SWITCH_Y: (f64, f64) = (-0.25, -0.20);
+
+/// The knot (y, x) where a late-deciding path turns: on the way from `prev` (the last knot: the
+/// start, or the previous level's band end) towards a provisional pass-through x of `level`, at a
+/// height drawn from [`LATE_SWITCH_Y`] (first level) or from the first half of the way up to the
+/// level's band (later levels). The provisional x lies in the same gap at the first level (the
+/// obstacle straight ahead leaves no room to change sides late) and in any gap of later levels.
+fn late_knot(
+    level: usize,
+    gap: usize,
+    density: PassDensity,
+    prev: (f64, f64),
+    rng: &mut impl Rng,
+) -> (f64, f64) {
+    let gaps = GAP_X[level];
+    let provisional_gap = if level == 0 {
+        gap
+    } else {
+        rng.random_range(0..gaps.len())
+    };
+    let provisional = density.pass_x(gaps[provisional_gap], rng.random_range(0.0..=1.0));
+    let (y0, x0) = prev;
+    let band = LEVEL_Y[level] - BAND;
+    let y_switch = if level == 0 {
+        rng.random_range(LATE_SWITCH_Y.0..=LATE_SWITCH_Y.1)
+    } else {
+        y0 + (band - y0) * rng.random_range(0.2..=0.5)
+    };
+    let t = (y_switch - y0) / (band - y0);
+    (y_switch, x0 + (provisional - x0) * smoothstep(t))
+}
+
 /// Half-height of the constant-x band around each level (m).
 pub const BAND: f64 = 0.05;
 /// Largest lateral step the expert takes (m), under MAX_DX = 0.012.
@@ -71,8 +128,9 @@ fn smoothstep(t: f64) -> f64 {
 /// The expert's reference path x(y) for one demonstration.
 #[derive(Debug, Clone)]
 pub struct ExpertPath {
-    /// Knots (y, x): x is constant between knots 2l+1 and 2l+2 (a band) and smoothstep-interpolated
-    /// otherwise.
+    /// Knots (y, x), y increasing: x is constant across each level's band (two knots with the
+    /// same x) and smoothstep-interpolated between consecutive knots otherwise (a late decision
+    /// adds one knot before the first band).
     knots: Vec<(f64, f64)>,
     pub speed: f64,
     pub mode: Mode,
@@ -86,9 +144,26 @@ impl ExpertPath {
 
     /// A path for `mode` with its pass-through x drawn with `density`.
     pub fn sample_with(mode: Mode, density: PassDensity, rng: &mut impl Rng) -> Self {
+        Self::sample_styled(
+            mode,
+            &ExpertStyle {
+                passes: density,
+                late_share: 0.0,
+            },
+            rng,
+        )
+    }
+
+    /// A path for `mode` in `style`. With `style.late_share` = 0 the draws (and so the
+    /// demonstrations of a seed) are those of [`Self::sample_with`].
+    pub fn sample_styled(mode: Mode, style: &ExpertStyle, rng: &mut impl Rng) -> Self {
+        let density = style.passes;
         let mut knots = vec![(env::START[1], env::START[0])];
         for (level, &g) in mode.0.iter().enumerate() {
             let x = density.pass_x(GAP_X[level][g], rng.random_range(0.0..=1.0));
+            if style.late_share > 0.0 && rng.random_bool(style.late_share) {
+                knots.push(late_knot(level, g, density, knots[knots.len() - 1], rng));
+            }
             knots.push((LEVEL_Y[level] - BAND, x));
             knots.push((LEVEL_Y[level] + BAND, x));
         }
@@ -207,10 +282,23 @@ pub fn demonstrations_with(
     density: PassDensity,
     rng: &mut impl Rng,
 ) -> Result<Vec<Demo>, env::EnvError> {
+    let style = ExpertStyle {
+        passes: density,
+        late_share: 0.0,
+    };
+    demonstrations_styled(per_mode, &style, rng)
+}
+
+/// `per_mode` demonstrations of each of the 24 modes in `style`.
+pub fn demonstrations_styled(
+    per_mode: usize,
+    style: &ExpertStyle,
+    rng: &mut impl Rng,
+) -> Result<Vec<Demo>, env::EnvError> {
     let mut demos = Vec::with_capacity(per_mode * 24);
     for mode in Mode::all() {
         for _ in 0..per_mode {
-            demos.push(rollout(&ExpertPath::sample_with(mode, density, rng))?);
+            demos.push(rollout(&ExpertPath::sample_styled(mode, style, rng))?);
         }
     }
     Ok(demos)
@@ -236,6 +324,55 @@ mod tests {
             labels.push(m);
         }
         assert!((mode_entropy(&labels) - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn late_decisions_keep_modes_and_bounds_and_spread_the_continuations() {
+        let style = ExpertStyle {
+            late_share: 1.0,
+            ..ExpertStyle::default()
+        };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let demos = demonstrations_styled(4, &style, &mut rng).expect("in bounds");
+        for d in &demos {
+            assert_eq!(d.termination, Termination::Success, "mode {:?}", d.mode);
+            assert!(d.actions.iter().all(env::action_in_bounds));
+            assert!(d.path.iter().all(|p| !env::collides(*p)));
+            assert_eq!(mode_of(&d.path), Some(d.mode));
+        }
+        // A late decision is not a function of where the path is at the switch height: the
+        // first-level pass-through x of late demos varies more, given x at y = −0.22, than that
+        // of direct ones (the least-squares residual of pass-x on x(−0.22) within a gap).
+        let residual = |late_share: f64| {
+            let style = ExpertStyle {
+                late_share,
+                ..ExpertStyle::default()
+            };
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(6);
+            let pts: Vec<(f64, f64)> = (0..200)
+                .map(|_| {
+                    let p = ExpertPath::sample_styled(Mode([0, 0, 0]), &style, &mut rng);
+                    (p.x_at(-0.22), p.x_at(LEVEL_Y[0]))
+                })
+                .collect();
+            let n = pts.len() as f64;
+            let (mx, my) = pts
+                .iter()
+                .fold((0.0, 0.0), |a, p| (a.0 + p.0 / n, a.1 + p.1 / n));
+            let sxy: f64 = pts.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
+            let sxx: f64 = pts.iter().map(|p| (p.0 - mx).powi(2)).sum();
+            let b = sxy / sxx;
+            pts.iter()
+                .map(|p| (p.1 - my - b * (p.0 - mx)).powi(2))
+                .sum::<f64>()
+                / n
+        };
+        let (direct, late) = (residual(0.0), residual(1.0));
+        assert!(
+            direct < 1e-8,
+            "direct approaches: x(−0.22) fixes the pass ({direct})"
+        );
+        assert!(late > 1e-5, "late decisions: {late}");
     }
 
     #[test]

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use anyhow::bail;
 use clap::Args;
 use jm2d_avoiding::env::{self};
-use jm2d_avoiding::expert::{Demo, PassDensity, demonstrations_with};
+use jm2d_avoiding::expert::{Demo, ExpertStyle, PassDensity, demonstrations_styled};
 use jm2d_avoiding::kde::demo_windows;
 use jm2d_avoiding::modes::{Mode, N_MODES, mode_entropy};
 use jm2d_avoiding::plan::X_DIM;
@@ -28,6 +28,11 @@ pub(super) struct DemoArgs {
     /// Density of the expert's pass-through x in each gap.
     #[arg(long, value_enum, default_value_t = PassesFlag::NearCentre)]
     pub(super) passes: PassesFlag,
+    /// Share of demonstrations (0..=1) that decide their first pass-through x late: head for a
+    /// provisional x in the same gap, then turn towards the final one at y ∈ [−0.25, −0.20]
+    /// (`ExpertStyle::late_share`; 0, the shipped planner's data: every approach direct).
+    #[arg(long, default_value_t = 0.0)]
+    pub(super) late_share: f64,
     /// Print one JSON object instead of the table.
     #[arg(long)]
     pub(super) json: bool,
@@ -59,7 +64,14 @@ pub(super) fn make_demos(a: &DemoArgs) -> anyhow::Result<Vec<Demo>> {
         bail!("`--per-mode` must be at least 1");
     }
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(a.seed);
-    Ok(demonstrations_with(a.per_mode, a.passes.into(), &mut rng)?)
+    let style = ExpertStyle {
+        passes: a.passes.into(),
+        late_share: a.late_share,
+    };
+    if !(0.0..=1.0).contains(&a.late_share) {
+        bail!("`--late-share` must be in [0, 1], got {}", a.late_share);
+    }
+    Ok(demonstrations_styled(a.per_mode, &style, &mut rng)?)
 }
 
 pub(super) fn demos_cmd(a: &DemoArgs) -> anyhow::Result<()> {

@@ -63,6 +63,7 @@ pub(super) fn load_planner(a: &EvalArgs) -> anyhow::Result<LoadedPlanner> {
                 per_mode: a.kde_per_mode,
                 seed: 0,
                 passes: super::demos::PassesFlag::NearCentre,
+                late_share: 0.0,
                 json: false,
                 out_dir: a.out_dir.clone(),
             })?;
