@@ -64,6 +64,9 @@ pub struct ExpertStyle {
     /// x, so a planner offers no other continuation from there; late decisions make the data
     /// show several continuations from one state. 0: every approach is direct (the shipped data).
     pub late_share: f64,
+    /// How many obstacle levels, from the first, may be approached late (1..=3; 1: the first
+    /// level only).
+    pub late_levels: usize,
 }
 
 impl Default for ExpertStyle {
@@ -71,6 +74,7 @@ impl Default for ExpertStyle {
         Self {
             passes: PassDensity::NearCentre,
             late_share: 0.0,
+            late_levels: 1,
         }
     }
 }
@@ -148,7 +152,7 @@ impl ExpertPath {
             mode,
             &ExpertStyle {
                 passes: density,
-                late_share: 0.0,
+                ..ExpertStyle::default()
             },
             rng,
         )
@@ -161,7 +165,10 @@ impl ExpertPath {
         let mut knots = vec![(env::START[1], env::START[0])];
         for (level, &g) in mode.0.iter().enumerate() {
             let x = density.pass_x(GAP_X[level][g], rng.random_range(0.0..=1.0));
-            if style.late_share > 0.0 && rng.random_bool(style.late_share) {
+            if level < style.late_levels
+                && style.late_share > 0.0
+                && rng.random_bool(style.late_share)
+            {
                 knots.push(late_knot(level, g, density, knots[knots.len() - 1], rng));
             }
             knots.push((LEVEL_Y[level] - BAND, x));
@@ -284,7 +291,7 @@ pub fn demonstrations_with(
 ) -> Result<Vec<Demo>, env::EnvError> {
     let style = ExpertStyle {
         passes: density,
-        late_share: 0.0,
+        ..ExpertStyle::default()
     };
     demonstrations_styled(per_mode, &style, rng)
 }
@@ -330,6 +337,7 @@ mod tests {
     fn late_decisions_keep_modes_and_bounds_and_spread_the_continuations() {
         let style = ExpertStyle {
             late_share: 1.0,
+            late_levels: 3,
             ..ExpertStyle::default()
         };
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
@@ -373,6 +381,24 @@ mod tests {
             "direct approaches: x(−0.22) fixes the pass ({direct})"
         );
         assert!(late > 1e-5, "late decisions: {late}");
+    }
+
+    /// The data of the late-decision planner's fine-tuning run (`--late-share 0.5`, first level,
+    /// 20 per mode, seed 0) is pinned by its window count (41 461 in its training log), and the
+    /// default style gives the shipped planner's data (41 598 windows).
+    #[test]
+    fn styles_reproduce_the_training_runs_data() {
+        let windows = |style: &ExpertStyle| {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+            let demos = demonstrations_styled(20, style, &mut rng).expect("in bounds");
+            crate::kde::demo_windows(&demos, 1).len() / crate::plan::X_DIM
+        };
+        assert_eq!(windows(&ExpertStyle::default()), 41_598);
+        let late = ExpertStyle {
+            late_share: 0.5,
+            ..ExpertStyle::default()
+        };
+        assert_eq!(windows(&late), 41_461);
     }
 
     #[test]

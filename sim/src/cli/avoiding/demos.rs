@@ -28,11 +28,14 @@ pub(super) struct DemoArgs {
     /// Density of the expert's pass-through x in each gap.
     #[arg(long, value_enum, default_value_t = PassesFlag::NearCentre)]
     pub(super) passes: PassesFlag,
-    /// Share of demonstrations (0..=1) that decide their first pass-through x late: head for a
-    /// provisional x in the same gap, then turn towards the final one at y ∈ [−0.25, −0.20]
-    /// (`ExpertStyle::late_share`; 0, the shipped planner's data: every approach direct).
+    /// Share of level approaches (0..=1) decided late: head for a provisional pass-through x, then
+    /// turn towards the final one (first level: same gap, at y ∈ [−0.25, −0.20]; later levels: any
+    /// gap) (`ExpertStyle::late_share`; 0: every approach direct).
     #[arg(long, default_value_t = 0.0)]
     pub(super) late_share: f64,
+    /// Levels (from the first, 1..=3) whose approach may be decided late (`--late-share`).
+    #[arg(long, default_value_t = 1)]
+    pub(super) late_levels: usize,
     /// Print one JSON object instead of the table.
     #[arg(long)]
     pub(super) json: bool,
@@ -67,9 +70,13 @@ pub(super) fn make_demos(a: &DemoArgs) -> anyhow::Result<Vec<Demo>> {
     let style = ExpertStyle {
         passes: a.passes.into(),
         late_share: a.late_share,
+        late_levels: a.late_levels,
     };
     if !(0.0..=1.0).contains(&a.late_share) {
         bail!("`--late-share` must be in [0, 1], got {}", a.late_share);
+    }
+    if !(1..=3).contains(&a.late_levels) {
+        bail!("`--late-levels` must be in 1..=3, got {}", a.late_levels);
     }
     Ok(demonstrations_styled(a.per_mode, &style, &mut rng)?)
 }

@@ -64,6 +64,7 @@ pub(super) fn load_planner(a: &EvalArgs) -> anyhow::Result<LoadedPlanner> {
                 seed: 0,
                 passes: super::demos::PassesFlag::NearCentre,
                 late_share: 0.0,
+                late_levels: 1,
                 json: false,
                 out_dir: a.out_dir.clone(),
             })?;
