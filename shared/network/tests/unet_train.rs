@@ -181,7 +181,7 @@ fn fine_tuning_starts_from_another_runs_weights_and_inpaint_noise_acts() {
         ema_decay: 0.9,
         ..config(200)
     };
-    let (_, r0) = train_planner(
+    let (base_model, r0) = train_planner(
         &base,
         &data,
         RunOptions {
@@ -214,16 +214,6 @@ fn fine_tuning_starts_from_another_runs_weights_and_inpaint_noise_acts() {
     let (_, fresh) = train_planner(&tune, &data, RunOptions::default()).expect("fresh");
     let (t, f) = (tuned.val_history[0].1, fresh.val_history[0].1);
     // The same from the base run's model file (its weights seed both the weights and the EMA).
-    let (base_model, _) = train_planner(
-        &base,
-        &data,
-        RunOptions {
-            checkpoint: Some(ckpt.clone()),
-            resume: true,
-            ..RunOptions::default()
-        },
-    )
-    .expect("base run, resumed at its end");
     let model_file = dir.join("base.safetensors");
     base_model.save(&model_file, None).expect("saves");
     let (_, from_model) = train_planner(

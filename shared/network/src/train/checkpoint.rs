@@ -110,33 +110,34 @@ pub struct Weights {
     pub ema: Vec<f32>,
 }
 
-/// Whether `path` is a file written by [`save`] (read from its metadata only).
-pub fn is_checkpoint(path: &Path) -> Result<bool, TrainError> {
+/// A checkpoint file's bytes and its safetensors metadata.
+type RawCheckpoint = (Vec<u8>, HashMap<String, String>);
+
+/// The file's bytes and metadata if it is a file written by [`save`], `None` if it is another
+/// safetensors file (or not one at all).
+fn read_checkpoint(path: &Path) -> Result<Option<RawCheckpoint>, TrainError> {
     let bytes = std::fs::read(path).map_err(|e| err(path, e))?;
-    Ok(match SafeTensors::read_metadata(&bytes) {
-        Ok((_, header)) => header
-            .metadata()
-            .as_ref()
-            .and_then(|m| m.get("format"))
-            .is_some_and(|f| f == FORMAT_NAME),
-        Err(_) => false,
-    })
+    let md = match SafeTensors::read_metadata(&bytes) {
+        Ok((_, header)) => header.metadata().clone().unwrap_or_default(),
+        Err(_) => return Ok(None),
+    };
+    if md.get("format").map(String::as_str) != Some(FORMAT_NAME) {
+        return Ok(None);
+    }
+    Ok(Some((bytes, md)))
 }
 
-/// Reads the weights of a checkpoint whatever configuration wrote it (shapes are the caller's to
-/// check).
-pub fn load_weights(path: &Path) -> Result<Weights, TrainError> {
-    let bytes = std::fs::read(path).map_err(|e| err(path, e))?;
-    let (_, header) = SafeTensors::read_metadata(&bytes).map_err(|e| err(path, e))?;
+/// The weights of a checkpoint written by [`save`] by any configuration (shapes are the caller's
+/// to check); `None` if `path` is not such a checkpoint (e.g. a model file), read once.
+pub fn load_weights(path: &Path) -> Result<Option<Weights>, TrainError> {
+    let Some((bytes, _)) = read_checkpoint(path)? else {
+        return Ok(None);
+    };
     let st = SafeTensors::deserialize(&bytes).map_err(|e| err(path, e))?;
-    let md = header.metadata().clone().unwrap_or_default();
-    if md.get("format").map(String::as_str) != Some(FORMAT_NAME) {
-        return Err(err(path, format!("not a {FORMAT_NAME} file")));
-    }
-    Ok(Weights {
+    Ok(Some(Weights {
         params: read_f32(path, &st, "params")?,
         ema: read_f32(path, &st, "ema")?,
-    })
+    }))
 }
 
 fn read_f32(path: &Path, st: &SafeTensors<'_>, name: &str) -> Result<Vec<f32>, TrainError> {
@@ -154,13 +155,9 @@ fn read_f32(path: &Path, st: &SafeTensors<'_>, name: &str) -> Result<Vec<f32>, T
 
 /// Reads a checkpoint written by [`save`] for the same configuration.
 pub fn load(path: &Path, config: &TrainConfig) -> Result<(RunState, Tensors), TrainError> {
-    let bytes = std::fs::read(path).map_err(|e| err(path, e))?;
-    let (_, header) = SafeTensors::read_metadata(&bytes).map_err(|e| err(path, e))?;
+    let (bytes, md) =
+        read_checkpoint(path)?.ok_or_else(|| err(path, format!("not a {FORMAT_NAME} file")))?;
     let st = SafeTensors::deserialize(&bytes).map_err(|e| err(path, e))?;
-    let md = header.metadata().clone().unwrap_or_default();
-    if md.get("format").map(String::as_str) != Some(FORMAT_NAME) {
-        return Err(err(path, format!("not a {FORMAT_NAME} file")));
-    }
     let want = config_key(config).map_err(|e| err(path, e))?;
     if md.get("config") != Some(&want) {
         return Err(err(

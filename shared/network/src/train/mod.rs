@@ -212,8 +212,8 @@ pub fn train_planner(
 /// The starting weights of a fine-tuning run: a training checkpoint's params and EMA, or a U-Net
 /// model file's weights for both.
 fn init_weights(path: &std::path::Path) -> Result<checkpoint::Weights, TrainError> {
-    if checkpoint::is_checkpoint(path)? {
-        return checkpoint::load_weights(path);
+    if let Some(w) = checkpoint::load_weights(path)? {
+        return Ok(w);
     }
     let not_usable = |reason: String| TrainError::Checkpoint {
         path: path.to_path_buf(),
