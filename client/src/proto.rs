@@ -125,6 +125,20 @@ pub struct StageTotals {
     pub ipc_wait_us: u64,
     /// Sampling time of the plans (from the sampler thread taking the request to its reply).
     pub total_us: u64,
+    /// Not a stage: the denoiser workers' own wall time on the plans' chain jobs, summed over
+    /// jobs (jobs on several workers at once can add up to more than `denoise_us`).
+    #[serde(default)]
+    pub denoise_busy_us: u64,
+    /// Of `denoise_busy_us`, the CPU time of the workers' threads (less when a worker lost its
+    /// core mid-job).
+    #[serde(default)]
+    pub denoise_cpu_us: u64,
+    /// The evaluator workers' own wall time on the plans' pair jobs, summed over jobs.
+    #[serde(default)]
+    pub evaluate_busy_us: u64,
+    /// Of `evaluate_busy_us`, the CPU time of the workers' threads.
+    #[serde(default)]
+    pub evaluate_cpu_us: u64,
 }
 
 /// What the service answers.

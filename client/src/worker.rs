@@ -21,7 +21,7 @@ use thiserror::Error;
 use tracing::{debug, info, info_span, warn};
 
 use crate::ipc::{
-    ChainJobHeader, EVENT_SHUTDOWN, IpcError, JobKind, Names, PairJobHeader, ReplyHeader,
+    ChainJobHeader, EVENT_SHUTDOWN, IpcError, JobClock, JobKind, Names, PairJobHeader, ReplyHeader,
     ReplyStatus, ScheduleCode, SpinPoll, chain_schedule, chain_service, check_chain_job,
     check_pair_job, event_open, ipc_err, pair_service,
 };
@@ -338,6 +338,7 @@ fn serve_pair(
     cache: &mut PotentialCache,
     max_bytes: usize,
 ) -> Result<(), IpcError> {
+    let clock = JobClock::start();
     let h = *req.user_header();
     let _span = info_span!("pair_job", job = h.job_id, nx = h.nx, nk = h.nk).entered();
     let fail = |status, msg: String| reply_error(req, h.job_id, status, &msg);
@@ -371,7 +372,9 @@ fn serve_pair(
     let res = res.and_then(|_| jm2d_shared::backend::check_no_nan(resp.payload(), 0));
     match res {
         Ok(()) => {
-            resp.user_header_mut().job_id = h.job_id;
+            let r = resp.user_header_mut();
+            r.job_id = h.job_id;
+            clock.stamp(r);
             resp.send().map_err(ipc_err("send log-weights"))
         }
         Err(e) => {
@@ -465,6 +468,7 @@ impl<D: Denoiser + ?Sized> DenoiserWorker<D> {
         cache: &mut SpecCache,
         max_bytes: usize,
     ) -> Result<(), IpcError> {
+        let clock = JobClock::start();
         let h = *req.user_header();
         let fail = |status, msg: String| reply_error(req, h.job_id, status, &msg);
         let (xd, cd) = (self.denoiser.x_dim(), self.denoiser.cond_dim());
@@ -528,7 +532,9 @@ impl<D: Denoiser + ?Sized> DenoiserWorker<D> {
         match run_chain_rows(&*self.denoiser, spec, &rows, x_start, cond, work, scratch) {
             Ok(()) => {
                 resp.payload_mut().copy_from_slice(work);
-                resp.user_header_mut().job_id = h.job_id;
+                let r = resp.user_header_mut();
+                r.job_id = h.job_id;
+                clock.stamp(r);
                 resp.send().map_err(ipc_err("send x̂0 rows"))
             }
             Err(e) => {

@@ -91,6 +91,13 @@ pub struct StagesRow {
     pub reduce_ms: f64,
     pub ipc_wait_ms: f64,
     pub total_ms: f64,
+    /// Not stages: the denoiser workers' own wall time on the plan's chain jobs (summed over
+    /// jobs), and of it their threads' CPU time; the gap is time a worker lost its core.
+    pub denoise_busy_ms: f64,
+    pub denoise_cpu_ms: f64,
+    /// The same for the evaluator workers' pair jobs.
+    pub evaluate_busy_ms: f64,
+    pub evaluate_cpu_ms: f64,
 }
 
 impl StagesRow {
@@ -104,6 +111,10 @@ impl StagesRow {
             reduce_ms: ms(after.reduce_us, before.reduce_us),
             ipc_wait_ms: ms(after.ipc_wait_us, before.ipc_wait_us),
             total_ms: ms(after.total_us, before.total_us),
+            denoise_busy_ms: ms(after.denoise_busy_us, before.denoise_busy_us),
+            denoise_cpu_ms: ms(after.denoise_cpu_us, before.denoise_cpu_us),
+            evaluate_busy_ms: ms(after.evaluate_busy_us, before.evaluate_busy_us),
+            evaluate_cpu_ms: ms(after.evaluate_cpu_us, before.evaluate_cpu_us),
         })
     }
 }
@@ -348,6 +359,23 @@ fn print_tables(report: &BenchReport) {
                 s.reduce_ms,
                 s.ipc_wait_ms,
                 s.total_ms
+            );
+        }
+    }
+    println!();
+    println!(
+        "{:<10} {:>12} {:>12} {:>12} {:>12}",
+        "workers ms", "denoise busy", "denoise cpu", "eval busy", "eval cpu"
+    );
+    for r in &report.rows {
+        if let Some(s) = &r.stages {
+            println!(
+                "{:<10} {:>12.2} {:>12.2} {:>12.2} {:>12.2}",
+                r.setting,
+                s.denoise_busy_ms,
+                s.denoise_cpu_ms,
+                s.evaluate_busy_ms,
+                s.evaluate_cpu_ms
             );
         }
     }

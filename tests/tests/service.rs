@@ -389,6 +389,11 @@ fn the_status_reports_where_the_plans_time_went() {
         s.denoise_us > 0 && s.evaluate_us > 0 && s.total_us > 0,
         "{s:?}"
     );
+    // The workers report their own time on the jobs: some, and CPU time within wall time
+    // (1 ms per plan for the two clocks' granularity).
+    assert!(s.denoise_busy_us > 0 && s.evaluate_busy_us > 0, "{s:?}");
+    assert!(s.denoise_cpu_us <= s.denoise_busy_us + 3_000, "{s:?}");
+    assert!(s.evaluate_cpu_us <= s.evaluate_busy_us + 3_000, "{s:?}");
     // The five stages partition the sampling time (µs rounding per stage and plan aside).
     let sum = s.queue_wait_us + s.denoise_us + s.evaluate_us + s.reduce_us + s.ipc_wait_us;
     assert!(

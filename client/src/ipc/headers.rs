@@ -194,6 +194,11 @@ pub struct ReplyHeader {
     pub _pad: u32,
     pub beta_start: f64,
     pub beta_end: f64,
+    /// The worker's wall time computing this job (ns): from the job's checks to its rows written.
+    pub busy_ns: u64,
+    /// Of it, the CPU time of the worker's thread (ns). Below `busy_ns` when the worker was
+    /// descheduled mid-job, i.e. when other runnable threads shared its core.
+    pub cpu_ns: u64,
 }
 
 impl Default for ReplyHeader {
@@ -210,6 +215,8 @@ impl Default for ReplyHeader {
             _pad: 0,
             beta_start: 0.0,
             beta_end: 0.0,
+            busy_ns: 0,
+            cpu_ns: 0,
         }
     }
 }

@@ -13,6 +13,7 @@
 mod checks;
 pub mod domain;
 mod headers;
+mod job_clock;
 mod layout;
 mod services;
 mod spin;
@@ -25,6 +26,7 @@ pub use headers::{
     ChainJobHeader, EstimatorCode, JobKind, MSG_CAP, PairJobHeader, ReplyHeader, ReplyStatus,
     RequestTag, ScheduleCode, fnv1a,
 };
+pub use job_clock::JobClock;
 pub use layout::{ChainLayout, PairLayout, PayloadError, cast, cast_mut, pad8};
 pub use services::{
     ChainClient, ChainServer, ChainService, EVENT_SHUTDOWN, EVENT_WAKE, EventService, IpcError,

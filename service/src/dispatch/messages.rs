@@ -94,6 +94,26 @@ pub struct WorkStages {
     pub denoise: Duration,
     /// Then → last pair block back.
     pub evaluate: Duration,
+    /// The workers' own time on the work's jobs (summed over jobs; not part of [`Self::sum`]).
+    pub workers: WorkerTimes,
+}
+
+/// Worker-side time of jobs, summed from their reply headers (`busy_ns`, `cpu_ns`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct WorkerTimes {
+    pub denoise_busy: Duration,
+    pub denoise_cpu: Duration,
+    pub evaluate_busy: Duration,
+    pub evaluate_cpu: Duration,
+}
+
+impl WorkerTimes {
+    pub fn add(&mut self, o: &WorkerTimes) {
+        self.denoise_busy += o.denoise_busy;
+        self.denoise_cpu += o.denoise_cpu;
+        self.evaluate_busy += o.evaluate_busy;
+        self.evaluate_cpu += o.evaluate_cpu;
+    }
 }
 
 impl WorkStages {
@@ -101,6 +121,7 @@ impl WorkStages {
         self.queue += o.queue;
         self.denoise += o.denoise;
         self.evaluate += o.evaluate;
+        self.workers.add(&o.workers);
     }
     pub fn sum(&self) -> Duration {
         self.queue + self.denoise + self.evaluate

@@ -36,7 +36,9 @@ use jm2d_shared::backend::row_blocks;
 use jm2d_shared::{ChainRows, NoiseSchedule};
 use tracing::{debug, error, info, info_span, warn};
 
-use messages::{JobFailure, ModelInfo, PlanJob, PlanStages, StepOutcome, ToDispatcher, WorkStages};
+use messages::{
+    JobFailure, ModelInfo, PlanJob, PlanStages, StepOutcome, ToDispatcher, WorkStages, WorkerTimes,
+};
 use pool::{Offer, Orphan, Pool, SpawnEnv, Task, TaskKind, kill_group};
 use ports::Ports;
 
@@ -57,6 +59,8 @@ struct Work {
     first_sent: Option<Instant>,
     /// When the last chain block's rows came back.
     chains_done: Option<Instant>,
+    /// The workers' own time on this work's jobs so far.
+    workers: WorkerTimes,
 }
 
 impl Work {
@@ -79,6 +83,7 @@ impl Work {
             received: Instant::now(),
             first_sent: None,
             chains_done: None,
+            workers: WorkerTimes::default(),
         }
     }
 
@@ -89,6 +94,7 @@ impl Work {
             queue: sent - self.received,
             denoise: chains - sent,
             evaluate: now - chains,
+            workers: self.workers,
         }
     }
 
@@ -646,6 +652,11 @@ impl Dispatcher {
         t.reduce_us += us(p.total.saturating_sub(p.waited));
         t.ipc_wait_us += us(p.waited.saturating_sub(p.works.sum()));
         t.total_us += us(p.total);
+        let w = &p.works.workers;
+        t.denoise_busy_us += us(w.denoise_busy);
+        t.denoise_cpu_us += us(w.denoise_cpu);
+        t.evaluate_busy_us += us(w.evaluate_busy);
+        t.evaluate_cpu_us += us(w.evaluate_cpu);
     }
 
     fn complete(&mut self, id: u64) {
@@ -761,6 +772,8 @@ impl Dispatcher {
                 continue;
             };
             work.chains_done = Some(Instant::now());
+            work.workers.denoise_busy += Duration::from_nanos(h.busy_ns);
+            work.workers.denoise_cpu += Duration::from_nanos(h.cpu_ns);
             let WorkBody::Step(s) = &mut work.body else {
                 continue;
             };
@@ -802,6 +815,8 @@ impl Dispatcher {
             let Some(work) = self.works.get_mut(&task.work) else {
                 continue;
             };
+            work.workers.evaluate_busy += Duration::from_nanos(h.busy_ns);
+            work.workers.evaluate_cpu += Duration::from_nanos(h.cpu_ns);
             let vals = resp.payload();
             let (dst, expected) = match (&mut work.body, task.kind) {
                 (WorkBody::Step(s), TaskKind::Pairs { b, begin, count }) => {
