@@ -18,7 +18,7 @@ use iceoryx2::waitset::WaitSetRunResult;
 use jm2d_shared::chain::{ChainScratch, ChainSpec, run_chain_rows};
 use jm2d_shared::{Denoiser, Potential, PotentialError};
 use thiserror::Error;
-use tracing::{debug, info, info_span, warn};
+use tracing::{debug, debug_span, info, info_span, warn};
 
 use crate::ipc::{
     ChainJobHeader, EVENT_SHUTDOWN, IpcError, JobClock, JobKind, Names, PairJobHeader, ReplyHeader,
@@ -340,7 +340,8 @@ fn serve_pair(
 ) -> Result<(), IpcError> {
     let clock = JobClock::start();
     let h = *req.user_header();
-    let _span = info_span!("pair_job", job = h.job_id, nx = h.nx, nk = h.nk).entered();
+    // Per-job spans are debug level: at the default info level they cost nothing per job.
+    let _span = debug_span!("pair_job", job = h.job_id, nx = h.nx, nk = h.nk).entered();
     let fail = |status, msg: String| reply_error(req, h.job_id, status, &msg);
     let job = match check_pair_job(&h, req.payload(), max_bytes) {
         Ok(j) => j,
@@ -487,7 +488,7 @@ impl<D: Denoiser + ?Sized> DenoiserWorker<D> {
             ScheduleCode::encode(s.kind(), r);
             return resp.send().map_err(ipc_err("send info reply"));
         }
-        let _span = info_span!(
+        let _span = debug_span!(
             "chain_job",
             job = h.job_id,
             step = h.step,

@@ -34,7 +34,7 @@ use jm2d_client::proto::{
 };
 use jm2d_shared::backend::row_blocks;
 use jm2d_shared::{ChainRows, NoiseSchedule};
-use tracing::{debug, error, info, info_span, warn};
+use tracing::{debug, debug_span, error, info, warn};
 
 use messages::{
     JobFailure, ModelInfo, PlanJob, PlanStages, StepOutcome, ToDispatcher, WorkStages, WorkerTimes,
@@ -604,7 +604,8 @@ impl Dispatcher {
     fn add_step(&mut self, s: Box<messages::StepWork>) {
         let id = self.next_work;
         self.next_work += 1;
-        let _span = info_span!("step", request = s.request_id, i = s.step).entered();
+        // Debug level: a span per step would cost every plan step at the default info level.
+        let _span = debug_span!("step", request = s.request_id, i = s.step).entered();
         let n = s.n_chains;
         // As in-process: row blocks of at most `chain_block` rows, one per denoiser while each keeps
         // `MIN_SPLIT_ROWS` rows.

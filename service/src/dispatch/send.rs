@@ -39,7 +39,8 @@ fn wake<H: std::fmt::Debug + ZeroCopySend, T: std::fmt::Debug + ZeroCopySend + '
     slot.wake
         .notify_with_custom_event_id(EventId::new(EVENT_WAKE))
         .map(|_| ())
-        .map_err(ipc_err(&format!("wake {} {}", slot.pool, slot.index)))
+        // The message is formatted only on failure: this runs for every job.
+        .map_err(|e| ipc_err(&format!("wake {} {}", slot.pool, slot.index))(e))
         .map_err(SendError::from)
 }
 
@@ -89,7 +90,7 @@ pub fn chains(
     let mut req = slot
         .client
         .loan_slice(layout.total)
-        .map_err(ipc_err(&format!("loan {} bytes", layout.total)))?;
+        .map_err(|e| ipc_err(&format!("loan {} bytes", layout.total))(e))?;
     let h = req.user_header_mut();
     *h = ChainJobHeader {
         job_id,
@@ -138,7 +139,7 @@ fn pair_request(
     let mut req = slot
         .client
         .loan_slice(layout.total)
-        .map_err(ipc_err(&format!("loan {} bytes", layout.total)))?;
+        .map_err(|e| ipc_err(&format!("loan {} bytes", layout.total))(e))?;
     *req.user_header_mut() = header;
     let p = req.payload_mut();
     p[layout.ctx.clone()].copy_from_slice(ctx);
