@@ -152,6 +152,12 @@ pub struct BenchRow {
     /// Best in-process plan's FLOP rate / `gemm_gflops`.
     pub gemm_share: Option<f64>,
     pub stages: Option<StagesRow>,
+    /// Median one-thread GEMM rate of each CPU over the measuring rounds (GFLOP/s, index = CPU),
+    /// from a short pinned burst per CPU and round.
+    pub cpu_gflops: Vec<f64>,
+    /// Fastest / slowest of `cpu_gflops`: above ~1.05 the vCPUs ran at different speeds, and a
+    /// service / in-process ratio within that spread is not resolved by this run.
+    pub cpu_spread: Option<f64>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -200,6 +206,56 @@ fn gemm_burst(pool: &rayon::ThreadPool, min: Duration) -> (f64, f64) {
     let total: f64 = calls.iter().map(|(c, _)| *c as f64 * flop).sum();
     let secs = calls.iter().map(|(_, s)| *s).sum::<f64>() / calls.len().max(1) as f64;
     (total, secs)
+}
+
+/// Length of one pinned GEMM burst per CPU of a measuring round.
+const CPU_BURST: Duration = Duration::from_millis(5);
+
+/// The same GEMM as [`gemm_burst`] on this thread pinned to CPU `cpu` for at least `min`:
+/// GFLOP/s, or `None` if the thread cannot be pinned. The thread's affinity is restored after.
+///
+/// Why: on a shared VM the vCPUs' speeds differ and drift (another tenant on the host core), and
+/// the in-process plan and the denoiser worker may sit on different vCPUs for a whole run; the
+/// spread between the CPUs' rates bounds how finely one run can compare the two paths.
+fn pinned_gemm_rate(cpu: usize, min: Duration) -> Option<f64> {
+    // SAFETY: `cpu_set_t` is plain data; sched_{get,set}affinity only read/write the given set.
+    unsafe {
+        let mut old: libc::cpu_set_t = std::mem::zeroed();
+        if libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut old) != 0 {
+            return None;
+        }
+        let mut one: libc::cpu_set_t = std::mem::zeroed();
+        libc::CPU_SET(cpu, &mut one);
+        if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &one) != 0 {
+            return None;
+        }
+        let (m, k, n) = (128usize, 256usize, 256usize);
+        let a: Vec<f32> = (0..m * k)
+            .map(|i| ((i % 89) as f32 - 44.0) * 1e-2)
+            .collect();
+        let w: Vec<f32> = (0..n * k)
+            .map(|i| ((i % 97) as f32 - 48.0) * 1e-3)
+            .collect();
+        let mut y = vec![0.0f32; m * n];
+        let mut run = || {
+            gemm(
+                rm_mut(&mut y, m, n),
+                false,
+                rm(&a, m, k),
+                rm(&w, n, k).transpose(),
+            )
+        };
+        run();
+        let start = Instant::now();
+        let mut c = 0u64;
+        while start.elapsed() < min {
+            run();
+            c += 1;
+        }
+        let rate = c as f64 * 2.0 * (m * k * n) as f64 / start.elapsed().as_secs_f64() / 1e9;
+        libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &old);
+        Some(rate)
+    }
 }
 
 fn gmm_model(x_dim: usize) -> GmmModelFile {
@@ -364,6 +420,20 @@ fn print_tables(report: &BenchReport) {
     }
     println!();
     println!(
+        "{:<10} {:>12}  per-CPU one-thread GEMM GF/s",
+        "cpu spread", "fast/slow"
+    );
+    for r in &report.rows {
+        let rates: Vec<String> = r.cpu_gflops.iter().map(|g| format!("{g:.1}")).collect();
+        println!(
+            "{:<10} {:>12}  {}",
+            r.setting,
+            r.cpu_spread.map_or("-".into(), |s| format!("{s:.3}")),
+            rates.join(" ")
+        );
+    }
+    println!();
+    println!(
         "{:<10} {:>12} {:>12} {:>12} {:>12}",
         "workers ms", "denoise busy", "denoise cpu", "eval busy", "eval cpu"
     );
@@ -512,6 +582,8 @@ fn bench_settings(
         let mut gemm_run = (0.0f64, 0.0f64);
         let (mut identical, mut compared) = (0usize, 0usize);
         let mut before = StageTotals::default();
+        let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let mut cpu_rates: Vec<Vec<f64>> = vec![Vec::new(); cpus];
         for i in 0..args.plans + 3 {
             let measured = i >= 3;
             if i == 3 {
@@ -536,6 +608,9 @@ fn bench_settings(
                 let (flop, secs) = gemm_burst(best_pool, GEMM_BURST);
                 gemm_run.0 += flop;
                 gemm_run.1 += secs;
+                for (cpu, rates) in cpu_rates.iter_mut().enumerate() {
+                    rates.extend(pinned_gemm_rate(cpu, CPU_BURST));
+                }
             }
             if let Some(r) = reference.get(i) {
                 anyhow::ensure!(*r == local, "{name}: in-process plan of seed {i} changed");
@@ -547,6 +622,21 @@ fn bench_settings(
         drop(client);
         drop(service);
         let gemm_flops = gemm_run.0 / gemm_run.1.max(1e-9);
+        let cpu_gflops: Vec<f64> = cpu_rates
+            .iter_mut()
+            .filter(|r| !r.is_empty())
+            .map(|r| {
+                r.sort_by(f64::total_cmp);
+                r[r.len() / 2]
+            })
+            .collect();
+        let cpu_spread = match (
+            cpu_gflops.iter().copied().reduce(f64::max),
+            cpu_gflops.iter().copied().reduce(f64::min),
+        ) {
+            (Some(hi), Some(lo)) if lo > 0.0 => Some(hi / lo),
+            _ => None,
+        };
         let (ip50, sp50) = (ms(&best_h, 0.5), ms(&via, 0.5));
         let plan_flop = flops_per_row.map(|f| f * planner_rows as f64);
         eprintln!(
@@ -575,6 +665,8 @@ fn bench_settings(
             gemm_gflops: gemm_flops / 1e9,
             gemm_share: plan_flop.map(|f| f / (ip50 / 1e3) / gemm_flops),
             stages: StagesRow::per_plan(&after, &before),
+            cpu_gflops,
+            cpu_spread,
         });
     }
     Ok(rows)
