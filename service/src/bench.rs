@@ -152,8 +152,8 @@ pub struct BenchRow {
     /// Best in-process plan's FLOP rate / `gemm_gflops`.
     pub gemm_share: Option<f64>,
     pub stages: Option<StagesRow>,
-    /// Median one-thread GEMM rate of each CPU over the measuring rounds (GFLOP/s, index = CPU),
-    /// from a short pinned burst per CPU and round.
+    /// Median one-thread rate of each CPU over the measuring rounds (GFLOP/s, index = CPU), from
+    /// a short pinned burst per CPU and round of a plan-shaped GEMM (16 rows, 2 MiB of weights).
     pub cpu_gflops: Vec<f64>,
     /// Fastest / slowest of `cpu_gflops`: above ~1.05 the vCPUs ran at different speeds, and a
     /// service / in-process ratio within that spread is not resolved by this run.
@@ -211,8 +211,8 @@ fn gemm_burst(pool: &rayon::ThreadPool, min: Duration) -> (f64, f64) {
 /// Length of one pinned GEMM burst per CPU of a measuring round.
 const CPU_BURST: Duration = Duration::from_millis(5);
 
-/// The same GEMM as [`gemm_burst`] on this thread pinned to CPU `cpu` for at least `min`:
-/// GFLOP/s, or `None` if the thread cannot be pinned. The thread's affinity is restored after.
+/// A 16 × 512 × 1024 f32 GEMM on this thread pinned to CPU `cpu` for at least `min`: GFLOP/s,
+/// or `None` if the thread cannot be pinned. The thread's affinity is restored after.
 ///
 /// Why: on a shared VM the vCPUs' speeds differ and drift (another tenant on the host core), and
 /// the in-process plan and the denoiser worker may sit on different vCPUs for a whole run; the
@@ -229,7 +229,10 @@ fn pinned_gemm_rate(cpu: usize, min: Duration) -> Option<f64> {
         if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &one) != 0 {
             return None;
         }
-        let (m, k, n) = (128usize, 256usize, 256usize);
+        // Plan-shaped, not peak-shaped: 16 rows against 2 MiB of weights, which stream from the
+        // shared L3 on every call as a small-batch forward's do (L3 pressure from the host's
+        // other tenants can differ per vCPU, and a cache-resident GEMM would not see it).
+        let (m, k, n) = (16usize, 512usize, 1024usize);
         let a: Vec<f32> = (0..m * k)
             .map(|i| ((i % 89) as f32 - 44.0) * 1e-2)
             .collect();
