@@ -8,6 +8,7 @@ pub mod demos;
 pub mod eval;
 pub mod model;
 pub mod plot;
+mod rows;
 pub mod train;
 
 /// PointMaze subcommands.

@@ -19,6 +19,7 @@ use serde_json::{Value, json};
 
 use super::model::LoadedPlanner;
 use super::plot::{self, Curve, TrajPanel};
+use super::rows::{BackupRow, EvalRow, EvalSpreadRow, Report, SamplesRow};
 use crate::cli::report::{MeanStd, Table};
 
 /// Evaluation protocol presets; explicit flags override them.
@@ -180,14 +181,14 @@ fn progress(total: usize, quiet: bool) -> ProgressBar {
 }
 
 /// One evaluated setting.
-struct Cell {
-    method: Method,
-    padding: f64,
-    variant: BackupVariant,
-    n: usize,
-    summary: Summary,
-    episodes: Vec<EpisodeResult>,
-    wall_s: f64,
+pub(super) struct Cell {
+    pub(super) method: Method,
+    pub(super) padding: f64,
+    pub(super) variant: BackupVariant,
+    pub(super) n: usize,
+    pub(super) summary: Summary,
+    pub(super) episodes: Vec<EpisodeResult>,
+    pub(super) wall_s: f64,
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -244,7 +245,8 @@ fn evaluate(
             variant.name(),
             r.config.n_chains
         ));
-        write_json(&path, &serde_json::to_value(&episodes)?)?;
+        std::fs::write(&path, serde_json::to_string_pretty(&episodes)?)
+            .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(Cell {
         method,
@@ -351,9 +353,15 @@ fn pm0(v: (f64, f64)) -> String {
     )
 }
 
-fn write_json(path: &Path, v: &Value) -> anyhow::Result<()> {
-    std::fs::write(path, serde_json::to_string_pretty(v)?)
-        .with_context(|| format!("writing {}", path.display()))
+/// Writes `report` to `path` (pretty JSON) and, with `--json`, prints it on stdout: then the
+/// caller prints no table (returns true).
+fn emit<R: serde::Serialize>(report: &Report<R>, path: &Path, json: bool) -> anyhow::Result<bool> {
+    std::fs::write(path, serde_json::to_string_pretty(report)?)
+        .with_context(|| format!("writing {}", path.display()))?;
+    if json {
+        println!("{}", serde_json::to_string(report)?);
+    }
+    Ok(json)
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -406,24 +414,6 @@ pub fn run_eval(a: EvalArgs) -> anyhow::Result<()> {
     }
     pb.finish_and_clear();
     let wall = started.elapsed().as_secs_f64();
-    let results: Vec<Value> = cells
-        .iter()
-        .map(|c| {
-            json!({"method": c.method.name(), "w": c.padding, "safe_success": c.summary.safe_success.0,
-                   "intervention_rate": c.summary.intervention_rate.0, "horizon": c.summary.horizon.0,
-                   "intervention_cycles": c.summary.intervention_cycles.0,
-                   "task_horizon_s": c.summary.task_horizon_s.0,
-                   "collisions": c.summary.collisions, "episodes": c.summary.episodes})
-        })
-        .collect();
-    let spread: Vec<Value> = cells
-        .iter()
-        .map(|c| {
-            json!({"method": c.method.name(), "w": c.padding, "safe_success_std": c.summary.safe_success.1,
-                   "intervention_rate_std": c.summary.intervention_rate.1, "horizon_std": c.summary.horizon.1,
-                   "wall_s": c.wall_s})
-        })
-        .collect();
 
     // Figures: metric curves against w, and the trajectories at the largest padding.
     let curve = |f: fn(&Summary) -> (f64, f64)| -> Vec<Curve> {
@@ -470,11 +460,17 @@ pub fn run_eval(a: EvalArgs) -> anyhow::Result<()> {
     let traj_png = a.common.out_dir.join("eval-trajectories.png");
     plot::trajectories(&traj_png, &panels, 4)?;
     let wall = wall.max(started.elapsed().as_secs_f64() - 0.0);
-    let out = json!({"results": results, "config": a.common.config_json(&r, &maze), "wall_s": wall,
-                     "spread": spread, "figures": [metrics_png.display().to_string(), traj_png.display().to_string()]});
-    write_json(&a.common.out_dir.join("eval.json"), &out)?;
-    if a.common.json {
-        println!("{}", serde_json::to_string(&out)?);
+    let out = Report {
+        results: cells.iter().map(EvalRow::of).collect(),
+        config: a.common.config_json(&r, &maze),
+        wall_s: wall,
+        spread: Some(cells.iter().map(EvalSpreadRow::of).collect()),
+        figures: vec![
+            metrics_png.display().to_string(),
+            traj_png.display().to_string(),
+        ],
+    };
+    if emit(&out, &a.common.out_dir.join("eval.json"), a.common.json)? {
         return Ok(());
     }
     println!(
@@ -585,22 +581,18 @@ pub fn run_ablation_backup(a: AblationBackupArgs) -> anyhow::Result<()> {
     let png = a.common.out_dir.join("ablation-backup.png");
     plot::trajectories(&png, &panels, 3)?;
     let wall = started.elapsed().as_secs_f64();
-    let results: Vec<Value> = cells
-        .iter()
-        .map(|c| {
-            json!({"method": c.method.name(), "variant": c.variant.name(), "w": c.padding,
-                   "safe_success": c.summary.safe_success.0, "horizon": c.summary.horizon.0,
-                   "intervention_rate": c.summary.intervention_rate.0,
-                   "safe_success_std": c.summary.safe_success.1, "horizon_std": c.summary.horizon.1,
-                   "intervention_rate_std": c.summary.intervention_rate.1,
-                   "collisions": c.summary.collisions, "episodes": c.summary.episodes})
-        })
-        .collect();
-    let out = json!({"results": results, "config": a.common.config_json(&r, &maze), "wall_s": wall,
-                     "figures": [png.display().to_string()]});
-    write_json(&a.common.out_dir.join("ablation-backup.json"), &out)?;
-    if a.common.json {
-        println!("{}", serde_json::to_string(&out)?);
+    let out = Report {
+        results: cells.iter().map(BackupRow::of).collect(),
+        config: a.common.config_json(&r, &maze),
+        wall_s: wall,
+        spread: None,
+        figures: vec![png.display().to_string()],
+    };
+    if emit(
+        &out,
+        &a.common.out_dir.join("ablation-backup.json"),
+        a.common.json,
+    )? {
         return Ok(());
     }
     println!(
@@ -701,21 +693,21 @@ pub fn run_ablation_samples(a: AblationSamplesArgs) -> anyhow::Result<()> {
         true,
     )?;
     let wall = started.elapsed().as_secs_f64();
-    let results: Vec<Value> = cells
-        .iter()
-        .map(|c| {
-            json!({"method": "jm2d", "n": c.n, "nk": c.n, "w": c.padding,
-                   "intervention_rate": c.summary.intervention_rate.0, "intervention_rate_std": c.summary.intervention_rate.1,
-                   "safe_success": c.summary.safe_success.0, "horizon": c.summary.horizon.0,
-                   "collisions": c.summary.collisions, "episodes": c.summary.episodes,
-                   "wall_s": c.wall_s, "ms_per_env_step": per_step(c)})
-        })
-        .collect();
-    let out = json!({"results": results, "config": a.common.config_json(&base, &maze), "wall_s": wall,
-                     "figures": [png.display().to_string()]});
-    write_json(&a.common.out_dir.join("ablation-samples.json"), &out)?;
-    if a.common.json {
-        println!("{}", serde_json::to_string(&out)?);
+    let out = Report {
+        results: cells
+            .iter()
+            .map(|c| SamplesRow::of(c, per_step(c)))
+            .collect(),
+        config: a.common.config_json(&base, &maze),
+        wall_s: wall,
+        spread: None,
+        figures: vec![png.display().to_string()],
+    };
+    if emit(
+        &out,
+        &a.common.out_dir.join("ablation-samples.json"),
+        a.common.json,
+    )? {
         return Ok(());
     }
     println!(
