@@ -38,6 +38,11 @@ pub enum PassDensity {
     NearCentre,
     /// Uniform over the gap (the planners before the release-settings retraining).
     Uniform,
+    /// `NearCentre` at the later levels; at the first level the mirrored triangle, densest on
+    /// the far side: a demonstrator giving the first obstacle a wide berth. Why: the first
+    /// obstacle is beyond the plans' horizon at the start, so what the data makes common there is
+    /// what a constrained sampler gets (see sim/scenarios/avoiding/README.md).
+    WideFirst,
 }
 
 impl PassDensity {
@@ -48,6 +53,19 @@ impl PassDensity {
             Self::NearCentre if hi <= CENTRE_X => hi - (hi - lo) * (1.0 - (1.0 - u).sqrt()),
             Self::NearCentre if lo >= CENTRE_X => lo + (hi - lo) * (1.0 - (1.0 - u).sqrt()),
             Self::NearCentre | Self::Uniform => lo + (hi - lo) * u,
+            Self::WideFirst => Self::NearCentre.pass_x((lo, hi), u),
+        }
+    }
+
+    /// The pass-through x at obstacle `level` (0 = first) from the uniform draw `u` ∈ [0, 1]: as
+    /// [`Self::pass_x`] except for `WideFirst` at the first level (one draw either way, so the
+    /// other levels of a seed's data are unchanged).
+    pub fn pass_x_at(self, level: usize, (lo, hi): (f64, f64), u: f64) -> f64 {
+        match self {
+            // Distance d from the near side with density 2d/L² (inverse CDF: d = L √u).
+            Self::WideFirst if level == 0 && hi <= CENTRE_X => hi - (hi - lo) * u.sqrt(),
+            Self::WideFirst if level == 0 && lo >= CENTRE_X => lo + (hi - lo) * u.sqrt(),
+            _ => self.pass_x((lo, hi), u),
         }
     }
 }
@@ -164,7 +182,7 @@ impl ExpertPath {
         let density = style.passes;
         let mut knots = vec![(env::START[1], env::START[0])];
         for (level, &g) in mode.0.iter().enumerate() {
-            let x = density.pass_x(GAP_X[level][g], rng.random_range(0.0..=1.0));
+            let x = density.pass_x_at(level, GAP_X[level][g], rng.random_range(0.0..=1.0));
             if level < style.late_levels
                 && style.late_share > 0.0
                 && rng.random_bool(style.late_share)
@@ -442,6 +460,40 @@ mod scenario_tests {
             modes.dedup();
             assert!(modes.len() >= 2, "{name}: safe modes {modes:?}");
             assert!(share > 0.005 && share < 0.5, "{name}: safe share {share}");
+        }
+    }
+
+    #[test]
+    fn wide_first_passes_the_first_obstacle_wide_and_leaves_the_other_levels_alone() {
+        let n = 10_000;
+        let share_wide = |d: PassDensity| {
+            (0..n)
+                .map(|i| d.pass_x_at(0, GAP_X[0][0], (i as f64 + 0.5) / n as f64))
+                .filter(|x| *x <= 0.41)
+                .count() as f64
+                / n as f64
+        };
+        // Closed forms for the gap (0.38, 0.45): far-side triangle 1 − (0.04/0.07)², near-centre
+        // triangle (0.03/0.07)².
+        assert!((share_wide(PassDensity::WideFirst) - 0.6735).abs() < 0.01);
+        assert!((share_wide(PassDensity::NearCentre) - 0.1837).abs() < 0.01);
+        for level in 1..3 {
+            for &gap in GAP_X[level] {
+                for u in [0.0, 0.3, 0.9] {
+                    let (a, b) = (
+                        PassDensity::WideFirst.pass_x_at(level, gap, u),
+                        PassDensity::NearCentre.pass_x_at(level, gap, u),
+                    );
+                    assert_eq!(a, b);
+                }
+            }
+        }
+        // Every draw stays inside its gap.
+        for &(lo, hi) in GAP_X[0] {
+            for u in [0.0, 0.5, 1.0] {
+                let x = PassDensity::WideFirst.pass_x_at(0, (lo, hi), u);
+                assert!((lo..=hi).contains(&x), "{x} outside ({lo}, {hi})");
+            }
         }
     }
 

@@ -51,6 +51,9 @@ pub(super) enum PassesFlag {
     NearCentre,
     /// Uniform over each gap (the data of the planners before it).
     Uniform,
+    /// Near-centre, except a wide berth round the first obstacle (densest on the far side of its
+    /// gaps; `PassDensity::WideFirst`).
+    WideFirst,
 }
 
 impl From<PassesFlag> for PassDensity {
@@ -58,6 +61,7 @@ impl From<PassesFlag> for PassDensity {
         match p {
             PassesFlag::NearCentre => Self::NearCentre,
             PassesFlag::Uniform => Self::Uniform,
+            PassesFlag::WideFirst => Self::WideFirst,
         }
     }
 }
