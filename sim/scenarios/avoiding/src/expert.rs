@@ -477,8 +477,8 @@ mod scenario_tests {
         // triangle (0.03/0.07)².
         assert!((share_wide(PassDensity::WideFirst) - 0.6735).abs() < 0.01);
         assert!((share_wide(PassDensity::NearCentre) - 0.1837).abs() < 0.01);
-        for level in 1..3 {
-            for &gap in GAP_X[level] {
+        for (level, gaps) in GAP_X.iter().enumerate().skip(1) {
+            for &gap in *gaps {
                 for u in [0.0, 0.3, 0.9] {
                     let (a, b) = (
                         PassDensity::WideFirst.pass_x_at(level, gap, u),
