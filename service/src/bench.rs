@@ -171,37 +171,44 @@ pub struct BenchReport {
 /// Length of one GEMM burst of a measuring round.
 const GEMM_BURST: Duration = Duration::from_millis(15);
 
-/// A 128 × 256 × 256 f32 GEMM (`Par::Seq`) run on every thread of `pool` at once for at least
-/// `min`: (FLOP done, seconds taken), summed over the threads (FLOP) and averaged (seconds). The
-/// pool is the in-process plan's own (its threads already spread over the cores: a fresh pool's
-/// threads can share one core for the first milliseconds).
-fn gemm_burst(pool: &rayon::ThreadPool, min: Duration) -> (f64, f64) {
-    let (m, k, n) = (128usize, 256usize, 256usize);
-    let calls: Vec<(u64, f64)> = pool.broadcast(|_| {
-        let a: Vec<f32> = (0..m * k)
-            .map(|i| ((i % 89) as f32 - 44.0) * 1e-2)
-            .collect();
-        let w: Vec<f32> = (0..n * k)
-            .map(|i| ((i % 97) as f32 - 48.0) * 1e-3)
-            .collect();
-        let mut y = vec![0.0f32; m * n];
-        let mut run = || {
-            gemm(
-                rm_mut(&mut y, m, n),
-                false,
-                rm(&a, m, k),
-                rm(&w, n, k).transpose(),
-            )
-        };
+/// An m × k × n f32 GEMM (`Par::Seq`, weights n × k transposed, as the planners' forwards) run
+/// back to back on this thread for at least `min` after one warm-up call: (calls, seconds).
+fn timed_gemm((m, k, n): (usize, usize, usize), min: Duration) -> (u64, f64) {
+    let a: Vec<f32> = (0..m * k)
+        .map(|i| ((i % 89) as f32 - 44.0) * 1e-2)
+        .collect();
+    let w: Vec<f32> = (0..n * k)
+        .map(|i| ((i % 97) as f32 - 48.0) * 1e-3)
+        .collect();
+    let mut y = vec![0.0f32; m * n];
+    let mut run = || {
+        gemm(
+            rm_mut(&mut y, m, n),
+            false,
+            rm(&a, m, k),
+            rm(&w, n, k).transpose(),
+        )
+    };
+    run();
+    let start = Instant::now();
+    let mut c = 0u64;
+    while start.elapsed() < min {
         run();
-        let start = Instant::now();
-        let mut c = 0u64;
-        while start.elapsed() < min {
-            run();
-            c += 1;
-        }
-        (c, start.elapsed().as_secs_f64())
-    });
+        c += 1;
+    }
+    (c, start.elapsed().as_secs_f64())
+}
+
+/// The same-run GEMM reference: 128 × 256 × 256.
+const BURST_SHAPE: (usize, usize, usize) = (128, 256, 256);
+
+/// [`BURST_SHAPE`] run on every thread of `pool` at once for at least `min`: (FLOP done,
+/// seconds taken), summed over the threads (FLOP) and averaged (seconds). The pool is the
+/// in-process plan's own (its threads already spread over the cores: a fresh pool's threads can
+/// share one core for the first milliseconds).
+fn gemm_burst(pool: &rayon::ThreadPool, min: Duration) -> (f64, f64) {
+    let calls: Vec<(u64, f64)> = pool.broadcast(|_| timed_gemm(BURST_SHAPE, min));
+    let (m, k, n) = BURST_SHAPE;
     let flop = 2.0 * (m * k * n) as f64;
     let total: f64 = calls.iter().map(|(c, _)| *c as f64 * flop).sum();
     let secs = calls.iter().map(|(_, s)| *s).sum::<f64>() / calls.len().max(1) as f64;
@@ -211,54 +218,38 @@ fn gemm_burst(pool: &rayon::ThreadPool, min: Duration) -> (f64, f64) {
 /// Length of one pinned GEMM burst per CPU of a measuring round.
 const CPU_BURST: Duration = Duration::from_millis(5);
 
-/// A 16 × 512 × 1024 f32 GEMM on this thread pinned to CPU `cpu` for at least `min`: GFLOP/s,
-/// or `None` if the thread cannot be pinned. The thread's affinity is restored after.
+/// Plan-shaped, not peak-shaped: 16 rows against 2 MiB of weights, which stream from the shared
+/// L3 on every call as a small-batch forward's do (L3 pressure from the host's other tenants can
+/// differ per vCPU, and a cache-resident GEMM would not see it).
+const PROBE_SHAPE: (usize, usize, usize) = (16, 512, 1024);
+
+/// [`PROBE_SHAPE`] on this thread pinned to CPU `cpu` for at least `min`: GFLOP/s, or `None` if
+/// the thread cannot be pinned. The thread's affinity is restored after.
 ///
 /// Why: on a shared VM the vCPUs' speeds differ and drift (another tenant on the host core), and
 /// the in-process plan and the denoiser worker may sit on different vCPUs for a whole run; the
 /// spread between the CPUs' rates bounds how finely one run can compare the two paths.
 fn pinned_gemm_rate(cpu: usize, min: Duration) -> Option<f64> {
-    // SAFETY: `cpu_set_t` is plain data; sched_{get,set}affinity only read/write the given set.
-    unsafe {
+    let size = std::mem::size_of::<libc::cpu_set_t>();
+    // SAFETY: `cpu_set_t` is plain data (all zeros is the empty set); sched_{get,set}affinity
+    // only read or write the set they are given, of `size` bytes.
+    let old = unsafe {
         let mut old: libc::cpu_set_t = std::mem::zeroed();
-        if libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut old) != 0 {
+        if libc::sched_getaffinity(0, size, &mut old) != 0 {
             return None;
         }
         let mut one: libc::cpu_set_t = std::mem::zeroed();
         libc::CPU_SET(cpu, &mut one);
-        if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &one) != 0 {
+        if libc::sched_setaffinity(0, size, &one) != 0 {
             return None;
         }
-        // Plan-shaped, not peak-shaped: 16 rows against 2 MiB of weights, which stream from the
-        // shared L3 on every call as a small-batch forward's do (L3 pressure from the host's
-        // other tenants can differ per vCPU, and a cache-resident GEMM would not see it).
-        let (m, k, n) = (16usize, 512usize, 1024usize);
-        let a: Vec<f32> = (0..m * k)
-            .map(|i| ((i % 89) as f32 - 44.0) * 1e-2)
-            .collect();
-        let w: Vec<f32> = (0..n * k)
-            .map(|i| ((i % 97) as f32 - 48.0) * 1e-3)
-            .collect();
-        let mut y = vec![0.0f32; m * n];
-        let mut run = || {
-            gemm(
-                rm_mut(&mut y, m, n),
-                false,
-                rm(&a, m, k),
-                rm(&w, n, k).transpose(),
-            )
-        };
-        run();
-        let start = Instant::now();
-        let mut c = 0u64;
-        while start.elapsed() < min {
-            run();
-            c += 1;
-        }
-        let rate = c as f64 * 2.0 * (m * k * n) as f64 / start.elapsed().as_secs_f64() / 1e9;
-        libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &old);
-        Some(rate)
-    }
+        old
+    };
+    let (calls, secs) = timed_gemm(PROBE_SHAPE, min);
+    // SAFETY: as above; `old` is the set read before.
+    unsafe { libc::sched_setaffinity(0, size, &old) };
+    let (m, k, n) = PROBE_SHAPE;
+    Some(calls as f64 * 2.0 * (m * k * n) as f64 / secs / 1e9)
 }
 
 fn gmm_model(x_dim: usize) -> GmmModelFile {

@@ -119,7 +119,7 @@ fn late_knot(
     } else {
         rng.random_range(0..gaps.len())
     };
-    let provisional = density.pass_x(gaps[provisional_gap], rng.random_range(0.0..=1.0));
+    let provisional = density.pass_x_at(level, gaps[provisional_gap], rng.random_range(0.0..=1.0));
     let (y0, x0) = prev;
     let band = LEVEL_Y[level] - BAND;
     let y_switch = if level == 0 {
