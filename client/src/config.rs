@@ -59,7 +59,8 @@ impl Default for Limits {
 pub struct ServiceConfig {
     /// Instance name: every iceoryx2 service of this instance lives under `jm2d/{service_name}/`.
     pub service_name: String,
-    /// Plan requests sampled at the same time (one sampler thread each); more wait in a queue.
+    /// Plan requests sampled at the same time (one on the dispatcher thread itself, the others
+    /// on a sampler thread each); more wait in a queue.
     pub max_in_flight: usize,
     /// Controller processes that may be connected at once.
     pub max_clients: usize,

@@ -3,7 +3,7 @@
 //! Same sampler code as in-process, same [`ChainJob`](jm2d_shared::ChainJob)s, so the same plan.
 
 use std::sync::Arc;
-use std::sync::mpsc::{self, RecvTimeoutError, Sender, TryRecvError};
+use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender, TryRecvError};
 use std::time::{Duration, Instant};
 
 use iceoryx2::port::notifier::Notifier;
@@ -33,34 +33,74 @@ pub enum BackendError {
     Cancelled,
 }
 
-/// The channel to the dispatcher plus the event that wakes it.
-pub struct DispatchLink {
+/// How a [`ServiceBackend`] hands its works to the dispatcher and waits for their outcomes.
+///
+/// Two implementations: [`ThreadLink`] for a sampler thread (a channel plus the event that wakes
+/// the dispatcher thread) and the dispatcher's own inline link, which runs one request on the
+/// dispatcher thread itself and turns the event loop while it waits (two hand-offs per step
+/// fewer, and one polling thread fewer on the cores).
+pub trait WorkLink: std::fmt::Debug {
+    /// Hands a work to the dispatcher.
+    fn send(&mut self, msg: ToDispatcher) -> Result<(), BackendError>;
+    /// Waits for the outcome of the work last sent (arriving on `rx`) until `deadline`.
+    fn wait(
+        &mut self,
+        rx: &Receiver<StepOutcome>,
+        deadline: Option<Instant>,
+    ) -> Result<StepOutcome, BackendError>;
+}
+
+/// A sampler thread's link: the channel to the dispatcher plus the event that wakes it.
+pub struct ThreadLink {
     pub tx: Sender<ToDispatcher>,
     pub wake: Notifier<ShmService>,
     /// Polling for a work's outcome before blocking on it.
     pub spin: SpinPoll,
 }
 
-impl std::fmt::Debug for DispatchLink {
+impl std::fmt::Debug for ThreadLink {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str("DispatchLink")
+        f.write_str("ThreadLink")
     }
 }
 
-impl DispatchLink {
-    pub fn send(&self, msg: ToDispatcher) -> Result<(), BackendError> {
+impl WorkLink for ThreadLink {
+    fn send(&mut self, msg: ToDispatcher) -> Result<(), BackendError> {
         self.tx.send(msg).map_err(|_| BackendError::Disconnected)?;
         self.wake
             .notify_with_custom_event_id(EventId::new(EVENT_WAKE))
             .map_err(|_| BackendError::Disconnected)?;
         Ok(())
     }
+
+    fn wait(
+        &mut self,
+        rx: &Receiver<StepOutcome>,
+        deadline: Option<Instant>,
+    ) -> Result<StepOutcome, BackendError> {
+        // A step's outcome is often due within the poll window: wait for it awake.
+        let early = self.spin.until(|| match rx.try_recv() {
+            Ok(o) => Ok(Some(o)),
+            Err(TryRecvError::Empty) => Ok(None),
+            Err(TryRecvError::Disconnected) => Err(BackendError::Disconnected),
+        })?;
+        match (early, deadline) {
+            (Some(o), _) => Ok(o),
+            (None, Some(d)) => rx
+                .recv_timeout(d.saturating_duration_since(Instant::now()))
+                .map_err(|e| match e {
+                    RecvTimeoutError::Timeout => BackendError::Deadline,
+                    RecvTimeoutError::Disconnected => BackendError::Disconnected,
+                }),
+            (None, None) => rx.recv().map_err(|_| BackendError::Disconnected),
+        }
+    }
 }
 
 /// The IPC step backend of one request.
 #[derive(Debug)]
-pub struct ServiceBackend<'a> {
-    link: &'a DispatchLink,
+pub struct ServiceBackend<'a, L: WorkLink> {
+    link: &'a mut L,
     request_id: u64,
     x_dim: usize,
     k_dim: usize,
@@ -81,9 +121,9 @@ fn backend_err(e: BackendError) -> SampleError {
     SampleError::Backend(Box::new(e))
 }
 
-impl<'a> ServiceBackend<'a> {
+impl<'a, L: WorkLink> ServiceBackend<'a, L> {
     pub fn new(
-        link: &'a DispatchLink,
+        link: &'a mut L,
         request_id: u64,
         info: &ModelInfo,
         k_dim: usize,
@@ -122,7 +162,7 @@ impl<'a> ServiceBackend<'a> {
         }
     }
 
-    /// Sends a work and sleeps until its outcome (or the deadline).
+    /// Sends a work and waits until its outcome (or the deadline).
     fn round_trip(
         &mut self,
         make: impl FnOnce(Sender<StepOutcome>) -> ToDispatcher,
@@ -131,24 +171,7 @@ impl<'a> ServiceBackend<'a> {
         let (tx, rx) = mpsc::channel();
         let start = Instant::now();
         self.link.send(make(tx)).map_err(backend_err)?;
-        // A step's outcome is often due within the poll window: wait for it awake.
-        let early = self.link.spin.until(|| match rx.try_recv() {
-            Ok(o) => Ok(Some(o)),
-            Err(TryRecvError::Empty) => Ok(None),
-            Err(TryRecvError::Disconnected) => Err(backend_err(BackendError::Disconnected)),
-        })?;
-        let outcome = match (early, self.deadline) {
-            (Some(o), _) => o,
-            (None, Some(d)) => rx
-                .recv_timeout(d.saturating_duration_since(Instant::now()))
-                .map_err(|e| match e {
-                    RecvTimeoutError::Timeout => backend_err(BackendError::Deadline),
-                    RecvTimeoutError::Disconnected => backend_err(BackendError::Disconnected),
-                })?,
-            (None, None) => rx
-                .recv()
-                .map_err(|_| backend_err(BackendError::Disconnected))?,
-        };
+        let outcome = self.link.wait(&rx, self.deadline).map_err(backend_err)?;
         self.waited += start.elapsed();
         self.stages.add(&outcome.stages);
         match &outcome.result {
@@ -161,7 +184,7 @@ impl<'a> ServiceBackend<'a> {
     }
 }
 
-impl StepBackend for ServiceBackend<'_> {
+impl<L: WorkLink> StepBackend for ServiceBackend<'_, L> {
     fn x_dim(&self) -> usize {
         self.x_dim
     }

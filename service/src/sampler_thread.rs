@@ -11,7 +11,7 @@ use jm2d_client::proto::ServiceReply;
 use jm2d_shared::{Jm2dConfig, Jm2dSampler, SampleError};
 use tracing::{info, info_span, warn};
 
-use crate::backend::{BackendError, DispatchLink, ServiceBackend};
+use crate::backend::{BackendError, ServiceBackend, ThreadLink, WorkLink};
 use crate::dispatch::messages::{PlanJob, PlanStages, ToDispatcher};
 
 /// Checks a request against the service's limits (what every job message of it will be checked
@@ -53,8 +53,8 @@ pub fn check_limits(cfg: &Jm2dConfig, job: &PlanJob, limits: &Limits) -> Result<
 }
 
 /// Runs one request; every outcome becomes a reply. `stages` gets where its time went.
-pub fn run_plan(
-    link: &DispatchLink,
+pub fn run_plan<L: WorkLink>(
+    link: &mut L,
     job: PlanJob,
     limits: &Limits,
     stages: &mut PlanStages,
@@ -119,6 +119,35 @@ pub fn run_plan(
     }
 }
 
+/// [`run_plan`], with a panic in the engine costing one request (a failed reply), not its
+/// thread; failures are logged here (a cancelled request by the dispatcher).
+pub fn run_guarded<L: WorkLink>(
+    link: &mut L,
+    job: PlanJob,
+    limits: &Limits,
+) -> (ServiceReply, PlanStages) {
+    let request_id = job.request_id;
+    let mut stages = PlanStages::default();
+    let reply = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        run_plan(link, job, limits, &mut stages)
+    }))
+    .unwrap_or_else(|p| ServiceReply::Failed {
+        reason: format!(
+            "the sampler panicked: {}",
+            p.downcast_ref::<String>()
+                .map(String::as_str)
+                .or_else(|| p.downcast_ref::<&str>().copied())
+                .unwrap_or("(no message)")
+        ),
+    });
+    if let ServiceReply::Failed { reason } = &reply
+        && *reason != BackendError::Cancelled.to_string()
+    {
+        warn!(request_id, %reason, "plan failed");
+    }
+    (reply, stages)
+}
+
 /// The body of a sampler thread: take requests until the dispatcher closes the queue.
 pub fn sampler_thread(
     index: usize,
@@ -136,7 +165,7 @@ pub fn sampler_thread(
         .notifier_builder()
         .create()
         .map_err(ipc_err("create sampler-thread notifier"))?;
-    let link = DispatchLink { tx, wake, spin };
+    let mut link = ThreadLink { tx, wake, spin };
     loop {
         let job = {
             let Ok(rx) = jobs.lock() else {
@@ -148,26 +177,7 @@ pub fn sampler_thread(
             }
         };
         let request_id = job.request_id;
-        let mut stages = PlanStages::default();
-        // A panic in the engine must cost one request, not a sampler thread.
-        let reply = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-            run_plan(&link, job, &limits, &mut stages)
-        }))
-        .unwrap_or_else(|p| ServiceReply::Failed {
-            reason: format!(
-                "the sampler panicked: {}",
-                p.downcast_ref::<String>()
-                    .map(String::as_str)
-                    .or_else(|| p.downcast_ref::<&str>().copied())
-                    .unwrap_or("(no message)")
-            ),
-        });
-        // A cancelled request (its client is gone) is logged by the dispatcher.
-        if let ServiceReply::Failed { reason } = &reply
-            && *reason != BackendError::Cancelled.to_string()
-        {
-            warn!(request_id, %reason, "plan failed");
-        }
+        let (reply, stages) = run_guarded(&mut link, job, &limits);
         if link
             .send(ToDispatcher::PlanDone {
                 request_id,

@@ -67,32 +67,40 @@ fn service_returns_the_in_process_plan_for_any_pools_and_block_size() {
 
 #[test]
 fn several_requests_in_flight_are_answered_and_each_matches() {
-    let name = unique_name("inflight");
-    let mut cfg = test_config(&name, EVALUATOR, 2, 2);
-    cfg.max_in_flight = 3;
-    let service = start(SERVICE, &cfg);
-    let mut client = service.connect().unwrap();
-    let sc = small_config(4);
-    let tickets: Vec<_> = (0..4u64)
-        .map(|seed| {
-            (
-                seed,
-                client
-                    .submit(order(seed, 2, &sc), Some(deadline()))
-                    .unwrap(),
-            )
-        })
-        .collect();
-    // Non-blocking poll of a fresh request: not ready yet, or ready; never an error.
-    let _ = client.poll(tickets[0].1).unwrap();
-    for (seed, t) in tickets {
-        let plan = client.wait(t).unwrap();
-        assert_eq!(plan, in_process(seed, 2, &sc), "seed {seed}");
+    // 1: every request runs on the dispatcher thread, one after the other; 3: one there and
+    // two on sampler threads at once, the fourth queued.
+    for in_flight in [1, 3] {
+        let name = unique_name(&format!("inflight{in_flight}"));
+        let mut cfg = test_config(&name, EVALUATOR, 2, 2);
+        cfg.max_in_flight = in_flight;
+        let service = start(SERVICE, &cfg);
+        let mut client = service.connect().unwrap();
+        let sc = small_config(4);
+        let tickets: Vec<_> = (0..4u64)
+            .map(|seed| {
+                (
+                    seed,
+                    client
+                        .submit(order(seed, 2, &sc), Some(deadline()))
+                        .unwrap(),
+                )
+            })
+            .collect();
+        // Non-blocking poll of a fresh request: not ready yet, or ready; never an error.
+        let _ = client.poll(tickets[0].1).unwrap();
+        for (seed, t) in tickets {
+            let plan = client.wait(t).unwrap();
+            assert_eq!(
+                plan,
+                in_process(seed, 2, &sc),
+                "in flight {in_flight}, seed {seed}"
+            );
+        }
+        let status = client.status(Duration::from_secs(5)).unwrap();
+        assert_eq!(status.workers.len(), 4);
+        assert!(status.in_flight.is_empty());
+        assert!(status.plans_answered >= 4);
     }
-    let status = client.status(Duration::from_secs(5)).unwrap();
-    assert_eq!(status.workers.len(), 4);
-    assert!(status.in_flight.is_empty());
-    assert!(status.plans_answered >= 4);
 }
 
 #[test]

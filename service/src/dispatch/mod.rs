@@ -6,12 +6,13 @@
 //! back, its pairs go to the evaluator pool while other blocks are still denoising. Several
 //! requests (one sampler thread each) share the pools through the same queues.
 
+mod inline;
 pub mod messages;
 mod pool;
 mod ports;
 mod send;
 
-use std::collections::{HashMap, HashSet};
+use std::collections::{HashMap, HashSet, VecDeque};
 use std::path::PathBuf;
 use std::sync::mpsc::{self, Receiver, Sender};
 use std::sync::{Arc, Mutex};
@@ -193,6 +194,11 @@ pub struct Dispatcher {
     next_request: u64,
     info: Option<ModelInfo>,
     rx: Receiver<ToDispatcher>,
+    /// Requests for the dispatcher thread to run itself, and whether it is running one.
+    inline_queue: VecDeque<PlanJob>,
+    inline_busy: bool,
+    /// Messages taken off `rx` while polling for work (handled before `rx` in the next turn).
+    early: VecDeque<ToDispatcher>,
     job_tx: Option<Sender<PlanJob>>,
     threads: Vec<JoinHandle<()>>,
     plans_answered: u64,
@@ -235,7 +241,8 @@ pub fn serve(cfg: ServiceConfig) -> Result<(), ServeError> {
     let (job_tx, job_rx) = mpsc::channel::<PlanJob>();
     let job_rx = Arc::new(Mutex::new(job_rx));
     let mut threads = Vec::new();
-    for t in 0..cfg.max_in_flight {
+    // One request in flight runs on the dispatcher thread itself (`inline`).
+    for t in 0..cfg.max_in_flight.saturating_sub(1) {
         let (names, jobs, tx, limits, spin) = (
             names.clone(),
             job_rx.clone(),
@@ -278,6 +285,9 @@ pub fn serve(cfg: ServiceConfig) -> Result<(), ServeError> {
         next_request: 1,
         info: None,
         rx,
+        early: VecDeque::new(),
+        inline_queue: VecDeque::new(),
+        inline_busy: false,
         job_tx: Some(job_tx),
         threads,
         plans_answered: 0,
@@ -320,6 +330,9 @@ pub fn serve(cfg: ServiceConfig) -> Result<(), ServeError> {
             break Err(ipc_err("read sampler events")(e).into());
         }
         if let Err(e) = disp.turn(&ids) {
+            break Err(e.into());
+        }
+        if let Err(e) = disp.run_inline(&listener) {
             break Err(e.into());
         }
         // While work is in flight the next event (a worker's reply, a sampler thread's next
@@ -368,22 +381,38 @@ impl Dispatcher {
         // `held`: requests not answered yet (between two steps of a plan no work is in flight,
         // but the sampler thread's next step is due within microseconds).
         while !self.works.is_empty() || !self.held.is_empty() {
-            let got = self.spin.until(|| {
+            let spin = self.spin;
+            let got = spin.until(|| {
                 ids.clear();
                 listener
                     .try_wait(|a| ids.push(a.id.as_value()))
                     .map_err(ipc_err("read sampler events"))?;
-                Ok::<_, IpcError>((!ids.is_empty()).then_some(()))
+                Ok::<_, IpcError>((!ids.is_empty() || self.work_arrived()).then_some(()))
             })?;
             if got.is_none() {
                 break;
             }
             self.turn(ids)?;
+            self.run_inline(listener)?;
             if self.shutdown {
                 break;
             }
         }
         Ok(())
+    }
+
+    /// Whether a worker's reply, a sampler thread's message or a plan request is waiting, read
+    /// from shared memory and the channel directly. Why: their senders raise the sampler event
+    /// only after the message is in place, and on these VMs that `sendto` plus the poller's
+    /// `recvfrom` cost several µs per hand-off, ~8 hand-offs per plan step.
+    fn work_arrived(&mut self) -> bool {
+        if let Ok(m) = self.rx.try_recv() {
+            self.early.push_back(m);
+        }
+        !self.early.is_empty()
+            || self.den.has_reply()
+            || self.eval.has_reply()
+            || self.ports.plan_server.has_requests().unwrap_or(true)
     }
 
     fn turn(&mut self, ids: &[usize]) -> Result<(), IpcError> {
@@ -537,6 +566,12 @@ impl Dispatcher {
     }
 
     fn start_job(&mut self, job: PlanJob) {
+        // The dispatcher thread runs one request itself (see `inline`); the others go to the
+        // sampler threads, or wait for the inline slot when there are none.
+        if self.threads.is_empty() || (!self.inline_busy && self.inline_queue.is_empty()) {
+            self.inline_queue.push_back(job);
+            return;
+        }
         let id = job.request_id;
         let sent = self.job_tx.as_ref().map(|tx| tx.send(job).is_ok());
         if sent != Some(true)
@@ -547,7 +582,7 @@ impl Dispatcher {
     }
 
     fn drain_threads(&mut self) -> Result<(), IpcError> {
-        while let Ok(msg) = self.rx.try_recv() {
+        while let Some(msg) = self.early.pop_front().or_else(|| self.rx.try_recv().ok()) {
             match msg {
                 ToDispatcher::Step(s) if self.pool_failure().is_some() => {
                     let why = self.pool_failure().unwrap_or_default().to_string();
@@ -578,27 +613,30 @@ impl Dispatcher {
                     request_id,
                     reply,
                     stages,
-                } => {
-                    if self.cancelled.remove(&request_id) {
-                        // Its client is gone: nobody to answer.
-                        continue;
-                    }
-                    self.plans_answered += 1;
-                    if matches!(*reply, ServiceReply::Plan(_)) {
-                        self.add_stages(&stages);
-                    }
-                    if let Some(h) = self.held.remove(&request_id) {
-                        info!(
-                            request = request_id,
-                            ms = h.since.elapsed().as_secs_f64() * 1e3,
-                            "plan answered"
-                        );
-                        self.respond(h.active, &reply);
-                    }
-                }
+                } => self.plan_done(request_id, &reply, &stages),
             }
         }
         Ok(())
+    }
+
+    /// A request's plan is finished (by a sampler thread or inline): answer its client.
+    fn plan_done(&mut self, request_id: u64, reply: &ServiceReply, stages: &PlanStages) {
+        if self.cancelled.remove(&request_id) {
+            // Its client is gone: nobody to answer.
+            return;
+        }
+        self.plans_answered += 1;
+        if matches!(reply, ServiceReply::Plan(_)) {
+            self.add_stages(stages);
+        }
+        if let Some(h) = self.held.remove(&request_id) {
+            info!(
+                request = request_id,
+                ms = h.since.elapsed().as_secs_f64() * 1e3,
+                "plan answered"
+            );
+            self.respond(h.active, reply);
+        }
     }
 
     fn add_step(&mut self, s: Box<messages::StepWork>) {
@@ -1060,6 +1098,7 @@ impl Dispatcher {
             self.respond(h.active, &ServiceReply::ShuttingDown);
         }
         self.backlog.clear();
+        self.inline_queue.clear();
         self.job_tx = None;
         let ids: Vec<u64> = self.works.keys().copied().collect();
         for id in ids {
@@ -1068,6 +1107,7 @@ impl Dispatcher {
         // Sampler threads may still be reporting: keep draining until they all exited.
         for h in std::mem::take(&mut self.threads) {
             while !h.is_finished() {
+                self.early.clear();
                 while self.rx.try_recv().is_ok() {}
                 std::thread::sleep(Duration::from_millis(5));
             }

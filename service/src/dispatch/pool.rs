@@ -412,6 +412,13 @@ impl<H: std::fmt::Debug + ZeroCopySend, T: std::fmt::Debug + ZeroCopySend + 'sta
         }
     }
 
+    /// Whether a job's reply is waiting (a cheap shared-memory check, for polling).
+    pub fn has_reply(&self) -> bool {
+        self.slots
+            .iter()
+            .any(|s| s.job.as_ref().is_some_and(|(_, _, p)| p.has_response()))
+    }
+
     /// The next finished job from slot `*from` on: its slot becomes idle and `*from` moves past
     /// it. Stale replies (of an earlier job) are dropped here.
     pub fn collect(&mut self, from: &mut usize) -> Option<(usize, Task, Reply<T>)> {
