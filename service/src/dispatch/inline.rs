@@ -52,7 +52,7 @@ impl InlineLink<'_> {
                 .map_err(jm2d_client::ipc::ipc_err("read sampler events"))?;
             Ok::<_, IpcError>((!ids.is_empty() || disp.work_arrived()).then_some(()))
         })?;
-        if got.is_some() {
+        if got.is_some() || disp.poll_for_reply() {
             return Ok(());
         }
         let sleep = until.map_or(MAX_SLEEP, |u| {

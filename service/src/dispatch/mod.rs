@@ -207,6 +207,8 @@ pub struct Dispatcher {
     shutdown: bool,
     /// Polling for the next event while a plan is being sampled.
     spin: SpinPoll,
+    /// The machine's available parallelism (see [`Dispatcher::poll_for_reply`]).
+    cores: usize,
     last_supervise: Instant,
     /// When the node list was last read for [`Dispatcher::cancel_abandoned`].
     last_liveness: Instant,
@@ -295,6 +297,7 @@ pub fn serve(cfg: ServiceConfig) -> Result<(), ServeError> {
         stages: StageTotals::default(),
         shutdown: false,
         spin: SpinPoll::from_micros(cfg_spin),
+        cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
         last_supervise: Instant::now(),
         last_liveness: Instant::now(),
     };
@@ -389,7 +392,7 @@ impl Dispatcher {
                     .map_err(ipc_err("read sampler events"))?;
                 Ok::<_, IpcError>((!ids.is_empty() || self.work_arrived()).then_some(()))
             })?;
-            if got.is_none() {
+            if got.is_none() && !self.poll_for_reply() {
                 break;
             }
             self.turn(ids)?;
@@ -413,6 +416,17 @@ impl Dispatcher {
             || self.den.has_reply()
             || self.eval.has_reply()
             || self.ports.plan_server.has_requests().unwrap_or(true)
+    }
+
+    /// Whether the dispatcher should keep polling past the poll window: a worker is running a
+    /// job of ours (its reply is due) and a core is left for the poll. Why: a sleeping
+    /// dispatcher sees a reply ~35 µs late on these VMs, and a PointMaze-setting plan's first
+    /// chain job (~2.3 ms) outlasts the window; but with every core computing, a poller takes
+    /// time from the workers (measured: paper setting 1.28–1.34 × in-process with it, 1.05
+    /// without). A hung job still ends by `job_timeout_ms` (supervision runs every turn).
+    fn poll_for_reply(&self) -> bool {
+        let busy = self.den.jobs_out() + self.eval.jobs_out();
+        busy > 0 && busy < self.cores
     }
 
     fn turn(&mut self, ids: &[usize]) -> Result<(), IpcError> {

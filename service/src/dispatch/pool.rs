@@ -412,6 +412,11 @@ impl<H: std::fmt::Debug + ZeroCopySend, T: std::fmt::Debug + ZeroCopySend + 'sta
         }
     }
 
+    /// How many workers of this pool are running a job.
+    pub fn jobs_out(&self) -> usize {
+        self.slots.iter().filter(|s| s.job.is_some()).count()
+    }
+
     /// Whether a job's reply is waiting (a cheap shared-memory check, for polling).
     pub fn has_reply(&self) -> bool {
         self.slots
