@@ -106,6 +106,7 @@ pub fn run_plan<L: WorkLink>(
         Err(SampleError::Backend(e)) => match e.downcast_ref::<BackendError>() {
             Some(BackendError::Deadline) => ServiceReply::DeadlinePassed,
             Some(BackendError::Rejected(m)) => ServiceReply::Rejected { reason: m.clone() },
+            Some(BackendError::Disconnected) => ServiceReply::ShuttingDown,
             Some(other) => ServiceReply::Failed {
                 reason: other.to_string(),
             },

@@ -330,6 +330,52 @@ fn sigterm_stops_workers_and_leaves_no_shared_memory() {
 }
 
 #[test]
+fn sigterm_during_a_plan_answers_it_and_stops_promptly() {
+    // The plan runs on the dispatcher thread itself (the first request in flight), which keeps
+    // polling while its jobs are out: the signal must still stop it at the next job boundary.
+    let name = unique_name("sigterm-busy");
+    let service = start(SERVICE, &test_config(&name, EVALUATOR, 1, 1));
+    let mut client = service.connect().unwrap();
+    let slow = Jm2dConfig {
+        steps: 25,
+        n_chains: 256,
+        n_k: 64,
+        chain_block: 8,
+        ..Jm2dConfig::default()
+    };
+    let ticket = client
+        .submit(order(9, 64, &slow), Some(deadline()))
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    let busy = client.status(Duration::from_secs(5)).unwrap();
+    assert_eq!(busy.in_flight.len(), 1, "the slow plan should still run");
+    let pid = service.pid().unwrap();
+    let t0 = Instant::now();
+    assert!(
+        Command::new("kill")
+            .args(["-TERM", &pid.to_string()])
+            .status()
+            .unwrap()
+            .success()
+    );
+    match client.wait(ticket) {
+        Err(ClientError::Failed { reason }) if reason.contains("shutting down") => {}
+        Err(ClientError::ServiceGone) => {}
+        other => panic!("expected a shutting-down answer, got {other:?}"),
+    }
+    let exit = service.shutdown(Duration::from_secs(10)).unwrap();
+    assert!(exit.success(), "service exit status {exit}");
+    assert!(
+        t0.elapsed() < Duration::from_secs(3),
+        "stopped late: {:?}",
+        t0.elapsed()
+    );
+    // The client's ports keep the services it uses alive until it goes.
+    drop(client);
+    assert_eq!(services_of(&name), Vec::<String>::new(), "left behind");
+}
+
+#[test]
 fn shutdown_request_on_drop_leaves_no_shared_memory() {
     let name = unique_name("drop");
     let service = start(SERVICE, &test_config(&name, EVALUATOR, 1, 1));

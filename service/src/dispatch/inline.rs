@@ -91,7 +91,7 @@ impl WorkLink for InlineLink<'_> {
                 Err(TryRecvError::Disconnected) => return Err(BackendError::Disconnected),
                 Err(TryRecvError::Empty) => {}
             }
-            if self.disp.shutdown {
+            if self.disp.shutdown || self.disp.check_signal() {
                 return Err(BackendError::Disconnected);
             }
             if deadline.is_some_and(|d| Instant::now() >= d) {
@@ -142,7 +142,7 @@ impl Dispatcher {
             if let Some(e) = error {
                 return Err(e);
             }
-            if self.shutdown {
+            if self.shutdown || self.signalled {
                 break;
             }
         }

@@ -45,6 +45,9 @@ use ports::Ports;
 
 use crate::sampler_thread::sampler_thread;
 
+/// How often the polling loops look for SIGINT/SIGTERM (see [`Dispatcher::check_signal`]).
+const SIGNAL_CHECK_PERIOD: Duration = Duration::from_millis(10);
+
 type PlanActive = ActiveRequest<ShmService, [u8], RequestTag, [u8], RequestTag>;
 
 /// A work the dispatcher is running: its buffers and how many tasks are still out.
@@ -207,6 +210,9 @@ pub struct Dispatcher {
     shutdown: bool,
     /// Polling for the next event while a plan is being sampled.
     spin: SpinPoll,
+    /// SIGINT/SIGTERM seen by [`Dispatcher::check_signal`], and when it last looked.
+    signalled: bool,
+    last_signal_check: Instant,
     /// The machine's available parallelism (see [`Dispatcher::poll_for_reply`]).
     cores: usize,
     last_supervise: Instant,
@@ -298,6 +304,8 @@ pub fn serve(cfg: ServiceConfig) -> Result<(), ServeError> {
         shutdown: false,
         spin: SpinPoll::from_micros(cfg_spin),
         cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
+        signalled: false,
+        last_signal_check: Instant::now(),
         last_supervise: Instant::now(),
         last_liveness: Instant::now(),
     };
@@ -342,6 +350,10 @@ pub fn serve(cfg: ServiceConfig) -> Result<(), ServeError> {
         // step) is usually due soon: poll for it awake before sleeping again (see `SpinPoll`).
         if let Err(e) = disp.poll_while_busy(&listener, &mut ids) {
             break Err(e.into());
+        }
+        if disp.signalled {
+            info!("signal received: shutting down");
+            break Ok(());
         }
         if disp.shutdown {
             info!("shutdown requested by a client");
@@ -397,7 +409,7 @@ impl Dispatcher {
             }
             self.turn(ids)?;
             self.run_inline(listener)?;
-            if self.shutdown {
+            if self.shutdown || self.check_signal() {
                 break;
             }
         }
@@ -427,6 +439,19 @@ impl Dispatcher {
     fn poll_for_reply(&self) -> bool {
         let busy = self.den.jobs_out() + self.eval.jobs_out();
         busy > 0 && busy < self.cores
+    }
+
+    /// Whether SIGINT/SIGTERM arrived (then `signalled` stays set). The top-level wait sees a
+    /// signal itself; this is for the loops that keep polling while work is out (under steady
+    /// load, or during a long inline request, they may not return to it for a long time).
+    /// Checked at most every [`SIGNAL_CHECK_PERIOD`]: the check is a syscall.
+    fn check_signal(&mut self) -> bool {
+        if !self.signalled && self.last_signal_check.elapsed() >= SIGNAL_CHECK_PERIOD {
+            self.last_signal_check = Instant::now();
+            // `wait(0)` reports (and consumes) a pending termination request or interrupt.
+            self.signalled = self.ports.node.wait(Duration::ZERO).is_err();
+        }
+        self.signalled
     }
 
     fn turn(&mut self, ids: &[usize]) -> Result<(), IpcError> {
