@@ -280,3 +280,41 @@ fn fine_tuning_starts_from_another_runs_weights_and_inpaint_noise_acts() {
         other => panic!("expected a config error, got {:?}", other.map(|(_, r)| r)),
     }
 }
+
+#[test]
+fn a_step_split_over_threads_is_the_one_thread_step_up_to_rounding() {
+    let data = two_mode_data(200);
+    let c = config(40);
+    let with = |threads| RunOptions {
+        threads,
+        ..RunOptions::default()
+    };
+    let (one, r1) = train_planner(&c, &data, with(1)).expect("one thread");
+    let (two, r2) = train_planner(&c, &data, with(2)).expect("two threads");
+    let (three, _) = train_planner(&c, &data, with(3)).expect("three threads");
+    let (two_again, _) = train_planner(&c, &data, with(2)).expect("two threads again");
+    // Same thread count, same run: bit for bit.
+    assert_eq!(params(&two), params(&two_again));
+    // Across counts only the gradient sums' rounding differs: the runs stay together.
+    assert_eq!(r1.val_history.len(), r2.val_history.len());
+    for ((s1, v1), (s2, v2)) in r1.val_history.iter().zip(&r2.val_history) {
+        assert_eq!(s1, s2);
+        assert!(
+            (v1 - v2).abs() <= 1e-3 * v1.abs().max(1e-3),
+            "step {s1}: {v1} vs {v2}"
+        );
+    }
+    for other in [&two, &three] {
+        let max = params(&one)
+            .iter()
+            .zip(params(other))
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        // Measured: 3.6e-7 after 40 steps (a 2× gradient error, undone by Adam only in part, gives 2e-3).
+        assert!(max < 1e-5, "largest weight difference {max}");
+        assert!(
+            max > 0.0 || c.batch_size == 1,
+            "threads had no effect at all"
+        );
+    }
+}

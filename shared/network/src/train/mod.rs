@@ -106,6 +106,11 @@ pub struct RunOptions<'a> {
     /// as usual). Ignored when `resume` continues this run's own checkpoint.
     pub init_from: Option<PathBuf>,
     pub selector: Option<Selector<'a>>,
+    /// Threads one optimiser step runs on (0 or 1: the calling thread only). The batch is split
+    /// into this many row shards, each forward and backward on its own thread, and their
+    /// gradients summed: the same step as one thread up to float summation order (so a run is
+    /// reproducible for a given thread count, not across counts).
+    pub threads: usize,
 }
 
 /// Trains an MLP on `data` (raw units; the min-max statistics are fitted here and stored in the
@@ -384,7 +389,53 @@ impl<P: ParamSlices> Run<P> {
     }
 }
 
-fn run<N: TrainNet>(
+/// Rows `start .. start + count` of a batch of `rows`, in `shards` near-equal parts (at most
+/// `rows` parts, none empty).
+fn row_shards(rows: usize, shards: usize) -> Vec<(usize, usize)> {
+    let k = shards.clamp(1, rows.max(1));
+    let (base, extra) = (rows / k, rows % k);
+    let mut at = 0;
+    (0..k)
+        .map(|i| {
+            let n = base + usize::from(i < extra);
+            let s = (at, n);
+            at += n;
+            s
+        })
+        .collect()
+}
+
+/// One shard's share of a batch step: its rows of the inputs and targets, its tape and its
+/// gradient buffer (`dy` rows of the shard).
+struct Shard<'b, T, P> {
+    rows: usize,
+    x: &'b [f32],
+    cond: &'b [f32],
+    taus: &'b [usize],
+    target: &'b [f32],
+    dy: &'b mut [f32],
+    tape: &'b mut T,
+    grads: &'b mut P,
+}
+
+/// Forward, loss and backward of one shard; the loss and `dy` are scaled by `share` (its rows /
+/// the batch's) so that the shards' sums are the whole batch's mean loss and gradient.
+fn shard_step<N: TrainNet>(
+    net: &N,
+    params: &N::Params,
+    weights: &[f32],
+    share: f64,
+    sh: Shard<'_, N::Tape, N::Params>,
+) -> f64 {
+    let y = net.forward(params, sh.tape, sh.rows, sh.x, sh.cond, sh.taus);
+    let loss = weighted_mse(y, sh.target, weights, Some(&mut *sh.dy));
+    let f = share as f32;
+    sh.dy.iter_mut().for_each(|g| *g *= f);
+    net.backward(params, sh.tape, sh.rows, sh.dy, sh.grads);
+    loss * share
+}
+
+fn run<N: TrainNet + Sync>(
     net: &N,
     config: &TrainConfig,
     data: &Dataset,
@@ -483,7 +534,10 @@ fn run<N: TrainNet>(
         },
     };
     let mut grads = run.params.zeros_like();
-    let mut tape = net.tape(bs);
+    let shards = row_shards(bs, opts.threads);
+    let mut tapes: Vec<N::Tape> = shards.iter().map(|&(_, n)| net.tape(n)).collect();
+    // The first shard's gradients go to `grads`; the others' here, then are added to it.
+    let mut more_grads: Vec<N::Params> = (1..shards.len()).map(|_| grads.zeros_like()).collect();
     let (mut bx, mut bc) = (vec![0.0f32; bs * xd], vec![0.0f32; bs * cd]);
     let mut target = vec![0.0f32; bs * xd];
     let mut dy = vec![0.0f32; bs * xd];
@@ -591,13 +645,61 @@ fn run<N: TrainNet>(
                 &mut rng,
             );
         }
-        let y = net.forward(&run.params, &mut tape, bs, &bx, &bc, &taus);
-        let loss = weighted_mse(y, &target, &loss_weights, Some(&mut dy));
+        let loss = {
+            let (params, weights) = (&run.params, &loss_weights[..]);
+            let mut parts = Vec::with_capacity(shards.len());
+            let (mut dy_rest, mut tape_rest) = (&mut dy[..], &mut tapes[..]);
+            let mut grad_rest = std::iter::once(&mut grads).chain(more_grads.iter_mut());
+            for &(a, n) in &shards {
+                let (dy_s, d) = dy_rest.split_at_mut(n * xd);
+                let (tape_s, t) = tape_rest
+                    .split_first_mut()
+                    .unwrap_or_else(|| unreachable!("one tape per shard"));
+                dy_rest = d;
+                tape_rest = t;
+                let grads_s = grad_rest
+                    .next()
+                    .unwrap_or_else(|| unreachable!("one gradient buffer per shard"));
+                parts.push(Shard {
+                    rows: n,
+                    x: &bx[a * xd..(a + n) * xd],
+                    cond: &bc[a * cd..(a + n) * cd],
+                    taus: &taus[a..a + n],
+                    target: &target[a * xd..(a + n) * xd],
+                    dy: dy_s,
+                    tape: tape_s,
+                    grads: grads_s,
+                });
+            }
+            let share = |n: usize| n as f64 / bs as f64;
+            let mut parts = parts.into_iter();
+            let first = parts
+                .next()
+                .unwrap_or_else(|| unreachable!("at least one shard"));
+            std::thread::scope(|scope| {
+                let others: Vec<_> = parts
+                    .map(|sh| {
+                        let w = share(sh.rows);
+                        scope.spawn(move || shard_step(net, params, weights, w, sh))
+                    })
+                    .collect();
+                let w = share(first.rows);
+                let mut loss = shard_step(net, params, weights, w, first);
+                for h in others {
+                    loss += h.join().unwrap_or_else(|p| std::panic::resume_unwind(p));
+                }
+                loss
+            })
+        };
         if !loss.is_finite() {
             bar.abandon();
             return Err(TrainError::Diverged { step });
         }
-        net.backward(&run.params, &mut tape, bs, &dy, &mut grads);
+        for g in &more_grads {
+            for (dst, (src, _)) in grads.slices_mut().into_iter().zip(g.slices()) {
+                dst.iter_mut().zip(src).for_each(|(d, s)| *d += s);
+            }
+        }
         let lr = learning_rate(config, step);
         run.opt.step(
             &mut run.params,

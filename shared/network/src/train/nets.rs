@@ -110,8 +110,8 @@ impl ParamSlices for FlatParams {
 /// A trainable ε-network: forward on noised rows with per-row timesteps, backward, and the
 /// served model made from trained parameters.
 pub trait TrainNet {
-    type Params: ParamSlices;
-    type Tape;
+    type Params: ParamSlices + Sync;
+    type Tape: Send;
     fn init(&self, rng: &mut rand_chacha::ChaCha8Rng) -> Self::Params;
     fn tape(&self, capacity: usize) -> Self::Tape;
     /// ε̂ for `rows` rows of x_τ (rows × x_dim), cond (rows × cond_dim), τ per row.

@@ -60,6 +60,11 @@ pub struct TrainArgs {
     /// the EMA weights at that step are written to `--model`.
     #[arg(long)]
     pub(super) stop_after: Option<usize>,
+    /// Threads per optimiser step: the batch is split into this many row shards whose
+    /// gradients are summed. 1 (the default) leaves the other cores free; a run is
+    /// reproducible for a given count (counts differ in float rounding only).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..=64))]
+    pub(super) threads: u16,
     /// Closed-loop checkpoint selection: every this many steps, roll the EMA planner out
     /// unconstrained and keep the snapshot with the best success + 0.25 × mode entropy (0: off,
     /// keep the best validation loss).
@@ -174,6 +179,7 @@ pub fn train(a: &TrainArgs) -> anyhow::Result<()> {
         checkpoint_every: a.checkpoint_every,
         resume: a.checkpoint.is_some(),
         stop_after: a.stop_after,
+        threads: usize::from(a.threads),
         init_from: a.init_from.clone(),
         selector,
     };

@@ -68,6 +68,11 @@ pub struct TrainArgs {
     /// End this session after this many steps in total (resume later with --checkpoint).
     #[arg(long)]
     pub stop_after: Option<usize>,
+    /// Threads per optimiser step: the batch is split into this many row shards whose
+    /// gradients are summed. 1 (the default) leaves the other cores free; a run is
+    /// reproducible for a given count (counts differ in float rounding only).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..=64))]
+    pub threads: u16,
     /// Hidden width of the residual MLP.
     #[arg(long, default_value_t = 256)]
     pub hidden: usize,
@@ -168,6 +173,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
         checkpoint_every: a.checkpoint_every,
         resume: a.checkpoint.is_some(),
         stop_after: a.stop_after,
+        threads: usize::from(a.threads),
         ..RunOptions::default()
     };
     let (model, report) = train_planner(&config, &data, opts)?;
