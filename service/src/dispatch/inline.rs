@@ -119,13 +119,21 @@ impl InlineLink<'_> {
 }
 
 impl Dispatcher {
+    /// A request waiting for a sampler thread, if every thread is busy: an idle thread waits on
+    /// the queue holding its lock (and takes the request itself), so a free lock means none is
+    /// idle.
+    fn take_queued(&self) -> Option<super::messages::PlanJob> {
+        let rx = self.job_rx.try_lock().ok()?;
+        rx.try_recv().ok()
+    }
+
     /// Runs the requests queued for the dispatcher thread, one after the other, and answers
     /// them. An event-loop failure met meanwhile is returned after the request is answered.
     pub(super) fn run_inline(&mut self, listener: &Listener<ShmService>) -> Result<(), IpcError> {
         if self.inline_busy {
             return Ok(());
         }
-        while let Some(job) = self.inline_queue.pop_front() {
+        while let Some(job) = self.inline_queue.pop_front().or_else(|| self.take_queued()) {
             let request_id = job.request_id;
             let limits = self.cfg.limits.clone();
             self.inline_busy = true;

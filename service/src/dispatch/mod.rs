@@ -203,6 +203,9 @@ pub struct Dispatcher {
     /// Messages taken off `rx` while polling for work (handled before `rx` in the next turn).
     early: VecDeque<ToDispatcher>,
     job_tx: Option<Sender<PlanJob>>,
+    /// The sampler threads' side of `job_tx`: the inline slot takes a queued request from it
+    /// when every sampler thread is busy (none is waiting on it, so the lock is free).
+    job_rx: Arc<Mutex<Receiver<PlanJob>>>,
     threads: Vec<JoinHandle<()>>,
     plans_answered: u64,
     redispatched: u64,
@@ -297,6 +300,7 @@ pub fn serve(cfg: ServiceConfig) -> Result<(), ServeError> {
         inline_queue: VecDeque::new(),
         inline_busy: false,
         job_tx: Some(job_tx),
+        job_rx,
         threads,
         plans_answered: 0,
         redispatched: 0,
