@@ -19,8 +19,9 @@ use jm2d_maze::filter::{HORIZON, X_DIM};
 use jm2d_maze::methods::{InProcessSource, Method, PlannerModel};
 use jm2d_maze::plan_layout::DP_COND_DIM;
 use jm2d_maze::{FilterConfig, Maze, PlanLayout};
+use jm2d_network::PlannerNet;
 use jm2d_network::io::ScheduleMeta;
-use jm2d_network::train::{Dataset, RunOptions, TrainConfig, train_planner};
+use jm2d_network::train::{Dataset, RunOptions, Selector, TrainConfig, train_planner};
 use jm2d_shared::Jm2dConfig;
 use serde_json::json;
 
@@ -99,6 +100,52 @@ pub struct TrainArgs {
     /// Diffusion steps I of the check's sampler.
     #[arg(long, default_value_t = 10)]
     pub eval_steps: usize,
+    /// Closed-loop checkpoint selection, as the release selects its Diffusion Policy by rollout
+    /// success: every this many steps, roll the EMA planner out unfiltered at w = 0 and keep the
+    /// snapshot with the best success (0: off, keep the best validation loss).
+    #[arg(long, default_value_t = 0)]
+    pub select_every: usize,
+    /// Episodes of each selection rollout (env seeds from [`SELECT_SEED`], apart from the
+    /// evaluation's).
+    #[arg(long, default_value_t = 20)]
+    pub select_episodes: usize,
+}
+
+/// First env seed of the selection rollouts: `maze eval` starts at `--seed` (0), so selection
+/// does not pick a snapshot by the episodes it is then scored on.
+pub const SELECT_SEED: u64 = 1000;
+
+/// Unfiltered DP at w = 0 from env seed `seed`: (safe success, collisions, mean horizon).
+fn dp_check(
+    model: PlannerNet,
+    layout: PlanLayout,
+    maze: &Maze,
+    seed: u64,
+    episodes: usize,
+    steps: usize,
+) -> anyhow::Result<(f64, usize, f64)> {
+    let planner = LoadedPlanner::from_model(model, layout)?;
+    let filter = planner.filter(maze, 0.0, FilterConfig::default())?;
+    let pm = PlannerModel::new(&planner.model, &planner.cond, planner.layout)?;
+    let cfg = Jm2dConfig {
+        steps,
+        ..Jm2dConfig::default()
+    };
+    let (s, _) = run_seeds(
+        maze,
+        &filter,
+        &[seed],
+        episodes,
+        &EpisodeRules::for_maze(maze),
+        || InProcessSource {
+            method: Method::Dp,
+            model: pm,
+            config: cfg.clone(),
+            gibbs_rounds: 0,
+        },
+        &|| {},
+    )?;
+    Ok((s.safe_success.0, s.collisions, s.horizon.0))
 }
 
 /// Loads the training rows of `path` for `maze`: (rows, layout, generator metadata).
@@ -168,12 +215,37 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
         data.len(),
         data_path.display()
     );
+    let (select_episodes, select_steps) = (a.select_episodes, a.eval_steps);
+    let select_maze = maze.clone();
+    let selector = (a.select_every > 0 && select_episodes > 0).then(|| Selector {
+        every: a.select_every,
+        score: Box::new(move |m: &PlannerNet| {
+            match dp_check(
+                m.clone(),
+                layout,
+                &select_maze,
+                SELECT_SEED,
+                select_episodes,
+                select_steps,
+            ) {
+                Ok((success, collisions, _)) => {
+                    tracing::info!(success, collisions, "selection rollouts");
+                    success
+                }
+                Err(e) => {
+                    tracing::warn!("selection rollouts failed: {e:#}");
+                    f64::NEG_INFINITY
+                }
+            }
+        }),
+    });
     let opts = RunOptions {
         checkpoint: a.checkpoint.clone(),
         checkpoint_every: a.checkpoint_every,
         resume: a.checkpoint.is_some(),
         stop_after: a.stop_after,
         threads: usize::from(a.threads),
+        selector,
         ..RunOptions::default()
     };
     let (model, report) = train_planner(&config, &data, opts)?;
@@ -204,37 +276,15 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
         size as f64 / 1e6
     );
     if a.eval_episodes > 0 {
-        let planner = LoadedPlanner::from_model(model, layout)?;
-        let filter = planner.filter(&maze, 0.0, FilterConfig::default())?;
-        let pm = PlannerModel::new(&planner.model, &planner.cond, planner.layout)?;
-        let cfg = Jm2dConfig {
-            steps: a.eval_steps,
-            ..Jm2dConfig::default()
-        };
         let t1 = Instant::now();
-        let (s, _) = run_seeds(
-            &maze,
-            &filter,
-            &[0],
-            a.eval_episodes,
-            &EpisodeRules::for_maze(&maze),
-            || InProcessSource {
-                method: Method::Dp,
-                model: pm,
-                config: cfg.clone(),
-                gibbs_rounds: 0,
-            },
-            &|| {},
-        )?;
+        let (success, collisions, horizon) =
+            dp_check(model, layout, &maze, 0, a.eval_episodes, a.eval_steps)?;
         println!(
-            "unfiltered DP at w = 0 on {} ({} episodes, I = {}, {} actions per cycle): success {:.2}, collisions {}, horizon {:.0} ({:.0} s)",
+            "unfiltered DP at w = 0 on {} ({} episodes, I = {}, {} actions per cycle): success {success:.2}, collisions {collisions}, horizon {horizon:.0} ({:.0} s)",
             maze.name,
-            s.episodes,
+            a.eval_episodes,
             a.eval_steps,
             layout.exec_steps(),
-            s.safe_success.0,
-            s.collisions,
-            s.horizon.0,
             t1.elapsed().as_secs_f64()
         );
     }
