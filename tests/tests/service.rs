@@ -40,6 +40,17 @@ fn in_process(seed: u64, particles: usize, cfg: &Jm2dConfig) -> Plan {
     jm2d_tests::in_process_plan(seed, particles, cfg)
 }
 
+/// A plan that takes long enough (hundreds of ms with 8+ particles) to act on it mid-way.
+fn slow_config() -> Jm2dConfig {
+    Jm2dConfig {
+        steps: 25,
+        n_chains: 256,
+        n_k: 64,
+        chain_block: 8,
+        ..Jm2dConfig::default()
+    }
+}
+
 fn deadline() -> Instant {
     Instant::now() + Duration::from_secs(60)
 }
@@ -238,13 +249,7 @@ fn a_deadline_passing_mid_plan_is_reported_and_the_service_carries_on() {
     let name = unique_name("deadline");
     let service = start(SERVICE, &test_config(&name, EVALUATOR, 1, 1));
     let mut client = service.connect().unwrap();
-    let slow = Jm2dConfig {
-        steps: 25,
-        n_chains: 256,
-        n_k: 64,
-        chain_block: 8,
-        ..Jm2dConfig::default()
-    };
+    let slow = slow_config();
     let t0 = Instant::now();
     match client.plan(
         order(9, 8, &slow),
@@ -336,13 +341,7 @@ fn sigterm_during_a_plan_answers_it_and_stops_promptly() {
     let name = unique_name("sigterm-busy");
     let service = start(SERVICE, &test_config(&name, EVALUATOR, 1, 1));
     let mut client = service.connect().unwrap();
-    let slow = Jm2dConfig {
-        steps: 25,
-        n_chains: 256,
-        n_k: 64,
-        chain_block: 8,
-        ..Jm2dConfig::default()
-    };
+    let slow = slow_config();
     let ticket = client
         .submit(order(9, 64, &slow), Some(deadline()))
         .unwrap();

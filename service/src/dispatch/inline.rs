@@ -43,16 +43,8 @@ impl InlineLink<'_> {
     /// Waits (polling for the spin window, then sleeping on the sampler event) until an event
     /// or a message is there, or `until` passes.
     fn await_event(&mut self, until: Option<Instant>) -> Result<(), IpcError> {
-        let spin = self.disp.spin;
         let (disp, listener, ids) = (&mut *self.disp, self.listener, &mut self.ids);
-        ids.clear();
-        let got = spin.until(|| {
-            listener
-                .try_wait(|a| ids.push(a.id.as_value()))
-                .map_err(jm2d_client::ipc::ipc_err("read sampler events"))?;
-            Ok::<_, IpcError>((!ids.is_empty() || disp.work_arrived()).then_some(()))
-        })?;
-        if got.is_some() || disp.poll_for_reply() {
+        if disp.poll_window(listener, ids)? || disp.poll_for_reply() {
             return Ok(());
         }
         let sleep = until.map_or(MAX_SLEEP, |u| {
@@ -79,12 +71,7 @@ impl WorkLink for InlineLink<'_> {
         rx: &Receiver<StepOutcome>,
         deadline: Option<Instant>,
     ) -> Result<StepOutcome, BackendError> {
-        let mut ids = std::mem::take(&mut self.ids);
-        let turned = self.disp.turn(&ids);
-        self.ids = std::mem::take(&mut ids);
-        if let Err(e) = turned {
-            return Err(self.fail(e));
-        }
+        self.turn()?;
         loop {
             match rx.try_recv() {
                 Ok(o) => return Ok(o),
@@ -100,17 +87,20 @@ impl WorkLink for InlineLink<'_> {
             if let Err(e) = self.await_event(deadline) {
                 return Err(self.fail(e));
             }
-            let ids = std::mem::take(&mut self.ids);
-            let turned = self.disp.turn(&ids);
-            self.ids = ids;
-            if let Err(e) = turned {
-                return Err(self.fail(e));
-            }
+            self.turn()?;
         }
     }
 }
 
 impl InlineLink<'_> {
+    /// One turn of the dispatcher's event loop with the events read since the last one.
+    fn turn(&mut self) -> Result<(), BackendError> {
+        let ids = std::mem::take(&mut self.ids);
+        let turned = self.disp.turn(&ids);
+        self.ids = ids;
+        turned.map_err(|e| self.fail(e))
+    }
+
     fn fail(&mut self, e: IpcError) -> BackendError {
         let m = format!("the dispatcher's event loop failed: {e}");
         self.error = Some(e);

@@ -400,15 +400,8 @@ impl Dispatcher {
         // `held`: requests not answered yet (between two steps of a plan no work is in flight,
         // but the sampler thread's next step is due within microseconds).
         while !self.works.is_empty() || !self.held.is_empty() {
-            let spin = self.spin;
-            let got = spin.until(|| {
-                ids.clear();
-                listener
-                    .try_wait(|a| ids.push(a.id.as_value()))
-                    .map_err(ipc_err("read sampler events"))?;
-                Ok::<_, IpcError>((!ids.is_empty() || self.work_arrived()).then_some(()))
-            })?;
-            if got.is_none() && !self.poll_for_reply() {
+            let got = self.poll_window(listener, ids)?;
+            if !got && !self.poll_for_reply() {
                 break;
             }
             self.turn(ids)?;
@@ -418,6 +411,24 @@ impl Dispatcher {
             }
         }
         Ok(())
+    }
+
+    /// Polls for up to the `poll_spin_us` window until a sampler event (its ids land in `ids`)
+    /// or a message, reply or request ([`Dispatcher::work_arrived`]) is there; whether one is.
+    fn poll_window(
+        &mut self,
+        listener: &Listener<ShmService>,
+        ids: &mut Vec<usize>,
+    ) -> Result<bool, IpcError> {
+        let spin = self.spin;
+        ids.clear();
+        let got = spin.until(|| {
+            listener
+                .try_wait(|a| ids.push(a.id.as_value()))
+                .map_err(ipc_err("read sampler events"))?;
+            Ok::<_, IpcError>((!ids.is_empty() || self.work_arrived()).then_some(()))
+        })?;
+        Ok(got.is_some())
     }
 
     /// Whether a worker's reply, a sampler thread's message or a plan request is waiting, read
