@@ -24,6 +24,7 @@ fn write_unet(name: &str) -> std::path::PathBuf {
         n_groups: 2,
         time_embed_dim: 8,
         film_scale: true,
+        cond_fourier: None,
     };
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(21);
     let params = Layout::new(&arch).init(&mut rng);

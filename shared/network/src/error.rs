@@ -25,6 +25,15 @@ pub enum ArchError {
         of: usize,
         why: &'static str,
     },
+    #[error("architecture `{field}` = {value} is outside the allowed range [{min}, {max}]")]
+    OutOfRangeSigned {
+        field: &'static str,
+        value: i64,
+        min: i64,
+        max: i64,
+    },
+    #[error("architecture `{field}` lists {value} twice")]
+    Repeated { field: &'static str, value: usize },
 }
 
 /// Min-max normalisation statistics that cannot be used.

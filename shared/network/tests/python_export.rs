@@ -138,6 +138,7 @@ fn unet_state_dict_exports_through_the_script() {
         n_groups: 4,
         time_embed_dim: 8,
         film_scale: true,
+        cond_fourier: None,
     };
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
     let params = Layout::new(&arch).init(&mut rng);

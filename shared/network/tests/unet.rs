@@ -23,6 +23,7 @@ fn small_arch(cond_dim: usize, film_scale: bool, levels: usize) -> UnetArchitect
         n_groups: 2,
         time_embed_dim: 8,
         film_scale,
+        cond_fourier: None,
     }
 }
 

@@ -36,6 +36,7 @@ fn config(steps: usize) -> TrainConfig {
             kernel_size: 3,
             n_groups: 4,
             film_scale: true,
+            cond_fourier: None,
         },
         time_embed_dim: 8,
         steps,

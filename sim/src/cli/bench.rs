@@ -86,6 +86,7 @@ impl UnetBenchShape {
             n_groups: c.unet.n_groups,
             time_embed_dim: c.time_embed_dim,
             film_scale: c.unet.film_scale,
+            cond_fourier: c.unet.cond_fourier.clone(),
         };
         a.validate()?;
         Ok(a)

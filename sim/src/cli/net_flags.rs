@@ -3,6 +3,7 @@
 
 use clap::{Args, ValueEnum};
 use jm2d_network::train::{NetKind, TrainConfig, UnetShape};
+use jm2d_network::unet::CondFourier;
 
 /// `--arch`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -41,6 +42,18 @@ pub struct UnetFlags {
     /// Width of the sinusoidal timestep embedding (both architectures).
     #[arg(long)]
     pub time_embed_dim: Option<usize>,
+    /// U-Net: add fixed Fourier features (sin, cos) of these condition columns to the global
+    /// feature, comma-separated (maze Diffusion Policy layout: 0,1 previous position, 4,5
+    /// position, 8,9 target).
+    #[arg(long, value_delimiter = ',', num_args = 1..)]
+    pub cond_fourier: Option<Vec<usize>>,
+    /// Octaves per column of --cond-fourier.
+    #[arg(long, default_value_t = 6, requires = "cond_fourier")]
+    pub fourier_octaves: usize,
+    /// log2 of the lowest --cond-fourier frequency, in cycles per normalised unit (the
+    /// condition is scaled to [−1, 1]); −2 = one cycle per 4 units.
+    #[arg(long, default_value_t = -2, allow_negative_numbers = true, requires = "cond_fourier")]
+    pub fourier_lowest_octave: i32,
 }
 
 impl UnetFlags {
@@ -60,6 +73,13 @@ impl UnetFlags {
         }
         if self.film_bias_only {
             u.film_scale = false;
+        }
+        if let Some(columns) = &self.cond_fourier {
+            u.cond_fourier = Some(CondFourier {
+                columns: columns.clone(),
+                octaves: self.fourier_octaves,
+                lowest_octave: self.fourier_lowest_octave,
+            });
         }
         if let Some(e) = self.time_embed_dim {
             config.time_embed_dim = e;

@@ -6,6 +6,7 @@ use thiserror::Error;
 use crate::arch::Activation;
 use crate::error::{ArchError, LoadError, NormError};
 use crate::io::ScheduleMeta;
+use crate::unet::CondFourier;
 
 /// Everything the trainer needs besides the data. Defaults are Diffusion-Policy-like and sized for
 /// the maze planner (hidden 256, 3 residual blocks, cosine T = 100).
@@ -116,6 +117,10 @@ pub struct UnetShape {
     pub n_groups: usize,
     /// FiLM with scale and bias (true) or bias only.
     pub film_scale: bool,
+    /// Fixed Fourier features of condition columns in the global feature (none by default).
+    /// Not written when absent, so the configuration key of earlier checkpoints is unchanged.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub cond_fourier: Option<CondFourier>,
 }
 
 impl Default for UnetShape {
@@ -126,6 +131,7 @@ impl Default for UnetShape {
             kernel_size: 5,
             n_groups: 8,
             film_scale: true,
+            cond_fourier: None,
         }
     }
 }

@@ -174,6 +174,7 @@ pub fn unet_architecture(
         n_groups: u.n_groups,
         time_embed_dim: config.time_embed_dim,
         film_scale: u.film_scale,
+        cond_fourier: u.cond_fourier.clone(),
     };
     arch.validate()?;
     Ok(arch)

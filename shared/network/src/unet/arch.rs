@@ -21,6 +21,8 @@ use crate::error::ArchError;
 ///
 /// With `film_scale = false` the FiLM term is a bias only (`h = h + β`). As in the reference
 /// implementation the highest-resolution skip (level 0) is not consumed by the up path.
+/// With `cond_fourier` set, g also carries fixed sinusoidal features of chosen condition
+/// columns ([`CondFourier`]): `g = [step encoding | cond | fourier(cond)]`.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct UnetArchitecture {
@@ -41,6 +43,105 @@ pub struct UnetArchitecture {
     pub time_embed_dim: usize,
     /// FiLM with scale and bias (`cond_predict_scale = true`) or bias only.
     pub film_scale: bool,
+    /// Fixed sinusoidal features of some condition columns, appended to the global feature
+    /// (none in Diffusion Policy's network; absent from model files written without them).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cond_fourier: Option<CondFourier>,
+}
+
+/// Fourier features of condition columns (NeRF-style positional encoding): for each listed
+/// column c (in normalised units, [−1, 1]) and each octave k = 0 … `octaves` − 1, with
+/// f_k = 2^(`lowest_octave` + k) cycles per normalised unit, the pair
+/// (sin 2π f_k c, cos 2π f_k c), column-major (all pairs of the first column first).
+///
+/// Why: every FiLM layer reads g through one linear map, so without them a function of
+/// position with walls in it (which way is free at this cell?) has to be built by the
+/// convolutions; with them it is close to linear in g. They have no parameters, so training
+/// is unchanged apart from the wider g.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CondFourier {
+    /// Condition columns to encode (indices < cond_dim, each at most once).
+    pub columns: Vec<usize>,
+    /// Octaves per column (1 … [`MAX_OCTAVES`]).
+    pub octaves: usize,
+    /// log2 of the lowest frequency in cycles per normalised unit
+    /// ([−[`MAX_OCTAVE_LOG2`], [`MAX_OCTAVE_LOG2`]]).
+    pub lowest_octave: i32,
+}
+
+/// Most octaves per encoded column.
+pub const MAX_OCTAVES: usize = 16;
+/// Largest |log2 frequency| of an octave.
+pub const MAX_OCTAVE_LOG2: i32 = 16;
+
+impl CondFourier {
+    /// Features it adds to g: 2 × columns × octaves.
+    pub fn dim(&self) -> usize {
+        2 * self.columns.len() * self.octaves
+    }
+
+    /// Angular frequencies 2π f_k (radians per normalised unit), lowest first.
+    pub fn angular_frequencies(&self) -> Vec<f32> {
+        (0..self.octaves)
+            .map(|k| {
+                let f = 2f64.powi(self.lowest_octave + k as i32);
+                (std::f64::consts::TAU * f) as f32
+            })
+            .collect()
+    }
+
+    /// Writes the features of one condition row (cond_dim values) into `out` (`dim()` values).
+    pub fn features_into(&self, cond: &[f32], omegas: &[f32], out: &mut [f32]) {
+        let mut o = out.chunks_exact_mut(2);
+        for &c in &self.columns {
+            for &w in omegas {
+                if let Some(pair) = o.next() {
+                    let (s, co) = (w * cond[c]).sin_cos();
+                    pair[0] = s;
+                    pair[1] = co;
+                }
+            }
+        }
+    }
+
+    fn validate(&self, cond_dim: usize) -> Result<(), ArchError> {
+        check_range("cond_fourier.octaves", self.octaves, 1, MAX_OCTAVES)?;
+        check_range(
+            "cond_fourier.columns (count)",
+            self.columns.len(),
+            1,
+            cond_dim.max(1),
+        )?;
+        let top = self.lowest_octave as i64 + self.octaves as i64 - 1;
+        for (field, v) in [
+            ("cond_fourier.lowest_octave", self.lowest_octave as i64),
+            (
+                "cond_fourier highest octave (lowest_octave + octaves − 1)",
+                top,
+            ),
+        ] {
+            let m = MAX_OCTAVE_LOG2 as i64;
+            if !(-m..=m).contains(&v) {
+                return Err(ArchError::OutOfRangeSigned {
+                    field,
+                    value: v,
+                    min: -m,
+                    max: m,
+                });
+            }
+        }
+        for (i, &c) in self.columns.iter().enumerate() {
+            check_range("cond_fourier.columns", c, 0, cond_dim.saturating_sub(1))?;
+            if self.columns[..i].contains(&c) {
+                return Err(ArchError::Repeated {
+                    field: "cond_fourier.columns",
+                    value: c,
+                });
+            }
+        }
+        Ok(())
+    }
 }
 
 /// Most resolution levels accepted (each halves the horizon).
@@ -54,9 +155,15 @@ impl UnetArchitecture {
         self.horizon * self.transition_dim
     }
 
-    /// Width of the global feature [step embedding | cond] every FiLM layer reads.
+    /// Width of the global feature [step embedding | cond | Fourier features] every FiLM layer
+    /// reads.
     pub fn global_dim(&self) -> usize {
-        self.time_embed_dim + self.cond_dim
+        self.time_embed_dim + self.cond_dim + self.fourier_dim()
+    }
+
+    /// Fourier features of the condition in g (0 without `cond_fourier`).
+    pub fn fourier_dim(&self) -> usize {
+        self.cond_fourier.as_ref().map_or(0, CondFourier::dim)
     }
 
     pub fn levels(&self) -> usize {
@@ -100,6 +207,18 @@ impl UnetArchitecture {
                 of: stride,
                 why: "each level below the first halves the horizon",
             });
+        }
+        if let Some(f) = &self.cond_fourier {
+            if self.cond_dim == 0 {
+                return Err(ArchError::OutOfRange {
+                    field: "cond_dim (with cond_fourier)",
+                    value: 0,
+                    min: 1,
+                    max: MAX_WIDTH,
+                });
+            }
+            f.validate(self.cond_dim)?;
+            check("global_dim", self.global_dim(), 1, MAX_WIDTH)?;
         }
         for &d in &self.down_dims {
             check("down_dims", d, 1, MAX_WIDTH)?;

@@ -12,6 +12,6 @@ pub mod model;
 pub mod net;
 pub mod ops;
 
-pub use arch::UnetArchitecture;
+pub use arch::{CondFourier, UnetArchitecture};
 pub use layout::Layout;
 pub use model::UnetDenoiser;

@@ -380,6 +380,8 @@ pub struct Tape {
     enc: Vec<f32>,
     gfeat: Vec<f32>,
     gmish: Vec<f32>,
+    /// 2π f_k of the condition's Fourier features (empty without them).
+    omegas: Vec<f32>,
     down: Vec<DownTape>,
     mid: Vec<CrbTape>,
     up: Vec<UpTape>,
@@ -418,6 +420,10 @@ impl Tape {
             enc: buf(cap * e),
             gfeat: buf(cap * gd),
             gmish: buf(cap * gd),
+            omegas: arch
+                .cond_fourier
+                .as_ref()
+                .map_or_else(Vec::new, |f| f.angular_frequencies()),
             down: lay
                 .down
                 .iter()
@@ -531,8 +537,12 @@ pub fn forward(
     for r in 0..film_rows {
         let src = if enc_rows == 1 { 0 } else { r };
         let row = &mut tape.gfeat[r * gd..(r + 1) * gd];
+        let c = &cond[r * cd..(r + 1) * cd];
         row[..e].copy_from_slice(&tape.enc[src * e..(src + 1) * e]);
-        row[e..].copy_from_slice(&cond[r * cd..(r + 1) * cd]);
+        row[e..e + cd].copy_from_slice(c);
+        if let Some(f) = &arch.cond_fourier {
+            f.features_into(c, &tape.omegas, &mut row[e + cd..]);
+        }
     }
     mish_into(&tape.gfeat[..film_rows * gd], &mut tape.gmish);
     // Only a training forward (per-sample timesteps) is ever followed by a backward pass, which

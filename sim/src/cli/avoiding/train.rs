@@ -107,6 +107,7 @@ pub(super) fn default_train_config(arch: ArchFlag) -> TrainConfig {
                 kernel_size: 5,
                 n_groups: 8,
                 film_scale: true,
+                cond_fourier: None,
             },
             time_embed_dim: 32,
             // As released: trained (and sampled) on 20 cosine levels, a_0's error weighted 10.
