@@ -447,7 +447,7 @@ impl Tape {
             fin: BlockTape::new(&lay.final_block, cap, g),
             fin_conv: ConvTape::new(&lay.final_conv, cap),
             input: buf(cap * arch.x_dim()),
-            coef: buf(3 * 2 * max_c.max(1)),
+            coef: buf(4 * 2 * max_c.max(1)),
             scratch: Scratch::default(),
         }
     }

@@ -176,8 +176,9 @@ pub fn lin_backward(
 
 /// Per-sample GroupNorm statistics of `x` (samples × t × c): mean and 1/√(var + ε) per
 /// (sample, group), two-pass (mean, then squared deviations) so that a large mean does not
-/// cancel the variance. Both passes run along the contiguous channel rows (vectorised); `acc`
-/// is scratch of c.
+/// cancel the variance. Both passes run along the contiguous channel rows (vectorised, also
+/// when a group has only a few channels: the second pass subtracts a per-channel copy of the
+/// group means); `acc` is scratch of 2c.
 #[allow(clippy::too_many_arguments)]
 pub fn group_stats(
     x: &[f32],
@@ -191,7 +192,7 @@ pub fn group_stats(
 ) {
     let cg = c / groups;
     let n = (t * cg) as f32;
-    let acc = &mut acc[..c];
+    let (acc, mrow) = acc[..2 * c].split_at_mut(c);
     for s in 0..samples {
         let xs = &x[s * t * c..(s + 1) * t * c];
         acc.iter_mut().for_each(|v| *v = 0.0);
@@ -204,18 +205,14 @@ pub fn group_stats(
         for (g, m) in mu.iter_mut().enumerate() {
             *m = acc[g * cg..(g + 1) * cg].iter().sum::<f32>() / n;
         }
+        for (ch, m) in mrow.iter_mut().enumerate() {
+            *m = mu[ch / cg];
+        }
         acc.iter_mut().for_each(|v| *v = 0.0);
         for row in xs.chunks_exact(c) {
-            for (g, (ar, xr)) in acc
-                .chunks_exact_mut(cg)
-                .zip(row.chunks_exact(cg))
-                .enumerate()
-            {
-                let m = mu[g];
-                for (a, v) in ar.iter_mut().zip(xr) {
-                    let d = *v - m;
-                    *a += d * d;
-                }
+            for ((a, v), m) in acc.iter_mut().zip(row).zip(&*mrow) {
+                let d = *v - *m;
+                *a += d * d;
             }
         }
         for (g, r) in rstd[s * groups..(s + 1) * groups].iter_mut().enumerate() {
@@ -227,7 +224,7 @@ pub fn group_stats(
 
 /// GroupNorm → affine → Mish: `pre = γ·(x − μ)·rstd + β` (kept when `pre` is given, for the
 /// backward pass), `out = Mish(pre)`; statistics into
-/// `mean`/`rstd` (samples × groups). `coef` is scratch of 3·c.
+/// `mean`/`rstd` (samples × groups). `coef` is scratch of 4·c.
 #[allow(clippy::too_many_arguments)]
 pub fn gn_mish_forward(
     norm: &Norm,
@@ -244,7 +241,7 @@ pub fn gn_mish_forward(
 ) {
     let c = norm.c;
     let cg = c / groups;
-    let (a, rest) = coef[..3 * c].split_at_mut(c);
+    let (a, rest) = coef[..4 * c].split_at_mut(c);
     let (sh, acc) = rest.split_at_mut(c);
     group_stats(x, samples, t, c, groups, mean, rstd, acc);
     let (gamma, beta) = (&p[norm.g..norm.g + c], &p[norm.b..norm.b + c]);
