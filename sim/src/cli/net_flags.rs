@@ -23,6 +23,12 @@ impl From<ArchFlag> for NetKind {
     }
 }
 
+/// Default octaves of condition Fourier features: 2^−2 … 2^3 cycles per normalised unit, i.e.
+/// on the large maze (x over 9.2 m ↦ 2 units) periods from 18 m down to 0.29 m, finer than a cell.
+pub const FOURIER_OCTAVES: usize = 6;
+/// Default log2 of the lowest Fourier frequency (cycles per normalised unit).
+pub const FOURIER_LOWEST_OCTAVE: i32 = -2;
+
 /// The U-Net's shape flags; unset flags keep the scenario's default.
 #[derive(Debug, Clone, Default, Args)]
 pub struct UnetFlags {
@@ -44,19 +50,32 @@ pub struct UnetFlags {
     pub time_embed_dim: Option<usize>,
     /// U-Net: add fixed Fourier features (sin, cos) of these condition columns to the global
     /// feature, comma-separated (maze Diffusion Policy layout: 0,1 previous position, 4,5
-    /// position, 8,9 target).
-    #[arg(long, value_delimiter = ',', num_args = 1..)]
+    /// position, 8,9 target — its default, since without them the planner does not learn
+    /// which way is free from where it stands).
+    #[arg(long, value_delimiter = ',', num_args = 1.., conflicts_with = "no_cond_fourier")]
     pub cond_fourier: Option<Vec<usize>>,
-    /// Octaves per column of --cond-fourier.
-    #[arg(long, default_value_t = 6, requires = "cond_fourier")]
+    /// U-Net: no condition Fourier features, also where the scenario's default has them.
+    #[arg(long)]
+    pub no_cond_fourier: bool,
+    /// Octaves per column of the condition Fourier features.
+    #[arg(long, default_value_t = FOURIER_OCTAVES)]
     pub fourier_octaves: usize,
-    /// log2 of the lowest --cond-fourier frequency, in cycles per normalised unit (the
+    /// log2 of the lowest condition Fourier frequency, in cycles per normalised unit (the
     /// condition is scaled to [−1, 1]); −2 = one cycle per 4 units.
-    #[arg(long, default_value_t = -2, allow_negative_numbers = true, requires = "cond_fourier")]
+    #[arg(long, default_value_t = FOURIER_LOWEST_OCTAVE, allow_negative_numbers = true)]
     pub fourier_lowest_octave: i32,
 }
 
 impl UnetFlags {
+    /// Fourier features of `columns` with the octave flags.
+    pub fn fourier(&self, columns: &[usize]) -> CondFourier {
+        CondFourier {
+            columns: columns.to_vec(),
+            octaves: self.fourier_octaves,
+            lowest_octave: self.fourier_lowest_octave,
+        }
+    }
+
     /// Applies the given flags to `config.unet` (and `time_embed_dim`), with `horizon` fixed by
     /// the scenario's plan layout.
     pub fn apply(&self, config: &mut TrainConfig, horizon: usize) {
@@ -74,12 +93,10 @@ impl UnetFlags {
         if self.film_bias_only {
             u.film_scale = false;
         }
-        if let Some(columns) = &self.cond_fourier {
-            u.cond_fourier = Some(CondFourier {
-                columns: columns.clone(),
-                octaves: self.fourier_octaves,
-                lowest_octave: self.fourier_lowest_octave,
-            });
+        if self.no_cond_fourier {
+            u.cond_fourier = None;
+        } else if let Some(columns) = &self.cond_fourier {
+            u.cond_fourier = Some(self.fourier(columns));
         }
         if let Some(e) = self.time_embed_dim {
             config.time_embed_dim = e;

@@ -21,6 +21,9 @@ use crate::error::MazeError;
 pub const DP_COND_DIM: usize = 12;
 /// Actions executed per cycle by the Diffusion Policy layout.
 pub const DP_EXEC_STEPS: usize = 16;
+/// The position columns of the Diffusion Policy condition: (x, y) of obs_{t−1}, of obs_t and of
+/// the target.
+pub const DP_POSITION_COLUMNS: [usize; 6] = [0, 1, 4, 5, 8, 9];
 
 /// The planner's row layout (see the module docs).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]

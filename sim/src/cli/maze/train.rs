@@ -17,7 +17,7 @@ use jm2d_maze::demos::COND_DIM;
 use jm2d_maze::experiment::{EpisodeRules, run_seeds};
 use jm2d_maze::filter::{HORIZON, X_DIM};
 use jm2d_maze::methods::{InProcessSource, Method, PlannerModel};
-use jm2d_maze::plan_layout::DP_COND_DIM;
+use jm2d_maze::plan_layout::{DP_COND_DIM, DP_POSITION_COLUMNS};
 use jm2d_maze::{FilterConfig, Maze, PlanLayout};
 use jm2d_network::PlannerNet;
 use jm2d_network::io::ScheduleMeta;
@@ -29,9 +29,16 @@ use super::demos::default_data;
 use super::model::{LoadedPlanner, default_model};
 use crate::cli::net_flags::{ArchFlag, UnetFlags};
 
-/// The large-maze U-Net's default channels: 2 levels keep one JM2D replan at N = 16, I = 10
-/// (16 × 55 = 880 network rows) near 2 MFLOP/row ≈ 1.8 GFLOP.
-pub const LARGE_DOWN_DIMS: [usize; 2] = [16, 32];
+/// The large-maze U-Net's default channels, chosen by one JM2D replan at N = 16, N_K = 128,
+/// I = 10 (16 × 55 = 880 network rows) under the 70 ms here, measured side by side with
+/// `maze bench-replan` (p50, 2 threads, all with the position Fourier features): (8, 16, 32)
+/// 36 ms, (16, 32) 44, (8, 16, 32, 64) 55, (16, 32, 48) 63, (16, 32, 64) 76, (24, 48, 96) 134,
+/// (32, 64, 128) 226 ms; see sim/scenarios/maze/README.md for the success side.
+pub const LARGE_DOWN_DIMS: [usize; 3] = [16, 32, 48];
+/// Default optimiser steps of the Diffusion Policy layout.
+pub const DP_STEPS: usize = 40_000;
+/// Default steps between closed-loop selection rollouts of the Diffusion Policy layout.
+pub const DP_SELECT_EVERY: usize = 2000;
 
 /// Options of planner training (ε-prediction, squaredcos_cap_v2 with T = 100).
 #[derive(Debug, Args)]
@@ -46,16 +53,16 @@ pub struct TrainArgs {
     /// models/maze.safetensors).
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// Optimiser steps (default: 50 000 for the Diffusion Policy layout — ~80 min on one core
-    /// here at the measured ~10.5 steps/s, batch 256 —; 6 000 otherwise).
+    /// Optimiser steps (default: 40 000 for the Diffusion Policy layout — ~30 min here with
+    /// `--threads 2` at the measured ~22 steps/s, batch 256 —; 6 000 otherwise).
     #[arg(long)]
     pub steps: Option<usize>,
     /// Batch size.
     #[arg(long, default_value_t = 256)]
     pub batch: usize,
     /// Network architecture (`mlp`: `--hidden`, `--blocks`; `unet`: the U-Net flags, horizon
-    /// 32 actions). Default: unet with --down-dims 16,32 for the Diffusion Policy layout, mlp
-    /// otherwise.
+    /// 32 actions). Default: unet with --down-dims 16,32,48 and Fourier features of the position
+    /// columns for the Diffusion Policy layout, mlp otherwise.
     #[arg(long, value_enum)]
     pub arch: Option<ArchFlag>,
     #[command(flatten)]
@@ -102,9 +109,10 @@ pub struct TrainArgs {
     pub eval_steps: usize,
     /// Closed-loop checkpoint selection, as the release selects its Diffusion Policy by rollout
     /// success: every this many steps, roll the EMA planner out unfiltered at w = 0 and keep the
-    /// snapshot with the best success (0: off, keep the best validation loss).
-    #[arg(long, default_value_t = 0)]
-    pub select_every: usize,
+    /// snapshot with the best success (0: off, keep the best validation loss). Default: 2000
+    /// for the Diffusion Policy layout, off otherwise.
+    #[arg(long)]
+    pub select_every: Option<usize>,
     /// Episodes of each selection rollout (env seeds from [`SELECT_SEED`], apart from the
     /// evaluation's).
     #[arg(long, default_value_t = 20)]
@@ -194,7 +202,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
         hidden: a.hidden,
         blocks: a.blocks,
         schedule: ScheduleMeta::Cosine { train_steps: 100 },
-        steps: a.steps.unwrap_or(if dp { 50_000 } else { 6_000 }),
+        steps: a.steps.unwrap_or(if dp { DP_STEPS } else { 6_000 }),
         batch_size: a.batch,
         lr: a.lr,
         val_fraction: a.val_fraction.unwrap_or(if dp { 0.01 } else { 0.05 }),
@@ -205,6 +213,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
     if arch == ArchFlag::Unet {
         if dp {
             config.unet.down_dims = LARGE_DOWN_DIMS.to_vec();
+            config.unet.cond_fourier = Some(a.unet.fourier(&DP_POSITION_COLUMNS));
         }
         a.unet.apply(&mut config, HORIZON);
     }
@@ -217,8 +226,11 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
     );
     let (select_episodes, select_steps) = (a.select_episodes, a.eval_steps);
     let select_maze = maze.clone();
-    let selector = (a.select_every > 0 && select_episodes > 0).then(|| Selector {
-        every: a.select_every,
+    let select_every = a
+        .select_every
+        .unwrap_or(if dp { DP_SELECT_EVERY } else { 0 });
+    let selector = (select_every > 0 && select_episodes > 0).then(|| Selector {
+        every: select_every,
         score: Box::new(move |m: &PlannerNet| {
             match dp_check(
                 m.clone(),
