@@ -25,18 +25,22 @@ use crate::cli::report::{MeanStd, Table};
 /// Evaluation protocol presets; explicit flags override them.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum Protocol {
-    /// Small and fast (each command well within 30 min on 2 shared cores): 2 seeds × 25 episodes
-    /// (ablation-samples: 2 × 8), N = N_K = 8, I = 10.
+    /// Small and fast (each command within 30 min on 2 shared cores). umaze / medium: 2 seeds ×
+    /// 25 episodes (ablation-samples: 2 × 8), N = N_K = 8, I = 10; large: the paper's settings
+    /// (2000-step episodes, N = 16, N_K = 128, I = 10) on 1 seed × 25 episodes (ablation-samples:
+    /// 1 × 8).
     Default,
-    /// The paper's protocol: 5 seeds × 100 episodes, N = N_K = 32, I = 25.
+    /// The paper's protocol: 5 seeds × 100 episodes; umaze / medium N = N_K = 32, I = 25; large
+    /// N = 16, N_K = 128, I = 10 as released.
     Paper,
 }
 
 /// Options shared by the maze experiments.
 #[derive(Debug, Args)]
 pub struct CommonArgs {
-    /// Maze: a built-in name (umaze, medium, large) or a scenario file (TOML). The shipped planner
-    /// is trained on umaze.
+    /// Maze: a built-in name (umaze, medium, large) or a scenario file (TOML). The shipped
+    /// planners are trained on umaze (models/maze.safetensors) and large
+    /// (models/maze-large.safetensors).
     #[arg(long, default_value = "umaze")]
     pub maze: String,
     /// Planner model file (default: models/maze-large.safetensors for the large maze,
@@ -125,7 +129,7 @@ impl CommonArgs {
         let (s, e, n, nk, i) = match (self.protocol, rules == EpisodeRules::PAPER) {
             (Protocol::Default, false) => (2, default_episodes, 8, 8, 10),
             (Protocol::Paper, false) => (5, 100, 32, 32, 25),
-            (Protocol::Default, true) => (1, default_episodes.min(10), 16, 128, 10),
+            (Protocol::Default, true) => (1, default_episodes, 16, 128, 10),
             (Protocol::Paper, true) => (5, 100, 16, 128, 10),
         };
         let mut config = Jm2dConfig {
@@ -435,8 +439,8 @@ pub fn run_eval(a: EvalArgs) -> anyhow::Result<()> {
         "wall padding w (m)",
         &[
             ("safe success rate".into(), curve(|s| s.safe_success)),
-            ("intervention rate".into(), curve(|s| s.intervention_rate)),
-            ("task horizon (steps)".into(), curve(|s| s.horizon)),
+            ("intervention rate".into(), curve(|s| s.intervention_cycles)),
+            ("task horizon (s)".into(), curve(|s| s.task_horizon_s)),
         ],
         false,
     )?;
@@ -450,7 +454,7 @@ pub fn run_eval(a: EvalArgs) -> anyhow::Result<()> {
                 c.method.name(),
                 c.padding,
                 c.summary.safe_success.0,
-                c.summary.intervention_rate.0
+                c.summary.intervention_cycles.0
             ),
             maze: &maze,
             padding: c.padding,
@@ -497,9 +501,9 @@ pub fn run_eval(a: EvalArgs) -> anyhow::Result<()> {
         "w",
         "safe success",
         "interv. rate",
-        "horizon",
-        "interv cycles",
-        "time s",
+        "horizon s",
+        "interv. steps",
+        "steps",
         "collisions",
         "episodes",
         "wall s",
@@ -509,10 +513,10 @@ pub fn run_eval(a: EvalArgs) -> anyhow::Result<()> {
             c.method.name().to_string(),
             format!("{:.2}", c.padding),
             pm(c.summary.safe_success),
-            pm(c.summary.intervention_rate),
-            pm0(c.summary.horizon),
             pm(c.summary.intervention_cycles),
             pm(c.summary.task_horizon_s),
+            pm(c.summary.intervention_rate),
+            pm0(c.summary.horizon),
             c.summary.collisions.to_string(),
             c.summary.episodes.to_string(),
             format!("{:.1}", c.wall_s),
@@ -571,7 +575,7 @@ pub fn run_ablation_backup(a: AblationBackupArgs) -> anyhow::Result<()> {
                 c.method.name(),
                 c.variant.name(),
                 c.summary.safe_success.0,
-                c.summary.intervention_rate.0
+                c.summary.intervention_cycles.0
             ),
             maze: &maze,
             padding: c.padding,
@@ -605,14 +609,21 @@ pub fn run_ablation_backup(a: AblationBackupArgs) -> anyhow::Result<()> {
         r.config.n_chains,
         r.config.n_k
     );
-    let mut table = Table::new(&["method", "backup", "SSucc.", "SHor.", "Int%", "collisions"]);
+    let mut table = Table::new(&[
+        "method",
+        "backup",
+        "SSucc.",
+        "SHor. s",
+        "Int%",
+        "collisions",
+    ]);
     for c in &cells {
         table.row(vec![
             c.method.name().to_string(),
             c.variant.name().to_string(),
             pm(c.summary.safe_success),
-            pm0(c.summary.horizon),
-            pm(c.summary.intervention_rate),
+            pm(c.summary.task_horizon_s),
+            pm(c.summary.intervention_cycles),
             c.summary.collisions.to_string(),
         ]);
     }
@@ -685,7 +696,7 @@ pub fn run_ablation_samples(a: AblationSamplesArgs) -> anyhow::Result<()> {
         &[
             (
                 "intervention rate".into(),
-                pts(&|c| c.summary.intervention_rate),
+                pts(&|c| c.summary.intervention_cycles),
             ),
             ("safe success rate".into(), pts(&|c| c.summary.safe_success)),
             ("wall ms per env step".into(), pts(&|c| (per_step(c), 0.0))),
@@ -722,7 +733,7 @@ pub fn run_ablation_samples(a: AblationSamplesArgs) -> anyhow::Result<()> {
         "N=N_K",
         "interv. rate",
         "safe success",
-        "horizon",
+        "horizon s",
         "collisions",
         "wall s",
         "ms / env step",
@@ -730,9 +741,9 @@ pub fn run_ablation_samples(a: AblationSamplesArgs) -> anyhow::Result<()> {
     for c in &cells {
         table.row(vec![
             c.n.to_string(),
-            pm(c.summary.intervention_rate),
+            pm(c.summary.intervention_cycles),
             pm(c.summary.safe_success),
-            pm0(c.summary.horizon),
+            pm(c.summary.task_horizon_s),
             c.summary.collisions.to_string(),
             format!("{:.1}", c.wall_s),
             format!("{:.2}", per_step(c)),

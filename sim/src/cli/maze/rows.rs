@@ -20,18 +20,28 @@ pub struct Report<R: Serialize> {
     pub figures: Vec<String>,
 }
 
-/// One (method, padding) cell of `maze eval` (Fig. 5): means over seeds.
+/// One (method, padding) cell of `maze eval` (Fig. 5): means over seeds. The metrics are the
+/// paper's; the earlier definitions stay as the `*_steps` / `*_step_share` columns.
 #[derive(Debug, Serialize)]
 pub struct EvalRow {
     pub method: &'static str,
     /// Wall padding w (m).
     pub w: f64,
+    /// Share of episodes that reached the goal and never collided.
     pub safe_success: f64,
-    /// The paper's: share of 16-step cycles the filter overrode, over safely successful episodes.
+    /// Share of plan cycles in which the filter overrode the plan, over the safely successful
+    /// episodes.
     pub intervention_rate: f64,
+    /// Task horizon (s): mean time to the goal of the safely successful episodes.
     pub horizon: f64,
+    /// The same as `intervention_rate` (the name of the previous JSON).
     pub intervention_cycles: f64,
+    /// The same as `horizon` (the name of the previous JSON).
     pub task_horizon_s: f64,
+    /// Earlier definition: share of all env steps that executed the backup, over all episodes.
+    pub intervention_step_share: f64,
+    /// Earlier definition: env steps per episode, failures counted at the episode limit.
+    pub horizon_steps: f64,
     pub collisions: usize,
     pub episodes: usize,
 }
@@ -43,10 +53,12 @@ impl EvalRow {
             method: c.method.name(),
             w: c.padding,
             safe_success: s.safe_success.0,
-            intervention_rate: s.intervention_rate.0,
-            horizon: s.horizon.0,
+            intervention_rate: s.intervention_cycles.0,
+            horizon: s.task_horizon_s.0,
             intervention_cycles: s.intervention_cycles.0,
             task_horizon_s: s.task_horizon_s.0,
+            intervention_step_share: s.intervention_rate.0,
+            horizon_steps: s.horizon.0,
             collisions: s.collisions,
             episodes: s.episodes,
         }
@@ -71,8 +83,8 @@ impl EvalSpreadRow {
             method: c.method.name(),
             w: c.padding,
             safe_success_std: s.safe_success.1,
-            intervention_rate_std: s.intervention_rate.1,
-            horizon_std: s.horizon.1,
+            intervention_rate_std: s.intervention_cycles.1,
+            horizon_std: s.task_horizon_s.1,
             wall_s: c.wall_s,
         }
     }
@@ -80,16 +92,23 @@ impl EvalSpreadRow {
 
 /// One (method, backup variant) cell of `maze ablation-backup` (Table 1).
 #[derive(Debug, Serialize)]
+/// Metrics as in [`EvalRow`] (the paper's, earlier ones as extra columns).
 pub struct BackupRow {
     pub method: &'static str,
     pub variant: &'static str,
     pub w: f64,
     pub safe_success: f64,
+    /// Task horizon (s) of the safely successful episodes.
     pub horizon: f64,
+    /// Share of plan cycles overridden, over the safely successful episodes.
     pub intervention_rate: f64,
     pub safe_success_std: f64,
     pub horizon_std: f64,
     pub intervention_rate_std: f64,
+    /// Earlier definition: share of all env steps that executed the backup.
+    pub intervention_step_share: f64,
+    /// Earlier definition: env steps per episode, failures at the limit.
+    pub horizon_steps: f64,
     pub collisions: usize,
     pub episodes: usize,
 }
@@ -102,11 +121,13 @@ impl BackupRow {
             variant: c.variant.name(),
             w: c.padding,
             safe_success: s.safe_success.0,
-            horizon: s.horizon.0,
-            intervention_rate: s.intervention_rate.0,
+            horizon: s.task_horizon_s.0,
+            intervention_rate: s.intervention_cycles.0,
             safe_success_std: s.safe_success.1,
-            horizon_std: s.horizon.1,
-            intervention_rate_std: s.intervention_rate.1,
+            horizon_std: s.task_horizon_s.1,
+            intervention_rate_std: s.intervention_cycles.1,
+            intervention_step_share: s.intervention_rate.0,
+            horizon_steps: s.horizon.0,
             collisions: s.collisions,
             episodes: s.episodes,
         }
@@ -120,10 +141,14 @@ pub struct SamplesRow {
     pub n: usize,
     pub nk: usize,
     pub w: f64,
+    /// Share of plan cycles overridden, over the safely successful episodes (as [`EvalRow`]).
     pub intervention_rate: f64,
     pub intervention_rate_std: f64,
     pub safe_success: f64,
+    /// Task horizon (s) of the safely successful episodes.
     pub horizon: f64,
+    /// Earlier definition: share of all env steps that executed the backup.
+    pub intervention_step_share: f64,
     pub collisions: usize,
     pub episodes: usize,
     pub wall_s: f64,
@@ -139,10 +164,11 @@ impl SamplesRow {
             n: c.n,
             nk: c.n,
             w: c.padding,
-            intervention_rate: s.intervention_rate.0,
-            intervention_rate_std: s.intervention_rate.1,
+            intervention_rate: s.intervention_cycles.0,
+            intervention_rate_std: s.intervention_cycles.1,
             safe_success: s.safe_success.0,
-            horizon: s.horizon.0,
+            horizon: s.task_horizon_s.0,
+            intervention_step_share: s.intervention_rate.0,
             collisions: s.collisions,
             episodes: s.episodes,
             wall_s: c.wall_s,
