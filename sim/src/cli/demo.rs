@@ -104,7 +104,7 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
         let rules = EpisodeRules::legacy(&maze);
         let r = run_episode(&mut source, &filter, start, goal, &rules, seed)?;
         println!(
-            "episode {e}: {} in {} steps, {} plans, intervention rate {:.3}{}",
+            "episode {e}: {} in {} steps, {} plans, {} overridden by the filter{}",
             if r.safe_success() {
                 "reached the goal"
             } else {
@@ -112,7 +112,7 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
             },
             r.steps,
             r.plans,
-            r.intervention_rate(),
+            r.rejected_plans,
             if r.collided { ", COLLIDED" } else { "" }
         );
         results.push(r);
@@ -137,12 +137,12 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
         1,
     )?;
     println!(
-        "\n{} maze, w = {}: safe success {:.2}, intervention rate {:.3}, horizon {:.1}, collisions {} ({} episodes)",
+        "\n{} maze, w = {}: safe success {:.2}, intervention rate {:.3} (plan cycles overridden), task horizon {:.2} s, collisions {} ({} episodes)",
         maze.name,
         a.padding,
         m.safe_success,
-        m.intervention_rate,
-        m.horizon,
+        m.intervention_cycles,
+        m.task_horizon_s,
         m.collisions,
         m.episodes
     );
