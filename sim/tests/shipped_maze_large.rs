@@ -2,7 +2,7 @@
 //! that it still drives the point mass to the goal on the paper's protocol (DP alone, w = 0).
 //! A broken condition path (e.g. its Fourier features not applied) fails this.
 
-use std::process::Command;
+mod common;
 
 use jm2d_network::PlannerNet;
 
@@ -27,37 +27,27 @@ fn the_shipped_large_maze_planner_is_the_position_encoded_unet() {
 #[test]
 fn the_shipped_large_maze_planner_reaches_the_goal_unfiltered() {
     let dir = std::env::temp_dir().join(format!("jm2d-shipped-large-{}", std::process::id()));
-    let out = Command::new(env!("CARGO_BIN_EXE_jm2d-sim"))
-        .args([
-            "maze",
-            "eval",
-            "--maze",
-            "large",
-            "--methods",
-            "dp",
-            "--paddings",
-            "0",
-            "--episodes",
-            "20",
-            "--json",
-            "--quiet",
-            "--out-dir",
-        ])
-        .arg(&dir)
-        .env("RUST_LOG", "error")
-        .current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/.."))
-        .output()
-        .expect("run jm2d-sim");
-    assert!(
-        out.status.success(),
-        "maze eval failed:\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON");
+    let d = dir.display().to_string();
+    let v = common::sim_json(&[
+        "maze",
+        "eval",
+        "--maze",
+        "large",
+        "--methods",
+        "dp",
+        "--paddings",
+        "0",
+        "--episodes",
+        "20",
+        "--json",
+        "--quiet",
+        "--out-dir",
+        &d,
+    ]);
     assert_eq!(v["config"]["maze"], "large", "{v}");
     let row = &v["results"][0];
     let success = row["safe_success"].as_f64().expect("safe_success");
-    // Measured 0.92 over env seeds 0…99 (0.90+ over these 20); a planner that does not know the
+    // Measured 0.92 over env seeds 0…99 (0.90 over these 20); a planner that does not know the
     // maze gets 0.3–0.5 here.
     assert!(success >= 0.8, "DP alone safe success {success}: {row}");
     let _ = std::fs::remove_dir_all(&dir);

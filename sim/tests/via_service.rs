@@ -1,24 +1,9 @@
 //! The sim drives its scenarios through the real service binaries (sampler, `jm2d-service`
 //! denoiser workers, `jm2d-sim evaluator` workers) and gets the in-process answers.
 
-use std::process::Command;
+mod common;
 
-fn sim(args: &[&str]) -> serde_json::Value {
-    let out = Command::new(env!("CARGO_BIN_EXE_jm2d-sim"))
-        .args(args)
-        .env("RUST_LOG", "error")
-        // The service binary of this package (jm2d-service itself is not built for these tests).
-        .env("JM2D_SERVICE_BIN", env!("CARGO_BIN_EXE_jm2d-sim-service"))
-        .current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/.."))
-        .output()
-        .expect("run jm2d-sim");
-    assert!(
-        out.status.success(),
-        "jm2d-sim {args:?} failed:\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).expect("one JSON object on stdout")
-}
+use common::sim_json as sim;
 
 #[test]
 fn donut_through_the_service_is_bitwise_the_in_process_plan() {

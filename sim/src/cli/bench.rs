@@ -76,7 +76,7 @@ pub struct UnetBenchShape {
 impl UnetBenchShape {
     fn architecture(&self) -> anyhow::Result<UnetArchitecture> {
         let mut c = TrainConfig::default();
-        self.unet.apply(&mut c, self.horizon);
+        self.unet.apply(&mut c, self.horizon)?;
         let a = UnetArchitecture {
             horizon: self.horizon,
             transition_dim: self.transition_dim,
@@ -552,22 +552,22 @@ fn train_bench(args: TrainBenchArgs) -> anyhow::Result<()> {
         .map(|_| rng.random_range(-1.0..1.0))
         .collect();
     let data = Dataset::new(x, x_dim, c, cond_dim)?;
-    let config = |steps| {
-        let mut c = TrainConfig {
-            arch: args.arch.into(),
-            hidden: args.hidden,
-            blocks: args.blocks,
-            time_embed_dim: maze_shape().time_embed_dim,
-            steps,
-            batch_size: args.batch_size,
-            val_fraction: 0.0,
-            progress: false,
-            ..TrainConfig::default()
-        };
-        if args.arch == ArchFlag::Unet {
-            args.shape.unet.apply(&mut c, args.shape.horizon);
-        }
-        c
+    let mut base = TrainConfig {
+        arch: args.arch.into(),
+        hidden: args.hidden,
+        blocks: args.blocks,
+        time_embed_dim: maze_shape().time_embed_dim,
+        batch_size: args.batch_size,
+        val_fraction: 0.0,
+        progress: false,
+        ..TrainConfig::default()
+    };
+    if args.arch == ArchFlag::Unet {
+        args.shape.unet.apply(&mut base, args.shape.horizon)?;
+    }
+    let config = |steps| TrainConfig {
+        steps,
+        ..base.clone()
     };
     // Subtract a short run so set-up (initialisation, split) does not count.
     let warm = 20;

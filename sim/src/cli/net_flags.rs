@@ -57,13 +57,14 @@ pub struct UnetFlags {
     /// U-Net: no condition Fourier features, also where the scenario's default has them.
     #[arg(long)]
     pub no_cond_fourier: bool,
-    /// Octaves per column of the condition Fourier features.
-    #[arg(long, default_value_t = FOURIER_OCTAVES)]
-    pub fourier_octaves: usize,
+    /// Octaves per column of the condition Fourier features [default: 6].
+    #[arg(long)]
+    pub fourier_octaves: Option<usize>,
     /// log2 of the lowest condition Fourier frequency, in cycles per normalised unit (the
     /// condition is scaled to [−1, 1]); −2 = one cycle per 4 units.
-    #[arg(long, default_value_t = FOURIER_LOWEST_OCTAVE, allow_negative_numbers = true)]
-    pub fourier_lowest_octave: i32,
+    /// [default: −2].
+    #[arg(long, allow_negative_numbers = true)]
+    pub fourier_lowest_octave: Option<i32>,
 }
 
 impl UnetFlags {
@@ -71,14 +72,15 @@ impl UnetFlags {
     pub fn fourier(&self, columns: &[usize]) -> CondFourier {
         CondFourier {
             columns: columns.to_vec(),
-            octaves: self.fourier_octaves,
-            lowest_octave: self.fourier_lowest_octave,
+            octaves: self.fourier_octaves.unwrap_or(FOURIER_OCTAVES),
+            lowest_octave: self.fourier_lowest_octave.unwrap_or(FOURIER_LOWEST_OCTAVE),
         }
     }
 
     /// Applies the given flags to `config.unet` (and `time_embed_dim`), with `horizon` fixed by
-    /// the scenario's plan layout.
-    pub fn apply(&self, config: &mut TrainConfig, horizon: usize) {
+    /// the scenario's plan layout. Octave flags for a network without Fourier features are an
+    /// error rather than ignored.
+    pub fn apply(&self, config: &mut TrainConfig, horizon: usize) -> anyhow::Result<()> {
         let u: &mut UnetShape = &mut config.unet;
         u.horizon = horizon;
         if let Some(d) = &self.down_dims {
@@ -101,5 +103,16 @@ impl UnetFlags {
         if let Some(e) = self.time_embed_dim {
             config.time_embed_dim = e;
         }
+        let octave_flag = self.fourier_octaves.is_some() || self.fourier_lowest_octave.is_some();
+        anyhow::ensure!(
+            !octave_flag || config.unet.cond_fourier.is_some(),
+            "--fourier-octaves / --fourier-lowest-octave need condition Fourier features: pass --cond-fourier COLUMNS (this network has none{})",
+            if self.no_cond_fourier {
+                ": --no-cond-fourier is given"
+            } else {
+                ""
+            }
+        );
+        Ok(())
     }
 }

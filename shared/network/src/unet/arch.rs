@@ -91,17 +91,17 @@ impl CondFourier {
             .collect()
     }
 
-    /// Writes the features of one condition row (cond_dim values) into `out` (`dim()` values).
+    /// Writes the features of one condition row (cond_dim values) into `out` (`dim()` values);
+    /// `omegas` = [`CondFourier::angular_frequencies`], computed once by the caller (the serving
+    /// tape keeps them) so that the forward pass does not allocate.
     pub fn features_into(&self, cond: &[f32], omegas: &[f32], out: &mut [f32]) {
-        let mut o = out.chunks_exact_mut(2);
-        for &c in &self.columns {
-            for &w in omegas {
-                if let Some(pair) = o.next() {
-                    let (s, co) = (w * cond[c]).sin_cos();
-                    pair[0] = s;
-                    pair[1] = co;
-                }
-            }
+        debug_assert_eq!(out.len(), self.dim());
+        let angles = self
+            .columns
+            .iter()
+            .flat_map(|&c| omegas.iter().map(move |&w| w * cond[c]));
+        for (pair, a) in out.chunks_exact_mut(2).zip(angles) {
+            (pair[0], pair[1]) = a.sin_cos();
         }
     }
 

@@ -152,7 +152,7 @@ pub fn train(a: &TrainArgs) -> anyhow::Result<()> {
     if let Some(b) = a.batch_size {
         config.batch_size = b;
     }
-    a.unet.apply(&mut config, H);
+    a.unet.apply(&mut config, H)?;
     config.inpaint = COND_COORDS.to_vec();
     if let Some(v) = a.inpaint_noise {
         config.inpaint_noise = v;

@@ -181,6 +181,43 @@ impl SamplesRow {
 mod tests {
     use super::*;
 
+    /// `intervention_rate` / `horizon` carry the paper's definitions (cycles overridden, task
+    /// time in s, both over safely successful episodes); the earlier ones are the extra columns.
+    #[test]
+    fn rows_report_the_papers_metrics_under_the_kept_keys() {
+        use jm2d_maze::experiment::{SeedMetrics, Summary};
+        use jm2d_maze::methods::Method;
+        let m = SeedMetrics {
+            safe_success: 0.5,
+            intervention_rate: 0.11,
+            horizon: 1200.0,
+            collisions: 0,
+            episodes: 4,
+            intervention_cycles: 0.33,
+            task_horizon_s: 4.5,
+            successes: 2,
+        };
+        let cell = Cell {
+            method: Method::Jm2d,
+            padding: 0.25,
+            variant: jm2d_maze::BackupVariant::HighQuality,
+            n: 16,
+            summary: Summary::of(vec![m]),
+            episodes: Vec::new(),
+            wall_s: 1.0,
+        };
+        let e = EvalRow::of(&cell);
+        assert_eq!((e.intervention_rate, e.horizon), (0.33, 4.5));
+        assert_eq!((e.intervention_cycles, e.task_horizon_s), (0.33, 4.5));
+        assert_eq!((e.intervention_step_share, e.horizon_steps), (0.11, 1200.0));
+        let b = BackupRow::of(&cell);
+        assert_eq!((b.intervention_rate, b.horizon), (0.33, 4.5));
+        assert_eq!((b.intervention_step_share, b.horizon_steps), (0.11, 1200.0));
+        let s = SamplesRow::of(&cell, 2.0);
+        assert_eq!((s.intervention_rate, s.horizon), (0.33, 4.5));
+        assert_eq!(s.intervention_step_share, 0.11);
+    }
+
     /// The keys consumers read (README, issue Done-when) stay as they were.
     #[test]
     fn report_keys_are_the_documented_ones() {

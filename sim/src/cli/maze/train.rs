@@ -215,7 +215,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
             config.unet.down_dims = LARGE_DOWN_DIMS.to_vec();
             config.unet.cond_fourier = Some(a.unet.fourier(&DP_POSITION_COLUMNS));
         }
-        a.unet.apply(&mut config, HORIZON);
+        a.unet.apply(&mut config, HORIZON)?;
     }
     println!(
         "training a {arch:?} planner for {} ({} layout) on {} rows of {}",
