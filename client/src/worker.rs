@@ -485,6 +485,7 @@ impl<D: Denoiser + ?Sized> DenoiserWorker<D> {
             r.cond_dim = cd as u64;
             let s = self.denoiser.train_schedule();
             r.train_steps = s.train_steps() as u64;
+            r.flops_per_row = self.denoiser.flops_per_row().unwrap_or(0.0);
             ScheduleCode::encode(s.kind(), r);
             return resp.send().map_err(ipc_err("send info reply"));
         }

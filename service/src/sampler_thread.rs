@@ -219,6 +219,7 @@ mod tests {
                 x_dim: 64,
                 cond_dim: 10,
                 schedule: NoiseSchedule::cosine(100).unwrap(),
+                min_split_rows: 32,
             },
             defaults: Jm2dConfig::default(),
             deadline: None,

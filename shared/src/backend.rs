@@ -69,7 +69,7 @@ pub trait StepBackend {
 }
 
 /// Rayon backend: a step's B × N chains are cut into row blocks ([`row_blocks`]: at most
-/// `chain_block` rows each, one block per rayon thread while each keeps `MIN_SPLIT_ROWS` rows); a
+/// `chain_block` rows each, one block per rayon thread while each keeps [`min_split_rows`]); a
 /// block may span particles, so each block is one batched forward per level. Each task runs its
 /// block's chains and at once scores the block's pairs, so denoising and evaluation overlap.
 #[derive(Debug)]
@@ -91,20 +91,42 @@ impl<'a, D: Denoiser + ?Sized, P: Potential + ?Sized> InProcessBackend<'a, D, P>
     }
 }
 
-/// A step's rows are spread over more workers only while every block keeps at least this many
-/// rows: below it a forward's per-row cost grows faster than a second core saves (PointMaze
-/// setting, 16 rows a step: one thread beat two in `jm2d-service bench`).
+/// Forward work (multiply-add FLOPs per level) a row block keeps before a step's rows are spread
+/// over one more worker: 32 rows of the PointMaze MLP (0.86 MFLOP a row; at 16 such rows one
+/// thread beat two in `jm2d-service bench`: below it a forward's per-row cost grows faster than a
+/// second core saves). The large-maze U-Net (3.68 MFLOP a row) reaches it at 8 rows, so its 16
+/// plan candidates run on two cores (one JM2D replan, `jm2d-sim maze bench-replan --maze large`:
+/// p50 52–55 ms on two threads vs 71–74 ms when blocks kept 32 rows, i.e. one thread).
+pub const MIN_SPLIT_FLOPS: f64 = 27.5e6;
+
+/// Rows a block keeps when the denoiser does not know its cost per row (closed forms, KDEs).
 pub const MIN_SPLIT_ROWS: usize = 32;
 
+/// The fewest rows a block keeps before a split: ⌈[`MIN_SPLIT_FLOPS`] / `flops_per_row`⌉ (at
+/// least 1), or [`MIN_SPLIT_ROWS`] without a usable figure ([`Denoiser::flops_per_row`]).
+///
+/// [`Denoiser::flops_per_row`]: crate::denoiser::Denoiser::flops_per_row
+pub fn min_split_rows(flops_per_row: Option<f64>) -> usize {
+    match flops_per_row {
+        Some(f) if f.is_finite() && f > 0.0 => ((MIN_SPLIT_FLOPS / f).ceil() as usize).max(1),
+        _ => MIN_SPLIT_ROWS,
+    }
+}
+
 /// Cuts `rows` rows into contiguous blocks of at most `max_block` rows and at least
-/// min(`workers`, ⌈`rows` / [`MIN_SPLIT_ROWS`]⌉) blocks, as even as possible: (first row, count)
-/// of each. The in-process backend (workers = rayon threads) and the service (workers = denoiser
-/// processes) block alike.
-pub fn row_blocks(rows: usize, max_block: usize, workers: usize) -> Vec<(usize, usize)> {
+/// min(`workers`, ⌈`rows` / `min_rows`⌉) blocks ([`min_split_rows`]), as even as possible:
+/// (first row, count) of each. The in-process backend (workers = rayon threads) and the service
+/// (workers = denoiser processes) block alike.
+pub fn row_blocks(
+    rows: usize,
+    max_block: usize,
+    workers: usize,
+    min_rows: usize,
+) -> Vec<(usize, usize)> {
     if rows == 0 {
         return Vec::new();
     }
-    let spread = workers.clamp(1, rows.div_ceil(MIN_SPLIT_ROWS));
+    let spread = workers.clamp(1, rows.div_ceil(min_rows.max(1)));
     let blocks = rows.div_ceil(max_block.max(1)).max(spread);
     let (base, extra) = (rows / blocks, rows % blocks);
     let mut at = 0;
@@ -160,6 +182,7 @@ impl<D: Denoiser + ?Sized, P: Potential + ?Sized> StepBackend for InProcessBacke
             input.particles * n,
             self.chain_block,
             rayon::current_num_threads(),
+            min_split_rows(denoiser.flops_per_row()),
         );
         // Each block's rows of x_hat and log_w, split off in order.
         let mut tasks = Vec::with_capacity(blocks.len());
@@ -225,20 +248,45 @@ impl<D: Denoiser + ?Sized, P: Potential + ?Sized> StepBackend for InProcessBacke
 
 #[cfg(test)]
 mod tests {
-    use super::{MIN_SPLIT_ROWS, row_blocks};
+    use super::{MIN_SPLIT_FLOPS, MIN_SPLIT_ROWS, min_split_rows, row_blocks};
+
+    #[test]
+    fn blocks_keep_the_rows_that_make_a_split_pay() {
+        assert_eq!(min_split_rows(None), MIN_SPLIT_ROWS);
+        assert_eq!(min_split_rows(Some(0.0)), MIN_SPLIT_ROWS);
+        assert_eq!(min_split_rows(Some(f64::NAN)), MIN_SPLIT_ROWS);
+        // The PointMaze MLP keeps the rule it was measured with; 4x the work splits at a quarter.
+        assert_eq!(min_split_rows(Some(0.86e6)), 32);
+        assert_eq!(min_split_rows(Some(3.68e6)), 8);
+        assert_eq!(min_split_rows(Some(1e12)), 1);
+        assert_eq!(min_split_rows(Some(MIN_SPLIT_FLOPS / 2.5)), 3);
+        // 16 U-Net rows go to two workers, 16 MLP rows stay on one.
+        assert_eq!(row_blocks(16, 256, 2, 8), vec![(0, 8), (8, 8)]);
+        assert_eq!(row_blocks(16, 256, 2, 32), vec![(0, 16)]);
+        assert_eq!(row_blocks(16, 256, 4, 6), vec![(0, 6), (6, 5), (11, 5)]);
+    }
 
     #[test]
     fn row_blocks_cover_the_rows_evenly_within_the_limits() {
-        assert!(row_blocks(0, 16, 2).is_empty());
-        assert_eq!(row_blocks(128, 256, 2), vec![(0, 64), (64, 64)]);
-        assert_eq!(row_blocks(16, 256, 2), vec![(0, 16)]);
-        assert_eq!(row_blocks(64, 256, 2), vec![(0, 32), (32, 32)]);
-        assert_eq!(row_blocks(63, 256, 2), vec![(0, 32), (32, 31)]);
-        assert_eq!(row_blocks(16, 4, 2).len(), 4);
-        assert_eq!(row_blocks(1, 256, 4), vec![(0, 1)]);
-        assert_eq!(row_blocks(100, 16, 2).len(), 7);
+        assert!(row_blocks(0, 16, 2, MIN_SPLIT_ROWS).is_empty());
+        assert_eq!(
+            row_blocks(128, 256, 2, MIN_SPLIT_ROWS),
+            vec![(0, 64), (64, 64)]
+        );
+        assert_eq!(row_blocks(16, 256, 2, MIN_SPLIT_ROWS), vec![(0, 16)]);
+        assert_eq!(
+            row_blocks(64, 256, 2, MIN_SPLIT_ROWS),
+            vec![(0, 32), (32, 32)]
+        );
+        assert_eq!(
+            row_blocks(63, 256, 2, MIN_SPLIT_ROWS),
+            vec![(0, 32), (32, 31)]
+        );
+        assert_eq!(row_blocks(16, 4, 2, MIN_SPLIT_ROWS).len(), 4);
+        assert_eq!(row_blocks(1, 256, 4, MIN_SPLIT_ROWS), vec![(0, 1)]);
+        assert_eq!(row_blocks(100, 16, 2, MIN_SPLIT_ROWS).len(), 7);
         for (rows, block, workers) in [(100, 16, 2), (1000, 256, 3), (7, 2, 1), (5, 256, 8)] {
-            let b = row_blocks(rows, block, workers);
+            let b = row_blocks(rows, block, workers, MIN_SPLIT_ROWS);
             assert!(b.iter().all(|&(_, c)| c >= 1 && c <= block), "{b:?}");
             assert!(b.len() >= workers.min(rows.div_ceil(MIN_SPLIT_ROWS)));
             let mut at = 0;

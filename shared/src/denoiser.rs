@@ -22,6 +22,13 @@ pub trait Denoiser: Send + Sync {
     fn cond_dim(&self) -> usize;
     /// The T-step schedule the model was trained with.
     fn train_schedule(&self) -> &NoiseSchedule;
+    /// Multiply-add FLOPs of one row's ε-prediction, if known (networks know theirs). The
+    /// backends size their row blocks with it ([`crate::backend::min_split_rows`]): a network
+    /// costing 4× more per row pays off on a second core at a quarter of the rows. `None` for
+    /// stand-ins whose cost is not FLOP-bound (closed forms, KDEs).
+    fn flops_per_row(&self) -> Option<f64> {
+        None
+    }
     /// Predicts ε for `x` (rows × x_dim) at `level`, with conditions `cond` (rows × cond_dim),
     /// into `eps` (rows × x_dim).
     fn predict_eps(
@@ -114,6 +121,9 @@ macro_rules! forward_denoiser {
             fn train_schedule(&self) -> &NoiseSchedule {
                 (**self).train_schedule()
             }
+            fn flops_per_row(&self) -> Option<f64> {
+                (**self).flops_per_row()
+            }
             fn predict_eps(
                 &self,
                 level: NoiseLevel,
@@ -187,6 +197,9 @@ impl<D: Denoiser + ?Sized> Denoiser for Metered<'_, D> {
     }
     fn train_schedule(&self) -> &NoiseSchedule {
         self.inner.train_schedule()
+    }
+    fn flops_per_row(&self) -> Option<f64> {
+        self.inner.flops_per_row()
     }
     fn predict_eps(
         &self,

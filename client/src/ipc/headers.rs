@@ -194,6 +194,9 @@ pub struct ReplyHeader {
     pub _pad: u32,
     pub beta_start: f64,
     pub beta_end: f64,
+    /// Multiply-add FLOPs of one row's ε-prediction (0: unknown), so the dispatcher sizes its
+    /// row blocks as in-process (`jm2d_shared::backend::min_split_rows`).
+    pub flops_per_row: f64,
     /// The worker's wall time computing this job (ns): from the job's checks to its rows written.
     pub busy_ns: u64,
     /// Of it, the CPU time of the worker's thread (ns). Below `busy_ns` when the worker was
@@ -215,6 +218,7 @@ impl Default for ReplyHeader {
             _pad: 0,
             beta_start: 0.0,
             beta_end: 0.0,
+            flops_per_row: 0.0,
             busy_ns: 0,
             cpu_ns: 0,
         }

@@ -154,6 +154,9 @@ pub struct ModelInfo {
     pub x_dim: usize,
     pub cond_dim: usize,
     pub schedule: NoiseSchedule,
+    /// The fewest rows a chain block keeps before a step is spread over another denoiser
+    /// (`jm2d_shared::backend::min_split_rows` of the model's FLOPs per row).
+    pub min_split_rows: usize,
 }
 
 /// A request handed to a sampler thread.

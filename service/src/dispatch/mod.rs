@@ -33,7 +33,7 @@ use jm2d_client::proto::{
     ClientMessage, InFlightStatus, PlanOrder, ServiceReply, StageTotals, StatusReport, decode,
     encode,
 };
-use jm2d_shared::backend::row_blocks;
+use jm2d_shared::backend::{MIN_SPLIT_ROWS, min_split_rows, row_blocks};
 use jm2d_shared::{ChainRows, NoiseSchedule};
 use tracing::{debug, debug_span, error, info, warn};
 
@@ -607,6 +607,7 @@ impl Dispatcher {
                 x_dim: 0,
                 cond_dim: 0,
                 schedule: NoiseSchedule::cosine(1).unwrap_or_else(|_| unreachable!()),
+                min_split_rows: MIN_SPLIT_ROWS,
             }),
             defaults: self.cfg.sampler.clone(),
             deadline,
@@ -700,8 +701,17 @@ impl Dispatcher {
         let _span = debug_span!("step", request = s.request_id, i = s.step).entered();
         let n = s.n_chains;
         // As in-process: row blocks of at most `chain_block` rows, one per denoiser while each keeps
-        // `MIN_SPLIT_ROWS` rows.
-        let blocks = row_blocks(s.particles * n, s.chain_block, self.den.slots.len());
+        // the model's `min_split_rows` (steps start only once the model is known).
+        let min_rows = self
+            .info
+            .as_ref()
+            .map_or(MIN_SPLIT_ROWS, |i| i.min_split_rows);
+        let blocks = row_blocks(
+            s.particles * n,
+            s.chain_block,
+            self.den.slots.len(),
+            min_rows,
+        );
         // The work is done when every pair block (one per particle a chain block touches) is.
         let mut tasks = 0;
         for (first, count) in blocks {
@@ -954,15 +964,18 @@ impl Dispatcher {
                 return;
             }
         };
+        let flops = (h.flops_per_row > 0.0).then_some(h.flops_per_row);
         let info = ModelInfo {
             x_dim: h.x_dim as usize,
             cond_dim: h.cond_dim as usize,
             schedule,
+            min_split_rows: min_split_rows(flops),
         };
         info!(
             x_dim = info.x_dim,
             cond_dim = info.cond_dim,
             train_steps = h.train_steps,
+            min_split_rows = info.min_split_rows,
             "model info"
         );
         self.info = Some(info.clone());

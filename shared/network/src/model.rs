@@ -310,6 +310,10 @@ impl Denoiser for MlpDenoiser {
         self.arch.x_dim
     }
 
+    fn flops_per_row(&self) -> Option<f64> {
+        Some(self.arch.serve_flops_per_row())
+    }
+
     fn cond_dim(&self) -> usize {
         self.arch.cond_dim
     }

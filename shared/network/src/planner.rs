@@ -136,6 +136,10 @@ impl Denoiser for PlannerNet {
         self.inner().train_schedule()
     }
 
+    fn flops_per_row(&self) -> Option<f64> {
+        Some(self.serve_flops_per_row())
+    }
+
     fn predict_eps(
         &self,
         level: NoiseLevel,

@@ -455,6 +455,65 @@ dispatch!(
     affine_mish => k_affine_mish(x: &[f32], a: &[f32], s: &[f32], pre: &mut [f32], out: &mut [f32])
 );
 
+#[inline(always)]
+fn k_add_col_sums(acc: &mut [f32], x: &[f32]) {
+    for row in x.chunks_exact(acc.len()) {
+        for (a, v) in acc.iter_mut().zip(row) {
+            *a += *v;
+        }
+    }
+}
+
+#[inline(always)]
+fn k_add_col_sq_devs(acc: &mut [f32], x: &[f32], mean: &[f32]) {
+    for row in x.chunks_exact(acc.len()) {
+        for ((a, v), m) in acc.iter_mut().zip(row).zip(mean) {
+            let d = *v - *m;
+            *a += d * d;
+        }
+    }
+}
+
+#[inline(always)]
+fn k_scale_shift_rows(h: &[f32], scale: &[f32], bias: &[f32], f: &mut [f32]) {
+    let c = scale.len();
+    for (hr, fr) in h.chunks_exact(c).zip(f.chunks_exact_mut(c)) {
+        for (((o, v), a), b) in fr.iter_mut().zip(hr).zip(scale).zip(bias) {
+            *o = *a * *v + *b;
+        }
+    }
+}
+
+#[inline(always)]
+fn k_shift_rows(h: &[f32], bias: &[f32], f: &mut [f32]) {
+    for (hr, fr) in h
+        .chunks_exact(bias.len())
+        .zip(f.chunks_exact_mut(bias.len()))
+    {
+        for ((o, v), b) in fr.iter_mut().zip(hr).zip(bias) {
+            *o = *v + *b;
+        }
+    }
+}
+
+dispatch!(
+    /// `acc[c] += Σ_r x[r, c]` for a row-major block with `acc.len()` columns (rows in order, so
+    /// the same sums as the scalar loop).
+    plain add_col_sums => k_add_col_sums(acc: &mut [f32], x: &[f32])
+);
+dispatch!(
+    /// `acc[c] += Σ_r (x[r, c] − mean[c])²` (GroupNorm's second statistics pass).
+    plain add_col_sq_devs => k_add_col_sq_devs(acc: &mut [f32], x: &[f32], mean: &[f32])
+);
+dispatch!(
+    /// `f[r, c] = scale[c]·h[r, c] + bias[c]` (FiLM; multiply then add, not fused).
+    plain scale_shift_rows => k_scale_shift_rows(h: &[f32], scale: &[f32], bias: &[f32], f: &mut [f32])
+);
+dispatch!(
+    /// `f[r, c] = h[r, c] + bias[c]` (FiLM without a scale).
+    plain shift_rows => k_shift_rows(h: &[f32], bias: &[f32], f: &mut [f32])
+);
+
 /// Clears the upper halves of the vector registers (`vzeroupper`) if the CPU has AVX: call after
 /// faer kernels so that SSE-encoded code that follows pays no AVX→SSE transition.
 #[inline]

@@ -8,6 +8,7 @@ pub mod demos;
 pub mod eval;
 pub mod model;
 pub mod plot;
+pub mod probe;
 mod rows;
 pub mod train;
 
@@ -30,6 +31,8 @@ enum MazeCommand {
     AblationSamples(eval::AblationSamplesArgs),
     /// Wall time of one replan (default: JM2D at N = 16, N_K = 128, I = 10 on the large maze).
     BenchReplan(bench::BenchReplanArgs),
+    /// What a method proposes from one given state and whether the safety filter executes it.
+    Plan(probe::PlanArgs),
 }
 
 pub fn run(args: MazeArgs) -> anyhow::Result<()> {
@@ -39,5 +42,6 @@ pub fn run(args: MazeArgs) -> anyhow::Result<()> {
         MazeCommand::AblationBackup(a) => eval::run_ablation_backup(a),
         MazeCommand::AblationSamples(a) => eval::run_ablation_samples(a),
         MazeCommand::BenchReplan(a) => bench::run(a),
+        MazeCommand::Plan(a) => probe::run(a),
     }
 }

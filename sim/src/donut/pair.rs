@@ -35,6 +35,10 @@ impl<D: Denoiser> Denoiser for PairDenoiser<D> {
     fn train_schedule(&self) -> &NoiseSchedule {
         self.inner.train_schedule()
     }
+    /// A pair row is two inner rows.
+    fn flops_per_row(&self) -> Option<f64> {
+        self.inner.flops_per_row().map(|f| 2.0 * f)
+    }
     fn predict_eps(
         &self,
         level: NoiseLevel,

@@ -148,6 +148,10 @@ impl Denoiser for UnetDenoiser {
         self.arch.x_dim()
     }
 
+    fn flops_per_row(&self) -> Option<f64> {
+        Some(UnetDenoiser::flops_per_row(self))
+    }
+
     fn cond_dim(&self) -> usize {
         self.arch.cond_dim
     }

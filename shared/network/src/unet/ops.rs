@@ -7,7 +7,10 @@
 //! - GroupNorm + Mish in one pass over per-channel coefficients; FiLM as a broadcast over steps.
 
 use crate::gemm::{col_sum, input_grad, linear, weight_grad};
-use crate::simd::{add_bias, affine_mish, affine_mish_out, mish, mish_grad};
+use crate::simd::{
+    add_bias, add_col_sq_devs, add_col_sums, affine_mish, affine_mish_out, mish, mish_grad,
+    scale_shift_rows, shift_rows,
+};
 
 use super::layout::{Conv, Lin, Norm};
 
@@ -196,11 +199,7 @@ pub fn group_stats(
     for s in 0..samples {
         let xs = &x[s * t * c..(s + 1) * t * c];
         acc.iter_mut().for_each(|v| *v = 0.0);
-        for row in xs.chunks_exact(c) {
-            for (a, v) in acc.iter_mut().zip(row) {
-                *a += *v;
-            }
-        }
+        add_col_sums(acc, xs);
         let mu = &mut mean[s * groups..(s + 1) * groups];
         for (g, m) in mu.iter_mut().enumerate() {
             *m = acc[g * cg..(g + 1) * cg].iter().sum::<f32>() / n;
@@ -209,12 +208,7 @@ pub fn group_stats(
             *m = mu[ch / cg];
         }
         acc.iter_mut().for_each(|v| *v = 0.0);
-        for row in xs.chunks_exact(c) {
-            for ((a, v), m) in acc.iter_mut().zip(row).zip(&*mrow) {
-                let d = *v - *m;
-                *a += d * d;
-            }
-        }
+        add_col_sq_devs(acc, xs, mrow);
         for (g, r) in rstd[s * groups..(s + 1) * groups].iter_mut().enumerate() {
             let var = acc[g * cg..(g + 1) * cg].iter().sum::<f32>() / n;
             *r = 1.0 / (var + GN_EPS).sqrt();
@@ -337,17 +331,11 @@ pub fn film_forward(
     for s in 0..samples {
         let e = &emb[if shared { 0 } else { s * w }..][..w];
         let r = s * t * c..(s + 1) * t * c;
-        for (hr, fr) in h[r.clone()].chunks_exact(c).zip(f[r].chunks_exact_mut(c)) {
-            if film_scale {
-                let (sc, bi) = e.split_at(c);
-                for (((o, v), a), b) in fr.iter_mut().zip(hr).zip(sc).zip(bi) {
-                    *o = *a * *v + *b;
-                }
-            } else {
-                for ((o, v), b) in fr.iter_mut().zip(hr).zip(e) {
-                    *o = *v + *b;
-                }
-            }
+        if film_scale {
+            let (sc, bi) = e.split_at(c);
+            scale_shift_rows(&h[r.clone()], sc, bi, &mut f[r]);
+        } else {
+            shift_rows(&h[r.clone()], e, &mut f[r]);
         }
     }
 }

@@ -160,6 +160,9 @@ impl<D: Denoiser> Denoiser for Inpainting<D> {
     fn train_schedule(&self) -> &NoiseSchedule {
         self.inner.train_schedule()
     }
+    fn flops_per_row(&self) -> Option<f64> {
+        self.inner.flops_per_row()
+    }
     fn predict_eps(
         &self,
         level: NoiseLevel,

@@ -57,6 +57,14 @@ pub struct RunConfig {
     pub waypoint_jitter: f64,
     /// Targets and start are cell centres + U(−target_jitter, target_jitter)² (m; D4RL: 0.1).
     pub target_jitter: f64,
+    /// Share of target draws (after an arrival or a timeout) at which the point is first stopped
+    /// where it is: one recorded step at rest with a zero action (a segment of its own, too short
+    /// for a training window), so the next segment starts with both observed frames at rest.
+    /// Not D4RL (default 0: its stream is never at rest after the start). Why: the safety
+    /// filter brakes the robot to rest wherever a plan is rejected, and a planner that has never
+    /// seen a rest state there drives back the way it came (`maze plan` at the large maze's
+    /// (1, 5) pocket turn: 14 of 16 DP plans from 0.3 m/s head away from a goal 0.9 m east).
+    pub rest_share: f64,
     pub seed: u64,
 }
 
@@ -69,6 +77,7 @@ impl Default for RunConfig {
             solve_thresh: 0.1,
             waypoint_jitter: 0.2,
             target_jitter: 0.1,
+            rest_share: 0.0,
             seed: 0,
         }
     }
@@ -83,7 +92,8 @@ impl RunConfig {
         }
         check_range("solve_thresh", self.solve_thresh, 1e-3, 0.5)?;
         check_range("waypoint_jitter", self.waypoint_jitter, 0.0, 0.3)?;
-        check_range("target_jitter", self.target_jitter, 0.0, 0.3)
+        check_range("target_jitter", self.target_jitter, 0.0, 0.3)?;
+        check_range("rest_share", self.rest_share, 0.0, 1.0)
     }
 }
 
@@ -99,6 +109,9 @@ pub struct RunStats {
     pub contacts: usize,
     /// Distinct target cells drawn.
     pub target_cells: usize,
+    /// Stops before a new target ([`RunConfig::rest_share`]).
+    #[serde(default)]
+    pub rests: usize,
 }
 
 /// One long run, every array row-major with one row per env step (n = `len()`).
@@ -324,7 +337,20 @@ pub fn generate_run(maze: &Maze, config: &RunConfig) -> Result<Run, MazeError> {
     target_cells.insert(free_cell_of(maze, target)?);
     let mut ctrl = D4rlController::new(config.solve_thresh, config.waypoint_jitter);
     let mut ts = 0usize;
+    // A stop is due: the next recorded step holds at rest (see `RunConfig::rest_share`).
+    let mut stop = false;
     for _ in 0..n {
+        if stop {
+            stop = false;
+            state = State::at_rest(state.pos);
+            run.qpos.extend([state.pos[0] as f32, state.pos[1] as f32]);
+            run.qvel.extend([0.0, 0.0]);
+            run.actions.extend([0.0, 0.0]);
+            run.goals.extend([target[0] as f32, target[1] as f32]);
+            run.terminals.push(1);
+            run.stats.rests += 1;
+            continue;
+        }
         let (mut u, arrived) = ctrl.action(maze, &state, target, &mut rng)?;
         if config.noise_std > 0.0 {
             for v in &mut u {
@@ -356,6 +382,8 @@ pub fn generate_run(maze: &Maze, config: &RunConfig) -> Result<Run, MazeError> {
             target = draw(&mut rng);
             target_cells.insert(free_cell_of(maze, target)?);
             ts = 0;
+            // Drawn only when stops are on, so the D4RL default stream is unchanged.
+            stop = config.rest_share > 0.0 && rng.random_bool(config.rest_share);
         }
     }
     run.stats.steps = n;
@@ -503,6 +531,89 @@ mod tests {
         assert!(run.actions.iter().all(|a| (-1.0..=1.0).contains(a)));
         // Same seed, same run.
         assert_eq!(generate_run(&m, &cfg).expect("run"), run);
+    }
+
+    #[test]
+    fn stops_start_segments_at_rest_and_leave_the_default_stream_alone() {
+        let m = large();
+        let base = RunConfig {
+            steps: 30_000,
+            seed: 5,
+            ..RunConfig::default()
+        };
+        let plain = generate_run(&m, &base).expect("run");
+        assert_eq!(plain.stats.rests, 0);
+        let cfg = RunConfig {
+            rest_share: 0.5,
+            ..base
+        };
+        let run = generate_run(&m, &cfg).expect("run");
+        let s = &run.stats;
+        let draws = s.arrivals + s.timeouts;
+        // About half the target draws stop first (binomial, 4 σ).
+        let sd = (draws as f64 * 0.25).sqrt();
+        assert!(
+            (s.rests as f64 - 0.5 * draws as f64).abs() < 4.0 * sd,
+            "{s:?}"
+        );
+        assert_eq!(s.contacts, 0, "{s:?}");
+        // Up to the first target draw both runs are the same stream.
+        let first = plain
+            .terminals
+            .iter()
+            .position(|&t| t == 1)
+            .expect("an arrival");
+        assert_eq!(run.qpos[..2 * (first + 1)], plain.qpos[..2 * (first + 1)]);
+        // A stop is a one-step segment at rest with a zero action, at the position the point
+        // reached, and the next step starts there at rest.
+        let w = windows(&run).expect("windows");
+        let mut stops = 0;
+        for t in 1..run.len() {
+            let is_stop = run.terminals[t - 1] == 1
+                && run.terminals[t] == 1
+                && run.qvel[2 * t..2 * t + 2] == [0.0, 0.0];
+            if !is_stop {
+                continue;
+            }
+            stops += 1;
+            assert_eq!(run.actions[2 * t..2 * t + 2], [0.0, 0.0], "step {t}");
+            assert_eq!(
+                run.qpos[2 * t..2 * t + 2],
+                run.qpos[2 * t - 2..2 * t],
+                "step {t}"
+            );
+            if t + 1 < run.len() {
+                assert_eq!(run.obs(t + 1), run.obs(t), "step {t}");
+            }
+        }
+        assert_eq!(stops, s.rests, "{s:?}");
+        // Training windows now include departures from rest: both frames at rest, and the
+        // first action pushes (|u| > 0.5) — a plan that leaves.
+        let from_rest: Vec<_> = (0..w.len())
+            .filter(|&i| {
+                let c = &w.cond[i * DP_COND_DIM..(i + 1) * DP_COND_DIM];
+                c[2..4] == [0.0, 0.0] && c[6..8] == [0.0, 0.0] && c[..2] == c[4..6]
+            })
+            .collect();
+        assert!(
+            from_rest.len() >= s.rests / 2,
+            "{} of {s:?}",
+            from_rest.len()
+        );
+        assert!(from_rest.iter().all(|&i| {
+            let a = &w.x[i * X_DIM..i * X_DIM + 2];
+            a[0].hypot(a[1]) > 0.5
+        }));
+        assert!(
+            generate_run(
+                &m,
+                &RunConfig {
+                    rest_share: 1.5,
+                    ..base
+                }
+            )
+            .is_err()
+        );
     }
 
     #[test]

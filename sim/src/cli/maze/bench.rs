@@ -16,15 +16,9 @@ use serde_json::json;
 
 use super::model::{LoadedPlanner, default_model};
 
-/// Options of `maze bench-replan`.
-#[derive(Debug, Args)]
-pub struct BenchReplanArgs {
-    /// Maze (built-in name or scenario file).
-    #[arg(long, default_value = "large")]
-    pub maze: String,
-    /// Planner file (default: models/maze-large.safetensors for large, else models/maze.safetensors).
-    #[arg(long)]
-    pub model: Option<PathBuf>,
+/// The method and sampler settings of one replan (default: JM2D at the release's setting).
+#[derive(Debug, Clone, Args)]
+pub struct ReplanSampler {
     /// Method: dp, rail, gibbs or jm2d.
     #[arg(long, default_value = "jm2d")]
     pub method: String,
@@ -46,6 +40,36 @@ pub struct BenchReplanArgs {
     pub refine_iterations: usize,
     #[arg(long, default_value_t = 512)]
     pub refine_samples: usize,
+}
+
+impl ReplanSampler {
+    /// The method and its validated sampler configuration.
+    pub fn build(&self) -> anyhow::Result<(Method, Jm2dConfig)> {
+        let method = Method::parse(&self.method)?;
+        let config = Jm2dConfig {
+            steps: self.steps,
+            n_chains: self.n,
+            n_k: self.nk,
+            k_per_x: !self.shared_k,
+            k_refine: k_refine(self.steps, self.refine_iterations, self.refine_samples),
+            ..Jm2dConfig::default()
+        };
+        config.validate()?;
+        Ok((method, config))
+    }
+}
+
+/// Options of `maze bench-replan`.
+#[derive(Debug, Args)]
+pub struct BenchReplanArgs {
+    /// Maze (built-in name or scenario file).
+    #[arg(long, default_value = "large")]
+    pub maze: String,
+    /// Planner file (default: models/maze-large.safetensors for large, else models/maze.safetensors).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    #[command(flatten)]
+    pub sampler: ReplanSampler,
     /// Measured replans (after 3 warm-up replans), from random episode starts at rest.
     #[arg(long, default_value_t = 30)]
     pub plans: usize,
@@ -75,16 +99,8 @@ pub fn run(a: BenchReplanArgs) -> anyhow::Result<()> {
     let planner = LoadedPlanner::load_for(&model, &maze)?;
     let filter = planner.filter(&maze, a.padding, FilterConfig::default(), None)?;
     let pm = PlannerModel::new(&planner.model, &planner.cond, planner.layout)?;
-    let method = Method::parse(&a.method)?;
-    let config = Jm2dConfig {
-        steps: a.steps,
-        n_chains: a.n,
-        n_k: a.nk,
-        k_per_x: !a.shared_k,
-        k_refine: k_refine(a.steps, a.refine_iterations, a.refine_samples),
-        ..Jm2dConfig::default()
-    };
-    config.validate()?;
+    let (method, config) = a.sampler.build()?;
+    let sa = &a.sampler;
     let mut source = InProcessSource {
         method,
         model: pm,
@@ -110,9 +126,9 @@ pub fn run(a: BenchReplanArgs) -> anyhow::Result<()> {
     ms.sort_by(f64::total_cmp);
     let (p50, p99) = (quantile(&ms, 0.5), quantile(&ms, 0.99));
     let rows_per_replan = if method == Method::Jm2d {
-        a.n * a.steps * (a.steps + 1) / 2
+        sa.n * sa.steps * (sa.steps + 1) / 2
     } else {
-        a.steps
+        sa.steps
     };
     let flops = planner.model.serve_flops_per_row();
     let threads = rayon::current_num_threads();
@@ -121,7 +137,7 @@ pub fn run(a: BenchReplanArgs) -> anyhow::Result<()> {
             "{}",
             json!({
                 "maze": maze.name, "model": model.display().to_string(), "method": method.name(),
-                "n": a.n, "nk": a.nk, "steps": a.steps, "k_per_x": !a.shared_k,
+                "n": sa.n, "nk": sa.nk, "steps": sa.steps, "k_per_x": !sa.shared_k,
                 "refine": config.k_refine, "plans": a.plans, "threads": threads,
                 "network_rows_per_replan": rows_per_replan, "flops_per_row": flops,
                 "ms_p50": p50, "ms_p99": p99,
@@ -133,10 +149,10 @@ pub fn run(a: BenchReplanArgs) -> anyhow::Result<()> {
             method.name(),
             maze.name,
             model.display(),
-            a.n,
-            a.nk,
-            if a.shared_k { " shared" } else { " per plan" },
-            a.steps,
+            sa.n,
+            sa.nk,
+            if sa.shared_k { " shared" } else { " per plan" },
+            sa.steps,
             config.k_refine.map(|r| (r.iterations, r.samples)),
             rows_per_replan,
             flops / 1e6,

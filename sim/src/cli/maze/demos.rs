@@ -55,6 +55,11 @@ pub struct DemosArgs {
     /// episode limit, 800 for large).
     #[arg(long)]
     pub timeout: Option<usize>,
+    /// D4rl: share of target draws at which the point is first stopped where it is (one step
+    /// at rest), so the data has departures from rest all over the maze — the states the safety
+    /// filter's braking leaves the robot in. Not D4RL (default 0). See `RunConfig::rest_share`.
+    #[arg(long)]
+    pub rest_share: Option<f64>,
     /// Seed of the generator (stored in the file's metadata).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -86,6 +91,7 @@ pub fn run(a: DemosArgs) -> anyhow::Result<()> {
                 steps: a.steps.unwrap_or(1_000_000),
                 noise_std: a.noise.unwrap_or(0.0),
                 timeout: a.timeout,
+                rest_share: a.rest_share.unwrap_or(0.0),
                 seed: a.seed,
                 ..RunConfig::default()
             };
@@ -95,12 +101,13 @@ pub fn run(a: DemosArgs) -> anyhow::Result<()> {
             let size = std::fs::metadata(&out).map(|m| m.len()).unwrap_or(0);
             let s = &run.stats;
             println!(
-                "{} (D4RL generator, seed {}): {} env steps, {} arrivals, {} timeouts, {} wall contacts, {} target cells; generated in {gen_s:.1} s → {} ({:.1} MB, {:.1} s in total)",
+                "{} (D4RL generator, seed {}): {} env steps, {} arrivals, {} timeouts, {} stops at rest, {} wall contacts, {} target cells; generated in {gen_s:.1} s → {} ({:.1} MB, {:.1} s in total)",
                 maze.name,
                 config.seed,
                 s.steps,
                 s.arrivals,
                 s.timeouts,
+                s.rests,
                 s.contacts,
                 s.target_cells,
                 out.display(),
@@ -109,6 +116,10 @@ pub fn run(a: DemosArgs) -> anyhow::Result<()> {
             );
         }
         Generator::Segments => {
+            anyhow::ensure!(
+                a.rest_share.is_none(),
+                "`--rest-share` is a setting of the d4rl generator (`--generator d4rl`)"
+            );
             let config = DemoConfig {
                 steps: a.steps.unwrap_or(100_000),
                 noise_std: a.noise.unwrap_or(0.5),

@@ -117,6 +117,11 @@ pub struct TrainArgs {
     /// evaluation's).
     #[arg(long, default_value_t = 20)]
     pub select_episodes: usize,
+    /// Fine-tune: start from the weights of this training checkpoint or U-Net model file (same
+    /// architecture) with a fresh optimiser, e.g. the shipped large-maze planner on data with
+    /// `maze demos --rest-share`; lower `--lr` with it.
+    #[arg(long)]
+    pub init_from: Option<PathBuf>,
 }
 
 /// First env seed of the selection rollouts: `maze eval` starts at `--seed` (0), so selection
@@ -257,8 +262,8 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
         resume: a.checkpoint.is_some(),
         stop_after: a.stop_after,
         threads: usize::from(a.threads),
+        init_from: a.init_from.clone(),
         selector,
-        ..RunOptions::default()
     };
     let (model, report) = train_planner(&config, &data, opts)?;
     let train_s = t0.elapsed().as_secs_f64();
@@ -266,7 +271,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
         "scenario": "maze", "maze": maze.name, "plan_layout": layout.id(),
         "dataset": data_path.display().to_string(), "data": data_info,
         "rows": data.len(), "config": config,
-        "lr": a.lr, "seed": a.seed, "steps_run": report.steps_run,
+        "lr": a.lr, "seed": a.seed, "steps_run": report.steps_run, "init_from": a.init_from,
         "final_train_loss": report.final_train_loss,
         "best_val_loss": report.best_val_loss, "train_s": train_s,
     });
