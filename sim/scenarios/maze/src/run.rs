@@ -65,6 +65,11 @@ pub struct RunConfig {
     /// seen a rest state there drives back the way it came (`maze plan` at the large maze's
     /// (1, 5) pocket turn: 14 of 16 DP plans from 0.3 m/s head away from a goal 0.9 m east).
     pub rest_share: f64,
+    /// Probability per step (not at a target draw) that the point is stopped on its way, the
+    /// same way (the segment ends there; the next one, to the same target, starts at rest).
+    /// Not D4RL (default 0). Why: the filter brakes the robot anywhere on its route, e.g. just
+    /// before the turn into a dead end, and the planner must then go on towards the goal.
+    pub stop_rate: f64,
     pub seed: u64,
 }
 
@@ -78,6 +83,7 @@ impl Default for RunConfig {
             waypoint_jitter: 0.2,
             target_jitter: 0.1,
             rest_share: 0.0,
+            stop_rate: 0.0,
             seed: 0,
         }
     }
@@ -93,7 +99,8 @@ impl RunConfig {
         check_range("solve_thresh", self.solve_thresh, 1e-3, 0.5)?;
         check_range("waypoint_jitter", self.waypoint_jitter, 0.0, 0.3)?;
         check_range("target_jitter", self.target_jitter, 0.0, 0.3)?;
-        check_range("rest_share", self.rest_share, 0.0, 1.0)
+        check_range("rest_share", self.rest_share, 0.0, 1.0)?;
+        check_range("stop_rate", self.stop_rate, 0.0, 0.5)
     }
 }
 
@@ -109,7 +116,8 @@ pub struct RunStats {
     pub contacts: usize,
     /// Distinct target cells drawn.
     pub target_cells: usize,
-    /// Stops before a new target ([`RunConfig::rest_share`]).
+    /// Stops before a new target ([`RunConfig::rest_share`]) and on the way
+    /// ([`RunConfig::stop_rate`]).
     #[serde(default)]
     pub rests: usize,
 }
@@ -361,11 +369,14 @@ pub fn generate_run(maze: &Maze, config: &RunConfig) -> Result<Run, MazeError> {
             *v = v.clamp(-1.0, 1.0);
         }
         let done = arrived || ts >= timeout;
+        // A stop on the way (same target after it), drawn only when they are on.
+        let halt = !done && config.stop_rate > 0.0 && rng.random_bool(config.stop_rate);
         run.qpos.extend([state.pos[0] as f32, state.pos[1] as f32]);
         run.qvel.extend([state.vel[0] as f32, state.vel[1] as f32]);
         run.actions.extend([u[0] as f32, u[1] as f32]);
         run.goals.extend([target[0] as f32, target[1] as f32]);
-        run.terminals.push(u8::from(done));
+        run.terminals.push(u8::from(done || halt));
+        stop |= halt;
         let mut next = step(&state, u);
         if walls.segment_hits(state.pos, next.pos, RADIUS) {
             run.stats.contacts += 1;
@@ -569,17 +580,27 @@ mod tests {
         let w = windows(&run).expect("windows");
         let mut stops = 0;
         for t in 1..run.len() {
+            // (A target drawn in the point's own cell is reached at once, also from rest: such a
+            // step is terminal at rest too, but pushes.)
             let is_stop = run.terminals[t - 1] == 1
                 && run.terminals[t] == 1
-                && run.qvel[2 * t..2 * t + 2] == [0.0, 0.0];
+                && run.qvel[2 * t..2 * t + 2] == [0.0, 0.0]
+                && run.actions[2 * t..2 * t + 2] == [0.0, 0.0];
             if !is_stop {
                 continue;
             }
             stops += 1;
-            assert_eq!(run.actions[2 * t..2 * t + 2], [0.0, 0.0], "step {t}");
-            assert_eq!(
-                run.qpos[2 * t..2 * t + 2],
-                run.qpos[2 * t - 2..2 * t],
+            // Where the previous (arrival) step took the point.
+            let o = run.obs(t - 1);
+            let before = State {
+                pos: [o[0] as f64, o[1] as f64],
+                vel: [o[2] as f64, o[3] as f64],
+            };
+            let a = [run.actions[2 * t - 2] as f64, run.actions[2 * t - 1] as f64];
+            let reached = step(&before, a).pos;
+            let at = [run.qpos[2 * t] as f64, run.qpos[2 * t + 1] as f64];
+            assert!(
+                (at[0] - reached[0]).hypot(at[1] - reached[1]) < 1e-4,
                 "step {t}"
             );
             if t + 1 < run.len() {
@@ -610,6 +631,53 @@ mod tests {
                 &RunConfig {
                     rest_share: 1.5,
                     ..base
+                }
+            )
+            .is_err()
+        );
+    }
+
+    #[test]
+    fn stops_on_the_way_keep_the_target_and_restart_from_rest() {
+        let m = large();
+        let cfg = RunConfig {
+            steps: 30_000,
+            stop_rate: 0.01,
+            seed: 6,
+            ..RunConfig::default()
+        };
+        let run = generate_run(&m, &cfg).expect("run");
+        let s = &run.stats;
+        assert_eq!(s.contacts, 0, "{s:?}");
+        // ~1 % of the moving steps (binomial, 4 σ).
+        let moving = (s.steps - s.rests) as f64;
+        assert!(
+            (s.rests as f64 - 0.01 * moving).abs() < 4.0 * (0.01 * moving).sqrt(),
+            "{s:?}"
+        );
+        let mut same_target = 0;
+        for t in 1..run.len() - 1 {
+            let stop = run.terminals[t] == 1
+                && run.qvel[2 * t..2 * t + 2] == [0.0, 0.0]
+                && run.actions[2 * t..2 * t + 2] == [0.0, 0.0];
+            if stop && run.goals[2 * t - 2..2 * t] == run.goals[2 * t..2 * t + 2] {
+                same_target += 1;
+                assert_eq!(run.obs(t + 1), run.obs(t), "step {t}");
+                assert_eq!(run.goals[2 * t..2 * t + 2], run.goals[2 * t + 2..2 * t + 4]);
+            }
+        }
+        assert!(
+            same_target as f64 >= 0.9 * s.rests as f64,
+            "{same_target} of {s:?}"
+        );
+        // Every target is still reached.
+        assert_eq!(s.timeouts, 0, "{s:?}");
+        assert!(
+            generate_run(
+                &m,
+                &RunConfig {
+                    stop_rate: 0.6,
+                    ..cfg
                 }
             )
             .is_err()

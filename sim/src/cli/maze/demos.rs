@@ -60,6 +60,10 @@ pub struct DemosArgs {
     /// filter's braking leaves the robot in. Not D4RL (default 0). See `RunConfig::rest_share`.
     #[arg(long)]
     pub rest_share: Option<f64>,
+    /// D4rl: probability per step that the point is stopped on its way (one step at rest, then
+    /// on to the same target). Not D4RL (default 0). See `RunConfig::stop_rate`.
+    #[arg(long)]
+    pub stop_rate: Option<f64>,
     /// Seed of the generator (stored in the file's metadata).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -92,6 +96,7 @@ pub fn run(a: DemosArgs) -> anyhow::Result<()> {
                 noise_std: a.noise.unwrap_or(0.0),
                 timeout: a.timeout,
                 rest_share: a.rest_share.unwrap_or(0.0),
+                stop_rate: a.stop_rate.unwrap_or(0.0),
                 seed: a.seed,
                 ..RunConfig::default()
             };
@@ -117,8 +122,8 @@ pub fn run(a: DemosArgs) -> anyhow::Result<()> {
         }
         Generator::Segments => {
             anyhow::ensure!(
-                a.rest_share.is_none(),
-                "`--rest-share` is a setting of the d4rl generator (`--generator d4rl`)"
+                a.rest_share.is_none() && a.stop_rate.is_none(),
+                "`--rest-share` and `--stop-rate` are settings of the d4rl generator (`--generator d4rl`)"
             );
             let config = DemoConfig {
                 steps: a.steps.unwrap_or(100_000),
