@@ -76,3 +76,57 @@ fn a_backup_bound_beyond_what_the_plant_can_track_is_refused() {
     ]);
     assert!(e.contains("k_max") && e.contains("30"), "{e}");
 }
+
+/// `maze plan`: the shipped planner's proposals from rest in the x = 1 corridor head up it towards a
+/// goal two cells north, and the filtered method reports a backup and the filter's verdict.
+#[test]
+fn maze_plan_rolls_out_the_proposals_and_names_bad_input() {
+    let dp = common::sim_json(&[
+        "maze",
+        "plan",
+        "--pos",
+        "1",
+        "3",
+        "--goal",
+        "1",
+        "5",
+        "--method",
+        "dp",
+        "--proposals",
+        "4",
+        "--json",
+    ]);
+    let rows = dp["proposals"].as_array().expect("proposals");
+    assert_eq!(rows.len(), 4, "{dp}");
+    for r in rows {
+        // 16 steps from rest move the point north, and DP alone is always executed.
+        assert!(r["head_end"][1].as_f64().expect("y") > 3.1, "{r}");
+        assert!(r["k"].is_null() && r["accepted"] == true, "{r}");
+    }
+    let jm2d = common::sim_json(&[
+        "maze",
+        "plan",
+        "--pos",
+        "1",
+        "3",
+        "--goal",
+        "1",
+        "5",
+        "--padding",
+        "0.1",
+        "--n",
+        "4",
+        "--nk",
+        "16",
+        "--proposals",
+        "2",
+        "--json",
+    ]);
+    for r in jm2d["proposals"].as_array().expect("proposals") {
+        assert!(r["k"].is_array(), "{r}");
+        let verdict = r["head_safe"] == true && r["backup_safe"] == true;
+        assert_eq!(r["accepted"] == true, verdict, "{r}");
+    }
+    let e = common::sim_error(&["maze", "plan", "--pos", "0", "0", "--goal", "1", "5"]);
+    assert!(e.contains("--pos") && e.contains("walls"), "{e}");
+}

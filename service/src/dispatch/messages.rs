@@ -159,6 +159,23 @@ pub struct ModelInfo {
     pub min_split_rows: usize,
 }
 
+impl ModelInfo {
+    /// The model a denoiser worker describes in its [`jm2d_client::ipc::JobKind::Info`] reply;
+    /// an unknown or invalid schedule is an error naming the field.
+    pub fn from_reply(h: &jm2d_client::ipc::ReplyHeader) -> Result<Self, String> {
+        let kind = jm2d_client::ipc::ScheduleCode::decode(h)?;
+        let schedule =
+            NoiseSchedule::new(kind, h.train_steps as usize).map_err(|e| e.to_string())?;
+        let flops = (h.flops_per_row > 0.0).then_some(h.flops_per_row);
+        Ok(Self {
+            x_dim: h.x_dim as usize,
+            cond_dim: h.cond_dim as usize,
+            schedule,
+            min_split_rows: jm2d_shared::backend::min_split_rows(flops),
+        })
+    }
+}
+
 /// A request handed to a sampler thread.
 #[derive(Debug)]
 pub struct PlanJob {
@@ -179,4 +196,46 @@ pub enum ToDispatcher {
         reply: Box<ServiceReply>,
         stages: PlanStages,
     },
+}
+
+#[cfg(test)]
+mod tests {
+    use jm2d_client::ipc::{ReplyHeader, ScheduleCode};
+    use jm2d_shared::schedule::ScheduleKind;
+
+    use super::ModelInfo;
+
+    fn info_reply(flops_per_row: f64) -> ReplyHeader {
+        let mut h = ReplyHeader {
+            x_dim: 64,
+            cond_dim: 12,
+            train_steps: 100,
+            flops_per_row,
+            ..ReplyHeader::default()
+        };
+        ScheduleCode::encode(ScheduleKind::Cosine, &mut h);
+        h
+    }
+
+    #[test]
+    fn the_workers_flops_per_row_size_the_dispatchers_row_blocks() {
+        // The large-maze U-Net (3.68 MFLOP a row) splits at 8 rows, the maze MLP at 32, and a
+        // worker that does not know its cost keeps the row rule.
+        let unet = ModelInfo::from_reply(&info_reply(3.68e6)).expect("info");
+        assert_eq!(
+            (unet.x_dim, unet.cond_dim, unet.min_split_rows),
+            (64, 12, 8)
+        );
+        assert_eq!(unet.schedule.train_steps(), 100);
+        let mlp = ModelInfo::from_reply(&info_reply(0.86e6)).expect("info");
+        assert_eq!(mlp.min_split_rows, 32);
+        let unknown = ModelInfo::from_reply(&info_reply(0.0)).expect("info");
+        assert_eq!(unknown.min_split_rows, jm2d_shared::backend::MIN_SPLIT_ROWS);
+        let bad = ReplyHeader {
+            schedule_kind: 9,
+            ..info_reply(1e6)
+        };
+        let e = ModelInfo::from_reply(&bad).expect_err("schedule 9");
+        assert!(e.contains("schedule_kind"), "{e}");
+    }
 }

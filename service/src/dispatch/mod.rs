@@ -33,7 +33,7 @@ use jm2d_client::proto::{
     ClientMessage, InFlightStatus, PlanOrder, ServiceReply, StageTotals, StatusReport, decode,
     encode,
 };
-use jm2d_shared::backend::{MIN_SPLIT_ROWS, min_split_rows, row_blocks};
+use jm2d_shared::backend::{MIN_SPLIT_ROWS, row_blocks};
 use jm2d_shared::{ChainRows, NoiseSchedule};
 use tracing::{debug, debug_span, error, info, warn};
 
@@ -950,26 +950,12 @@ impl Dispatcher {
     }
 
     fn set_info(&mut self, h: &jm2d_client::ipc::ReplyHeader, who: &str) {
-        let kind = match jm2d_client::ipc::ScheduleCode::decode(h) {
-            Ok(k) => k,
+        let info = match ModelInfo::from_reply(h) {
+            Ok(i) => i,
             Err(e) => {
                 error!("{who} reports an unusable schedule: {e}");
                 return;
             }
-        };
-        let schedule = match NoiseSchedule::new(kind, h.train_steps as usize) {
-            Ok(s) => s,
-            Err(e) => {
-                error!("{who} reports an unusable schedule: {e}");
-                return;
-            }
-        };
-        let flops = (h.flops_per_row > 0.0).then_some(h.flops_per_row);
-        let info = ModelInfo {
-            x_dim: h.x_dim as usize,
-            cond_dim: h.cond_dim as usize,
-            schedule,
-            min_split_rows: min_split_rows(flops),
         };
         info!(
             x_dim = info.x_dim,
