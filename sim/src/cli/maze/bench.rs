@@ -6,15 +6,15 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use clap::Args;
+use jm2d_maze::FilterConfig;
 use jm2d_maze::controller::{PlanQuery, PlanSource};
 use jm2d_maze::demos::condition;
 use jm2d_maze::experiment::episode_starts;
 use jm2d_maze::methods::{InProcessSource, Method, PlannerModel, k_refine};
-use jm2d_maze::{FilterConfig, Maze};
 use jm2d_shared::Jm2dConfig;
 use serde_json::json;
 
-use super::model::{LoadedPlanner, default_model};
+use super::model::{LoadedPlanner, load_maze_and_planner};
 
 /// The method and sampler settings of one replan (default: JM2D at the release's setting).
 #[derive(Debug, Clone, Args)]
@@ -43,8 +43,19 @@ pub struct ReplanSampler {
 }
 
 impl ReplanSampler {
+    /// An in-process plan source of this method and sampler configuration with `planner`.
+    pub fn source<'a>(&self, planner: &'a LoadedPlanner) -> anyhow::Result<InProcessSource<'a>> {
+        let (method, config) = self.build()?;
+        Ok(InProcessSource {
+            method,
+            model: PlannerModel::new(&planner.model, &planner.cond, planner.layout)?,
+            config,
+            gibbs_rounds: 1,
+        })
+    }
+
     /// The method and its validated sampler configuration.
-    pub fn build(&self) -> anyhow::Result<(Method, Jm2dConfig)> {
+    fn build(&self) -> anyhow::Result<(Method, Jm2dConfig)> {
         let method = Method::parse(&self.method)?;
         let config = Jm2dConfig {
             steps: self.steps,
@@ -91,22 +102,10 @@ fn quantile(sorted: &[f64], q: f64) -> f64 {
 
 pub fn run(a: BenchReplanArgs) -> anyhow::Result<()> {
     anyhow::ensure!(a.plans >= 1, "`--plans` must be at least 1");
-    let maze = Maze::load(&a.maze)?;
-    let model = a
-        .model
-        .clone()
-        .unwrap_or_else(|| PathBuf::from(default_model(&maze.name)));
-    let planner = LoadedPlanner::load_for(&model, &maze)?;
+    let (maze, model, planner) = load_maze_and_planner(&a.maze, a.model.as_deref())?;
     let filter = planner.filter(&maze, a.padding, FilterConfig::default(), None)?;
-    let pm = PlannerModel::new(&planner.model, &planner.cond, planner.layout)?;
-    let (method, config) = a.sampler.build()?;
-    let sa = &a.sampler;
-    let mut source = InProcessSource {
-        method,
-        model: pm,
-        config: config.clone(),
-        gibbs_rounds: 1,
-    };
+    let mut source = a.sampler.source(&planner)?;
+    let (method, sa) = (source.method, &a.sampler);
     let starts = episode_starts(&maze, a.seed, a.plans + 3)?;
     let goal = maze.goal();
     let mut ms = Vec::with_capacity(a.plans);
@@ -138,7 +137,7 @@ pub fn run(a: BenchReplanArgs) -> anyhow::Result<()> {
             json!({
                 "maze": maze.name, "model": model.display().to_string(), "method": method.name(),
                 "n": sa.n, "nk": sa.nk, "steps": sa.steps, "k_per_x": !sa.shared_k,
-                "refine": config.k_refine, "plans": a.plans, "threads": threads,
+                "refine": source.config.k_refine, "plans": a.plans, "threads": threads,
                 "network_rows_per_replan": rows_per_replan, "flops_per_row": flops,
                 "ms_p50": p50, "ms_p99": p99,
             })
@@ -153,7 +152,7 @@ pub fn run(a: BenchReplanArgs) -> anyhow::Result<()> {
             sa.nk,
             if sa.shared_k { " shared" } else { " per plan" },
             sa.steps,
-            config.k_refine.map(|r| (r.iterations, r.samples)),
+            source.config.k_refine.map(|r| (r.iterations, r.samples)),
             rows_per_replan,
             flops / 1e6,
             a.plans

@@ -4,7 +4,7 @@
 //! `training` metadata (JSON keys `maze` and `plan_layout`, written by `jm2d-sim train maze`;
 //! a file without `plan_layout` is [`PlanLayout::Legacy`], like the shipped umaze planner).
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use jm2d_maze::filter::X_DIM;
@@ -24,6 +24,21 @@ pub fn default_model(maze: &str) -> &'static str {
     } else {
         DEFAULT_MODEL
     }
+}
+
+/// `--maze` and `--model` of a command resolved: the maze, the planner file (`model`, else the
+/// maze's default) and the planner, refused if it was trained on another maze.
+pub fn load_maze_and_planner(
+    maze: &str,
+    model: Option<&Path>,
+) -> anyhow::Result<(Maze, PathBuf, LoadedPlanner)> {
+    let maze = Maze::load(maze)?;
+    let path = model.map_or_else(
+        || PathBuf::from(default_model(&maze.name)),
+        Path::to_path_buf,
+    );
+    let planner = LoadedPlanner::load_for(&path, &maze)?;
+    Ok((maze, path, planner))
 }
 
 /// A loaded planner with its normalisations as the maze crate uses them.

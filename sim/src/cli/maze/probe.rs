@@ -8,15 +8,14 @@
 use std::path::PathBuf;
 
 use clap::Args;
+use jm2d_maze::FilterConfig;
 use jm2d_maze::controller::{PlanQuery, PlanSource};
 use jm2d_maze::demos::condition;
 use jm2d_maze::dynamics::{DT, State, step};
-use jm2d_maze::methods::{InProcessSource, PlannerModel};
-use jm2d_maze::{FilterConfig, Maze};
 use serde::Serialize;
 
 use super::bench::ReplanSampler;
-use super::model::{LoadedPlanner, default_model};
+use super::model::load_maze_and_planner;
 
 /// Options of `maze plan`.
 #[derive(Debug, Args)]
@@ -83,15 +82,10 @@ pub fn run(a: PlanArgs) -> anyhow::Result<()> {
         pair(&a.vel, "vel")?,
         pair(&a.goal, "goal")?,
     );
-    let maze = Maze::load(&a.maze)?;
-    let model = a
-        .model
-        .clone()
-        .unwrap_or_else(|| PathBuf::from(default_model(&maze.name)));
-    let planner = LoadedPlanner::load_for(&model, &maze)?;
+    let (maze, model, planner) = load_maze_and_planner(&a.maze, a.model.as_deref())?;
     let filter = planner.filter(&maze, a.padding, FilterConfig::default(), None)?;
-    let pm = PlannerModel::new(&planner.model, &planner.cond, planner.layout)?;
-    let (method, config) = a.sampler.build()?;
+    let mut source = a.sampler.source(&planner)?;
+    let method = source.method;
     let state = State { pos, vel };
     let prev = State {
         pos: [pos[0] - vel[0] * DT, pos[1] - vel[1] * DT],
@@ -106,12 +100,6 @@ pub fn run(a: PlanArgs) -> anyhow::Result<()> {
             a.padding
         );
     }
-    let mut source = InProcessSource {
-        method,
-        model: pm,
-        config,
-        gibbs_rounds: 1,
-    };
     let mut rows = Vec::new();
     for seed in a.seed..a.seed + a.proposals {
         let q = PlanQuery {
