@@ -7,11 +7,12 @@
 //! state they reach is within the variant's box, within the peak speed and collision-free over
 //! continuous time (conservative reachable-set bound, [`Backup::is_safe`]).
 //!
-//! J(k | x) is the RMS distance (m) between the backup's positions and the plan's own continuation
-//! (actions 6..32 rolled out by the dynamics) at the same env steps. Over those 27 steps (0.27 s,
-//! inside the 0.5 s acceleration phase) the backup position is p0 + v0 t + ½ k t², so J² is a
-//! quadratic in k whose coefficients are computed once per plan row: each of the N·N_K pairs then
-//! costs O(1) for J plus the reachable-set check.
+//! J(k | x) is the mean squared distance (m²) between the backup's positions and the plan's own
+//! continuation (the actions after the executed ones, rolled out by the dynamics) at the same env
+//! steps, as the release's projection objective (`torch.mean(pos_err**2)` summed over x and y).
+//! Over those steps (inside the 0.5 s acceleration phase) the backup position is
+//! p0 + v0 t + ½ k t², so J is a quadratic in k whose coefficients are computed once per plan row:
+//! each of the N·N_K pairs then costs O(1) for J plus the reachable-set check.
 
 use jm2d_shared::Potential;
 use jm2d_shared::error::PotentialError;
@@ -37,7 +38,7 @@ pub const K_DIM: usize = 2;
 #[serde(default, deny_unknown_fields)]
 pub struct FilterConfig {
     pub variant: BackupVariant,
-    /// Temperature λ of V = exp(−J/λ), in metres.
+    /// Temperature λ of V = exp(−J/λ), in m² (J is a mean squared distance).
     pub lambda: f64,
     /// Actions of a plan executed before the next plan (DESIGN §5: 5).
     pub exec_steps: usize,
@@ -190,7 +191,7 @@ impl ActionScale {
 }
 
 /// A plan's open-loop rollout: whether its executed prefix is collision-free, the state it
-/// reaches, and J²'s coefficients J²(k) = a|k|² + b·k + c.
+/// reaches, and J's coefficients J(k) = a|k|² + b·k + c (m²).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PlanRollout {
     pub prefix_safe: bool,
@@ -201,13 +202,14 @@ pub struct PlanRollout {
 }
 
 impl PlanRollout {
-    /// J(k | x) in metres.
+    /// J(k | x): the mean squared deviation (m²) of the backup from the plan's continuation.
     pub fn j(&self, k: [f64; 2]) -> f64 {
         let q = self.j_a * (k[0] * k[0] + k[1] * k[1])
             + self.j_b[0] * k[0]
             + self.j_b[1] * k[1]
             + self.j_c;
-        q.max(0.0).sqrt()
+        // The quadratic is a mean of squares; rounding can take it a hair below 0.
+        q.max(0.0)
     }
 }
 
@@ -396,7 +398,7 @@ mod tests {
                 let kn = [ks[2 * l] as f64, ks[2 * l + 1] as f64];
                 let k = f.config.k_box().k_from_norm(kn);
                 let b = Backup::new(&r.end, k);
-                let sq: f64 = qs
+                let msd: f64 = qs
                     .iter()
                     .enumerate()
                     .map(|(i, q)| {
@@ -405,18 +407,13 @@ mod tests {
                     })
                     .sum::<f64>()
                     / qs.len() as f64;
-                assert!(
-                    (r.j(k) - sq.sqrt()).abs() < 1e-9,
-                    "J {} vs {}",
-                    r.j(k),
-                    sq.sqrt()
-                );
+                assert!((r.j(k) - msd).abs() < 1e-9, "J {} vs {}", r.j(k), msd);
                 let safe = r.prefix_safe && f.backup_safe(&r.end, k);
                 let lw = out[j * 12 + l];
                 assert_eq!(lw.is_finite(), safe);
                 if safe {
                     finite += 1;
-                    assert!((lw - (-sq.sqrt() / f.config.lambda - 4f64.ln())).abs() < 1e-6);
+                    assert!((lw - (-msd / f.config.lambda - 4f64.ln())).abs() < 1e-6);
                 } else {
                     infinite += 1;
                 }

@@ -68,7 +68,7 @@ pub struct CommonArgs {
     /// Diffusion steps I of every sampler.
     #[arg(long)]
     pub steps: Option<usize>,
-    /// Temperature λ (m) of V = exp(−J/λ).
+    /// Temperature λ (m²) of V = exp(−J/λ), J the mean squared distance of the backup from the plan's tail.
     #[arg(long, default_value_t = 0.05)]
     pub lambda: f64,
     /// Bound on each component of the backup's acceleration k (m/s²; default: the planner
