@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize, de::DeserializeOwned};
 use thiserror::Error;
 
 /// Version of [`ClientMessage`] / [`ServiceReply`]; a mismatch is a rejection, not a crash.
-pub const PROTOCOL_VERSION: u32 = 1;
+pub const PROTOCOL_VERSION: u32 = 2;
 
 /// A plan order: the engine's request, the sampler settings, and the scenario context.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -186,3 +186,95 @@ fn settings_a_backend_cannot_honour_are_refused_by_name() {
         "{e:?}"
     );
 }
+
+/// [`Bowl`] that records the range of every k it is asked about.
+#[derive(Debug, Default)]
+struct RecordingBowl {
+    seen: std::sync::Mutex<(f32, f32)>,
+}
+
+impl Potential for RecordingBowl {
+    fn x_dim(&self) -> usize {
+        2
+    }
+    fn k_dim(&self) -> usize {
+        1
+    }
+    fn log_weights(
+        &self,
+        xs: &[f32],
+        nx: usize,
+        ks: &[f32],
+        nk: usize,
+        out: &mut [f64],
+    ) -> Result<(), PotentialError> {
+        if let Ok(mut s) = self.seen.lock() {
+            for k in ks {
+                s.0 = s.0.min(*k);
+                s.1 = s.1.max(*k);
+            }
+        }
+        Bowl.log_weights(xs, nx, ks, nk, out)
+    }
+}
+
+#[test]
+fn a_per_dimension_k_box_bounds_every_candidate_and_the_result() {
+    // Bowl's optimum k* = 0.3 lies below the box [0.5, 0.9]: the best admissible k is its face 0.5.
+    let x = [0.1f32, -0.2];
+    let config = Jm2dConfig {
+        steps: 10,
+        n_k: 16,
+        k_levels: Some(100),
+        k_beta_end: 0.02,
+        clip_k_box: Some(vec![[0.5, 0.9]]),
+        k_refine: Some(KRefine::default()),
+        repair: false,
+        ..Jm2dConfig::default()
+    };
+    for seed in 0..4 {
+        let p = RecordingBowl {
+            seen: std::sync::Mutex::new((f32::INFINITY, f32::NEG_INFINITY)),
+        };
+        let (k, lw, _) = mbd_given_x(&p, &x, &config, seed).expect("mbd");
+        let (lo, hi) = *p.seen.lock().expect("lock");
+        assert!(
+            lo >= 0.5 && hi <= 0.9,
+            "seed {seed}: candidates in [{lo}, {hi}]"
+        );
+        assert!(lw.is_finite(), "seed {seed}: {k:?}");
+        // Clipping puts candidates on the face, so the refinement finds it exactly.
+        assert!((k[0] - 0.5).abs() < 1e-6, "seed {seed}: k {}", k[0]);
+    }
+    // Without the box the same sampler leaves it (towards k* = 0.3).
+    let free = Jm2dConfig {
+        clip_k_box: None,
+        ..config.clone()
+    };
+    let (k, _, _) = mbd_given_x(&Bowl, &x, &free, 0).expect("mbd");
+    assert!(k[0] < 0.45, "{}", k[0]);
+    // One pair per k dimension, finite with lo < hi.
+    let d = GmmDenoiser::new(
+        common::gaussian_prior(2, 0.2, 0.3),
+        NoiseSchedule::cosine(100).expect("valid"),
+    );
+    for (bad, field) in [
+        (vec![[0.0, 1.0], [0.0, 1.0]], "clip_k_box"),
+        (vec![[1.0, 0.0]], "clip_k_box"),
+        (vec![[f32::NAN, 1.0]], "clip_k_box"),
+    ] {
+        let e = Jm2dSampler::new(
+            InProcessBackend::new(&d, &Bowl, 4),
+            Jm2dConfig {
+                clip_k_box: Some(bad.clone()),
+                ..noise_level_config(10)
+            },
+        )
+        .err();
+        let named = matches!(
+            &e,
+            Some(ConfigError::DimensionMismatch { field: f, .. } | ConfigError::Unsupported { field: f, .. }) if *f == field
+        );
+        assert!(named, "{bad:?}: {e:?}");
+    }
+}

@@ -68,7 +68,7 @@ impl PlanSource for ServiceSource {
                 particles: 1,
                 cond: self.cond.normalise(&self.layout.condition(&q.cond)),
             },
-            config: Some(self.config.clone()),
+            config: Some(jm2d_maze::methods::with_backup_box(&self.config, q.filter)),
             k_dim: K_DIM,
             context: context.encode().map_err(|e| err(&e))?,
             deadline_unix_ms: None,

@@ -15,7 +15,7 @@ use crate::error::{ConfigError, SampleError, check_nonzero, check_range};
 use crate::potential::Potential;
 use crate::rows::{rows, rows_mut};
 use crate::sampler::{
-    Jm2dConfig, Jm2dSampler, JointState, Levels, MAX_CANDIDATES, PairSet, Plan, PlanRequest,
+    Jm2dConfig, Jm2dSampler, JointState, KClip, Levels, MAX_CANDIDATES, PairSet, Plan, PlanRequest,
     RepairKind, StepAt, StepDiagnostics, draw_k_candidates, refine_k, step_k, step_x,
     weighted_estimates,
 };
@@ -59,7 +59,7 @@ pub fn gibbs_per_step<D: Denoiser + ?Sized, P: Potential + ?Sized>(
     let (x_schedule, k_schedule) = sampler.schedules();
     let (x_schedule, k_schedule) = (x_schedule.clone(), k_schedule.clone());
     let (bsz, n, steps) = (req.particles, config.n_chains, config.steps);
-    let clip = config.clip_k;
+    let clip = KClip::of(config);
 
     let mut y = JointState::initialise(req.seed, steps, bsz, (xd, kd), config.noise_scale);
     let mut x_hat = vec![0.0f32; bsz * n * xd];
@@ -79,8 +79,10 @@ pub fn gibbs_per_step<D: Denoiser + ?Sized, P: Potential + ?Sized>(
         let ak = k_schedule.alpha(i);
         // (1) x | k̄: the clean k of the MBD state, clipped like every model-based candidate.
         for (o, v) in k_fixed.iter_mut().zip(&y.k) {
-            let c = (*v as f64 / ak.sqrt()) as f32;
-            *o = clip.map_or(c, |lim| c.clamp(-lim, lim));
+            *o = (*v as f64 / ak.sqrt()) as f32;
+        }
+        for row in k_fixed.chunks_exact_mut(kd.max(1)) {
+            clip.apply(row);
         }
         let input = StepInput {
             seed: req.seed,

@@ -101,6 +101,7 @@ pub(crate) fn without_k(config: &Jm2dConfig) -> Jm2dConfig {
         n_k: 1,
         k_per_x: false,
         k_refine: None,
+        clip_k_box: None,
         ..config.clone()
     }
 }

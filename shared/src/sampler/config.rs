@@ -48,6 +48,13 @@ pub struct Jm2dConfig {
     /// Clip every model-based candidate k̂0 to [−clip_k, clip_k] (None: no clipping). The weighted
     /// mean of clipped candidates stays in the box, so k does too.
     pub clip_k: Option<f32>,
+    /// Per-dimension bounds `[lo, hi]` of every model-based candidate k̂0 and of the refinement's
+    /// samples (after `clip_k`), for a module whose admissible k is a sub-box of its normalised
+    /// space: the released maze code's under-actuated backups keep the high-quality normalisation
+    /// and restrict it to x+y+ = [0, 1]², x−y− = [−1, 0]², so k's Gaussian prior, centred at 0,
+    /// sits on the box's corner and the clip puts mass on its faces. One pair per k dimension;
+    /// None: no per-dimension box.
+    pub clip_k_box: Option<Vec<[f32; 2]>>,
     /// Draw N_K model-based candidates for *each* clean plan candidate (N·N_K distinct k̂0, pair
     /// (j, l) = (x̂0_j, k̂0_jl)) instead of N_K shared by all N plan candidates. The released Donut
     /// code does this; needs a backend that supports it ([`crate::StepBackend::supports_k_per_x`]).
@@ -82,6 +89,7 @@ impl Default for Jm2dConfig {
             k_beta_end: 0.2,
             k_levels: None,
             clip_k: None,
+            clip_k_box: None,
             k_per_x: false,
             k_refine: None,
             chain_block: 256,
@@ -142,6 +150,14 @@ impl Jm2dConfig {
         }
         if let Some(c) = self.clip_k {
             check_range("clip_k", c as f64, f64::MIN_POSITIVE, f64::MAX)?;
+        }
+        for [lo, hi] in self.clip_k_box.iter().flatten() {
+            if !(lo.is_finite() && hi.is_finite() && lo < hi) {
+                return Err(ConfigError::Unsupported {
+                    field: "clip_k_box",
+                    reason: format!("every bound needs finite lo < hi, got [{lo}, {hi}]"),
+                });
+            }
         }
         if let Some(l) = self.k_levels {
             check_range("k_levels", l as f64, 1.0, MAX_STEPS as f64)?;

@@ -287,13 +287,42 @@ impl Estimates {
     }
 }
 
+/// How model-based candidates are clipped: to [−clip_k, clip_k], then to the per-dimension box
+/// ([`Jm2dConfig::clip_k`], [`Jm2dConfig::clip_k_box`]).
+#[derive(Debug, Clone, Copy, Default)]
+pub(crate) struct KClip<'a> {
+    symmetric: Option<f32>,
+    per_dim: Option<&'a [[f32; 2]]>,
+}
+
+impl<'a> KClip<'a> {
+    pub(crate) fn of(config: &'a Jm2dConfig) -> Self {
+        Self {
+            symmetric: config.clip_k,
+            per_dim: config.clip_k_box.as_deref(),
+        }
+    }
+
+    /// Clips one k row (k_dim values) in place.
+    pub(crate) fn apply(&self, row: &mut [f32]) {
+        for (d, v) in row.iter_mut().enumerate() {
+            if let Some(lim) = self.symmetric {
+                *v = v.clamp(-lim, lim);
+            }
+            if let Some([lo, hi]) = self.per_dim.and_then(|b| b.get(d)) {
+                *v = v.clamp(*lo, *hi);
+            }
+        }
+    }
+}
+
 /// Draws the model-based candidates of step 2 around each particle's k_i (Alg. 2): particle b's
 /// block of `k_hat` (B blocks of rows × k_dim) gets rows N(k_b/√ᾱ, (1/ᾱ − 1) I), with ᾱ = `alpha`,
-/// optionally clipped to [−clip, clip], from stream (seed, level, b, KCandidates). k: B × k_dim.
+/// clipped by `clip`, from stream (seed, level, b, KCandidates). k: B × k_dim.
 pub(crate) fn draw_k_candidates(
     at: StepAt,
     alpha: f64,
-    clip: Option<f32>,
+    clip: KClip<'_>,
     k: &[f32],
     kd: usize,
     k_hat: &mut [f32],
@@ -312,10 +341,8 @@ pub(crate) fn draw_k_candidates(
         for cand in block.chunks_exact_mut(kd) {
             for (v, c) in cand.iter_mut().zip(centre) {
                 *v = (*c as f64 * scale + std * *v as f64) as f32;
-                if let Some(lim) = clip {
-                    *v = v.clamp(-lim, lim);
-                }
             }
+            clip.apply(cand);
         }
     }
 }
@@ -415,6 +442,15 @@ impl<B: StepBackend> Jm2dSampler<B> {
                 },
                 "needs a model-based variable (k has width 0)".into(),
             );
+        }
+        if let Some(b) = &config.clip_k_box
+            && b.len() != kd
+        {
+            return Err(ConfigError::DimensionMismatch {
+                field: "clip_k_box",
+                expected: kd,
+                got: b.len(),
+            });
         }
         if config.k_per_x && !backend.supports_k_per_x() {
             return unsupported(
@@ -567,7 +603,7 @@ impl<B: StepBackend> Jm2dSampler<B> {
                 &mut self.backend,
                 &r,
                 &self.k_table,
-                self.config.clip_k,
+                KClip::of(&self.config),
                 req.seed,
                 &y.x,
                 &mut y.k,
@@ -610,7 +646,14 @@ impl<B: StepBackend> Jm2dSampler<B> {
         let (xd, kd) = (self.backend.x_dim(), self.backend.k_dim());
         let (n, nk, bsz) = (self.config.n_chains, self.config.n_k, bufs.particles);
         let k_alpha = self.k_schedule.alpha(at.level);
-        draw_k_candidates(at, k_alpha, self.config.clip_k, &y.k, kd, &mut bufs.k_hat);
+        draw_k_candidates(
+            at,
+            k_alpha,
+            KClip::of(&self.config),
+            &y.k,
+            kd,
+            &mut bufs.k_hat,
+        );
         let input = StepInput {
             seed: at.seed,
             step: at.level,

@@ -8,12 +8,12 @@ use crate::backend::StepBackend;
 use crate::error::SampleError;
 use crate::rng::{Lane, fill_normal, stream};
 use crate::rows::{rows, rows_mut};
-use crate::sampler::KRefine;
+use crate::sampler::{KClip, KRefine};
 use crate::schedule::NoiseSchedule;
 
 /// Refines every particle's k (B × k_dim) for its plan x (B × x_dim) in place, with `cfg`'s
 /// rounds: round m draws `samples` candidates k̂ = k + s_m z, s_m² = 1/ᾱ − 1 at training level
-/// (iterations − 1 − m)·stride of `table`, optionally clipped to [−clip, clip], from stream
+/// (iterations − 1 − m)·stride of `table`, clipped by `clip`, from stream
 /// (seed, 0, b, KRefine(m)); k moves to the exp ℓ-weighted mean of the feasible ones (unchanged if
 /// none is feasible). The result is the best feasible k seen (the incoming one included), or the
 /// incoming k if none was feasible.
@@ -21,7 +21,7 @@ pub(crate) fn refine_k<B: StepBackend + ?Sized>(
     backend: &mut B,
     cfg: &KRefine,
     table: &NoiseSchedule,
-    clip: Option<f32>,
+    clip: KClip<'_>,
     seed: u64,
     x: &[f32],
     k: &mut [f32],
@@ -48,10 +48,8 @@ pub(crate) fn refine_k<B: StepBackend + ?Sized>(
             for cand in cands.chunks_exact_mut(kd) {
                 for (v, c) in cand.iter_mut().zip(&centre) {
                     *v = (c + std * *v as f64) as f32;
-                    if let Some(lim) = clip {
-                        *v = v.clamp(-lim, lim);
-                    }
                 }
+                clip.apply(cand);
             }
             backend.evaluate(xb, 1, &cands, s, &mut lw)?;
             let Some((top, l_top)) = lw

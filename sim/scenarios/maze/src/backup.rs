@@ -68,6 +68,12 @@ impl BackupVariant {
 
 /// The box of backup parameters k (m/s²) of one variant with per-component bound `k_max`:
 /// high quality [−k_max, k_max]², x+y+ [0, k_max]², x−y− [−k_max, 0]².
+///
+/// The engine's normalised variable is k_n = k / k_max for every variant (the release's
+/// normalisation by the reachable set's Δk), and a variant is the sub-box of [−1, 1]² it admits
+/// ([`Self::norm_bounds`]): high quality [−1, 1]², x+y+ [0, 1]², x−y− [−1, 0]². Why not re-centre
+/// each variant's box on [−1, 1]²: the sampler's k starts from N(0, I), i.e. here from k = 0 — the
+/// backup that brakes hardest in the weak variants' box — as the release's does.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct KBox {
     pub variant: BackupVariant,
@@ -75,34 +81,55 @@ pub struct KBox {
 }
 
 impl KBox {
-    /// (centre, half-width) of the box, per component.
-    fn centre_half(self) -> (f64, f64) {
-        let m = self.k_max;
+    /// The admissible [lo, hi] of each component of k_n (the same for both components).
+    pub fn norm_bounds(self) -> [f64; 2] {
         match self.variant {
-            BackupVariant::HighQuality => (0.0, m),
-            BackupVariant::XPlusYPlus => (m / 2.0, m / 2.0),
-            BackupVariant::XMinusYMinus => (-m / 2.0, m / 2.0),
+            BackupVariant::HighQuality => [-1.0, 1.0],
+            BackupVariant::XPlusYPlus => [0.0, 1.0],
+            BackupVariant::XMinusYMinus => [-1.0, 0.0],
         }
     }
 
-    /// The engine's normalised variable k_n ∈ [−1, 1]² maps affinely onto the box:
-    /// k = centre + half · k_n (high quality: k = k_max k_n; x+y+: k = k_max (k_n + 1) / 2;
-    /// x−y−: k = k_max (k_n − 1) / 2).
+    /// The per-dimension clip of the sampler's model-based candidates
+    /// (`Jm2dConfig::clip_k_box`): [`Self::norm_bounds`] for both components.
+    pub fn clip_box(self) -> Vec<[f32; 2]> {
+        let [lo, hi] = self.norm_bounds();
+        vec![[lo as f32, hi as f32]; 2]
+    }
+
+    /// Whether a normalised k_n is admissible.
+    pub fn contains_norm(self, kn: [f64; 2]) -> bool {
+        let [lo, hi] = self.norm_bounds();
+        kn.iter().all(|v| (lo..=hi).contains(v))
+    }
+
+    /// k = k_max · k_n.
     pub fn k_from_norm(self, kn: [f64; 2]) -> [f64; 2] {
-        let (c, h) = self.centre_half();
-        [c + h * kn[0], c + h * kn[1]]
+        [self.k_max * kn[0], self.k_max * kn[1]]
     }
 
     /// Inverse of [`Self::k_from_norm`].
     pub fn norm_from_k(self, k: [f64; 2]) -> [f64; 2] {
-        let (c, h) = self.centre_half();
-        [(k[0] - c) / h, (k[1] - c) / h]
+        [k[0] / self.k_max, k[1] / self.k_max]
+    }
+
+    /// The point of the box at u ∈ [−1, 1]² (an affine map onto the whole box: u = −1 is its
+    /// low corner, u = 1 its high one), for uniform draws and grids over the box.
+    pub fn from_unit(self, u: [f64; 2]) -> [f64; 2] {
+        let [lo, hi] = self.norm_bounds();
+        let map = |v: f64| self.k_max * (lo + (hi - lo) * (v + 1.0) / 2.0);
+        [map(u[0]), map(u[1])]
+    }
+
+    /// log of the uniform density of k_n on the box (p0 of the potential).
+    pub fn log_p0(self) -> f64 {
+        let [lo, hi] = self.norm_bounds();
+        -2.0 * (hi - lo).ln()
     }
 
     /// Whether a physical k is in the box.
     pub fn contains(self, k: [f64; 2]) -> bool {
-        let kn = self.norm_from_k(k);
-        kn.iter().all(|v| (-1.0..=1.0).contains(v))
+        self.contains_norm(self.norm_from_k(k))
     }
 }
 
@@ -291,7 +318,7 @@ mod tests {
     }
 
     #[test]
-    fn variants_map_norm_box_onto_k_box() {
+    fn variants_are_sub_boxes_of_one_normalisation() {
         for k_max in [K_MAX, 15.0] {
             for variant in [
                 BackupVariant::HighQuality,
@@ -299,17 +326,30 @@ mod tests {
                 BackupVariant::XMinusYMinus,
             ] {
                 let b = KBox { variant, k_max };
-                let lo = b.k_from_norm([-1.0, -1.0]);
-                let hi = b.k_from_norm([1.0, 1.0]);
+                // One normalisation for every variant: k = k_max k_n, k_n = 0 ↦ k = 0.
+                assert_eq!(b.k_from_norm([0.5, -0.25]), [0.5 * k_max, -0.25 * k_max]);
                 let back = b.norm_from_k(b.k_from_norm([0.3, -0.7]));
                 assert!((back[0] - 0.3).abs() < 1e-12 && (back[1] + 0.7).abs() < 1e-12);
-                match variant {
-                    BackupVariant::HighQuality => assert_eq!((lo, hi), ([-k_max; 2], [k_max; 2])),
-                    BackupVariant::XPlusYPlus => assert_eq!((lo, hi), ([0.0; 2], [k_max; 2])),
-                    BackupVariant::XMinusYMinus => assert_eq!((lo, hi), ([-k_max; 2], [0.0; 2])),
-                }
+                // from_unit spans exactly the variant's physical box.
+                let (lo, hi) = (b.from_unit([-1.0, -1.0]), b.from_unit([1.0, 1.0]));
+                let (bounds, area) = match variant {
+                    BackupVariant::HighQuality => (([-k_max; 2], [k_max; 2]), 4.0f64),
+                    BackupVariant::XPlusYPlus => (([0.0; 2], [k_max; 2]), 1.0),
+                    BackupVariant::XMinusYMinus => (([-k_max; 2], [0.0; 2]), 1.0),
+                };
+                assert_eq!((lo, hi), bounds);
+                assert!((b.log_p0() + area.ln()).abs() < 1e-12);
+                let [nlo, nhi] = b.norm_bounds();
+                assert_eq!(b.clip_box(), vec![[nlo as f32, nhi as f32]; 2]);
                 assert!(b.contains([0.0, 0.0]), "k = 0 is in every box");
+                assert!(b.contains(lo) && b.contains(hi));
                 assert!(!b.contains([k_max * 1.01, 0.0]));
+                let outside = match variant {
+                    BackupVariant::HighQuality => [-1.01 * k_max, 0.0],
+                    BackupVariant::XPlusYPlus => [-0.01, 0.5 * k_max],
+                    BackupVariant::XMinusYMinus => [0.01, -0.5 * k_max],
+                };
+                assert!(!b.contains(outside), "{variant:?} {outside:?}");
             }
         }
     }

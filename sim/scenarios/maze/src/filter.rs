@@ -289,17 +289,19 @@ impl SafetyFilter {
             )
     }
 
-    /// ℓ(x, k) = −J/λ + log p0(k_n) for a rolled-out plan and a normalised k (−∞ if unsafe).
+    /// ℓ(x, k) = −J/λ + log p0(k_n) for a rolled-out plan and a normalised k (−∞ if unsafe or
+    /// outside the variant's box).
     pub fn log_weight(&self, r: &PlanRollout, kn: [f64; 2]) -> f64 {
-        if !r.prefix_safe || !kn.iter().all(|v| (-1.0..=1.0).contains(v)) {
+        let kbox = self.config.k_box();
+        if !r.prefix_safe || !kbox.contains_norm(kn) {
             return f64::NEG_INFINITY;
         }
-        let k = self.config.k_box().k_from_norm(kn);
+        let k = kbox.k_from_norm(kn);
         if !self.maneuver_safe(&Backup::new(&r.end, k)) {
             return f64::NEG_INFINITY;
         }
-        // p0 uniform on [−1, 1]² in normalised units: density 1/4.
-        -r.j(k) / self.config.lambda - 4f64.ln()
+        // p0 uniform on the variant's box in normalised units.
+        -r.j(k) / self.config.lambda + kbox.log_p0()
     }
 
     /// The potential of this filter for plans taken from `state`.

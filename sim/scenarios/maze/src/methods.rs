@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::controller::{PlanQuery, PlanSource, Proposal};
 use crate::error::MazeError;
-use crate::filter::{Affine, X_DIM};
+use crate::filter::{Affine, SafetyFilter, X_DIM};
 use crate::plan_layout::PlanLayout;
 
 /// A trained planner, its normalisation of conditions (plans use the filter's ActionScale) and
@@ -93,6 +93,16 @@ pub fn released_backup_settings(config: Jm2dConfig) -> Jm2dConfig {
     }
 }
 
+/// `config` with the model-based candidates clipped to `filter`'s backup box (the variant's
+/// sub-box of the normalised k, [`crate::KBox::clip_box`]), as the release clips its parameter
+/// samples to [k_lb, k_ub]: every candidate is an admissible backup.
+pub fn with_backup_box(config: &Jm2dConfig, filter: &SafetyFilter) -> Jm2dConfig {
+    Jm2dConfig {
+        clip_k_box: Some(filter.config.k_box().clip_box()),
+        ..config.clone()
+    }
+}
+
 /// Which method.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Hash, PartialOrd, Ord)]
 #[serde(rename_all = "lowercase")]
@@ -152,6 +162,7 @@ impl PlanSource for InProcessSource<'_> {
             cond,
         };
         let potential = q.filter.potential(q.state);
+        let config = with_backup_box(&self.config, q.filter);
         let d = self.model.denoiser;
         let err =
             |e: jm2d_shared::SampleError| MazeError::Other(format!("{}: {e}", self.method.name()));
@@ -159,7 +170,7 @@ impl PlanSource for InProcessSource<'_> {
             Method::Dp => {
                 let x = baselines::sample_planner(
                     d,
-                    PlainSettings::from(&self.config),
+                    PlainSettings::from(&config),
                     req.seed,
                     1,
                     &req.cond,
@@ -168,18 +179,17 @@ impl PlanSource for InProcessSource<'_> {
                 (x, None)
             }
             Method::Rail => {
-                let p = baselines::sequential(d, &potential, &self.config, &req).map_err(err)?;
+                let p = baselines::sequential(d, &potential, &config, &req).map_err(err)?;
                 (p.x, Some(p.k))
             }
             Method::Gibbs => {
-                let p = baselines::gibbs(d, &potential, &self.config, &req, self.gibbs_rounds)
+                let p = baselines::gibbs(d, &potential, &config, &req, self.gibbs_rounds)
                     .map_err(err)?;
                 (p.x, Some(p.k))
             }
             Method::Jm2d => {
-                let backend = InProcessBackend::new(d, &potential, self.config.chain_block);
-                let mut s =
-                    Jm2dSampler::new(backend, self.config.clone()).map_err(|e| err(e.into()))?;
+                let backend = InProcessBackend::new(d, &potential, config.chain_block);
+                let mut s = Jm2dSampler::new(backend, config).map_err(|e| err(e.into()))?;
                 let p = s.sample(&req).map_err(err)?;
                 (p.x, Some(p.k))
             }

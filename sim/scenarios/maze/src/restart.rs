@@ -43,7 +43,7 @@ pub fn random_feasible_backup(
     rng: &mut impl Rng,
 ) -> Option<[f64; 2]> {
     let kbox = filter.config.k_box();
-    let drawn = kbox.k_from_norm([rng.random_range(-1.0..=1.0), rng.random_range(-1.0..=1.0)]);
+    let drawn = kbox.from_unit([rng.random_range(-1.0..=1.0), rng.random_range(-1.0..=1.0)]);
     if filter.backup_safe(state, drawn) {
         return Some(drawn);
     }
@@ -51,7 +51,7 @@ pub fn random_feasible_backup(
     let mut best: Option<([f64; 2], f64)> = None;
     for i in 0..RESTART_GRID {
         for j in 0..RESTART_GRID {
-            let k = kbox.k_from_norm([-1.0 + i as f64 * step, -1.0 + j as f64 * step]);
+            let k = kbox.from_unit([-1.0 + i as f64 * step, -1.0 + j as f64 * step]);
             let d = (k[0] - drawn[0]).powi(2) + (k[1] - drawn[1]).powi(2);
             if best.is_some_and(|(_, bd)| bd <= d) || !filter.backup_safe(state, k) {
                 continue;
@@ -128,7 +128,7 @@ mod tests {
         for _ in 0..50 {
             let mut probe = rng.clone();
             let kbox = f.config.k_box();
-            let drawn = kbox.k_from_norm([
+            let drawn = kbox.from_unit([
                 probe.random_range(-1.0..=1.0),
                 probe.random_range(-1.0..=1.0),
             ]);
@@ -142,7 +142,7 @@ mod tests {
             let step = 2.0 / (RESTART_GRID - 1) as f64;
             for i in 0..RESTART_GRID {
                 for j in 0..RESTART_GRID {
-                    let g = kbox.k_from_norm([-1.0 + i as f64 * step, -1.0 + j as f64 * step]);
+                    let g = kbox.from_unit([-1.0 + i as f64 * step, -1.0 + j as f64 * step]);
                     if f.backup_safe(&state, g) {
                         assert!((g[0] - drawn[0]).hypot(g[1] - drawn[1]) >= d - 1e-12);
                     }
