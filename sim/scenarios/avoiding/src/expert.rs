@@ -85,6 +85,15 @@ pub struct ExpertStyle {
     /// How many obstacle levels, from the first, may be approached late (1..=3; 1: the first
     /// level only).
     pub late_levels: usize,
+    /// Share of demonstrations (0..=1) whose first lateral move starts late: the path goes
+    /// straight up from the start to a height drawn from [`DELAY_Y`] and only then turns to its
+    /// first pass-through x (steeper, so slower forward). Why: with the turn starting at the
+    /// start, the state a few steps in already fixes the first pass-through x; with some turns
+    /// starting late, a state still on the start's line has continuations to every pass-through x
+    /// of both gaps, and a constrained sampler that sees the first obstacle only a few steps
+    /// ahead can still choose a wide one. 0: every turn starts at the start (the shipped data).
+    #[serde(default)]
+    pub delay_share: f64,
 }
 
 impl Default for ExpertStyle {
@@ -93,9 +102,14 @@ impl Default for ExpertStyle {
             passes: PassDensity::NearCentre,
             late_share: 0.0,
             late_levels: 1,
+            delay_share: 0.0,
         }
     }
 }
+
+/// Range of the height (m) up to which a delayed first turn goes straight up from the start
+/// (`ExpertStyle::delay_share`; the start is at y = −0.28, the first band begins at −0.15).
+pub const DELAY_Y: (f64, f64) = (-0.26, -0.21);
 
 /// Range of the height (m) at which a late first-level approach turns towards its final
 /// pass-through x (the start is at y = −0.28, the first band begins at −0.15).
@@ -183,6 +197,10 @@ impl ExpertPath {
         let mut knots = vec![(env::START[1], env::START[0])];
         for (level, &g) in mode.0.iter().enumerate() {
             let x = density.pass_x_at(level, GAP_X[level][g], rng.random_range(0.0..=1.0));
+            // No draw at all unless the style asks for delays: a seed's default data is unchanged.
+            if level == 0 && style.delay_share > 0.0 && rng.random_bool(style.delay_share) {
+                knots.push((rng.random_range(DELAY_Y.0..=DELAY_Y.1), env::START[0]));
+            }
             if level < style.late_levels
                 && style.late_share > 0.0
                 && rng.random_bool(style.late_share)
@@ -399,6 +417,35 @@ mod tests {
             "direct approaches: x(−0.22) fixes the pass ({direct})"
         );
         assert!(late > 1e-5, "late decisions: {late}");
+    }
+
+    #[test]
+    fn delayed_first_turns_keep_modes_and_bounds_and_leave_the_pass_open() {
+        let style = ExpertStyle {
+            delay_share: 1.0,
+            ..ExpertStyle::default()
+        };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let demos = demonstrations_styled(4, &style, &mut rng).expect("in bounds");
+        for d in &demos {
+            assert_eq!(d.termination, Termination::Success, "mode {:?}", d.mode);
+            assert!(d.actions.iter().all(env::action_in_bounds));
+            assert!(d.path.iter().all(|p| !env::collides(*p)));
+            assert_eq!(mode_of(&d.path), Some(d.mode));
+        }
+        // Below the delay range every delayed path is still on the start's line, whatever its
+        // first pass-through x (in both gaps); a direct path has already turned.
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(8);
+        let mut passes = Vec::new();
+        for _ in 0..100 {
+            let mode = Mode([rng.random_range(0..2), 0, 0]);
+            let p = ExpertPath::sample_styled(mode, &style, &mut rng);
+            assert_eq!(p.x_at(DELAY_Y.0), env::START[0]);
+            passes.push(p.x_at(LEVEL_Y[0]));
+        }
+        assert!(passes.iter().any(|x| *x < 0.42) && passes.iter().any(|x| *x > 0.58));
+        let direct = ExpertPath::sample(Mode([0, 0, 0]), &mut rng);
+        assert!(direct.x_at(DELAY_Y.0) < env::START[0] - 1e-3);
     }
 
     /// The data of the late-decision planner's fine-tuning run (`--late-share 0.5`, first level,

@@ -36,6 +36,10 @@ pub(super) struct DemoArgs {
     /// Levels (from the first, 1..=3) whose approach may be decided late (`--late-share`).
     #[arg(long, default_value_t = 1)]
     pub(super) late_levels: usize,
+    /// Share of demonstrations (0..=1) whose first turn starts late: straight up from the start
+    /// to y ∈ [−0.26, −0.21], then to the first pass-through x (`ExpertStyle::delay_share`).
+    #[arg(long, default_value_t = 0.0)]
+    pub(super) delay_share: f64,
     /// Print one JSON object instead of the table.
     #[arg(long)]
     pub(super) json: bool,
@@ -75,9 +79,13 @@ pub(super) fn make_demos(a: &DemoArgs) -> anyhow::Result<Vec<Demo>> {
         passes: a.passes.into(),
         late_share: a.late_share,
         late_levels: a.late_levels,
+        delay_share: a.delay_share,
     };
     if !(0.0..=1.0).contains(&a.late_share) {
         bail!("`--late-share` must be in [0, 1], got {}", a.late_share);
+    }
+    if !(0.0..=1.0).contains(&a.delay_share) {
+        bail!("`--delay-share` must be in [0, 1], got {}", a.delay_share);
     }
     if !(1..=3).contains(&a.late_levels) {
         bail!("`--late-levels` must be in 1..=3, got {}", a.late_levels);

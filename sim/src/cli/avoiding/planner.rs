@@ -65,6 +65,7 @@ pub(super) fn load_planner(a: &EvalArgs) -> anyhow::Result<LoadedPlanner> {
                 passes: super::demos::PassesFlag::NearCentre,
                 late_share: 0.0,
                 late_levels: 1,
+                delay_share: 0.0,
                 json: false,
                 out_dir: a.out_dir.clone(),
             })?;
