@@ -187,18 +187,28 @@ fn settings_a_backend_cannot_honour_are_refused_by_name() {
     );
 }
 
-/// [`Bowl`] that records the range of every k it is asked about.
-#[derive(Debug, Default)]
-struct RecordingBowl {
+/// A potential that records the range of every k it is asked about, then defers to `inner`.
+#[derive(Debug)]
+struct RecordingK<P> {
+    inner: P,
     seen: std::sync::Mutex<(f32, f32)>,
 }
 
-impl Potential for RecordingBowl {
+impl<P> RecordingK<P> {
+    fn new(inner: P) -> Self {
+        Self {
+            inner,
+            seen: std::sync::Mutex::new((f32::INFINITY, f32::NEG_INFINITY)),
+        }
+    }
+}
+
+impl<P: Potential> Potential for RecordingK<P> {
     fn x_dim(&self) -> usize {
-        2
+        self.inner.x_dim()
     }
     fn k_dim(&self) -> usize {
-        1
+        self.inner.k_dim()
     }
     fn log_weights(
         &self,
@@ -214,7 +224,7 @@ impl Potential for RecordingBowl {
                 s.1 = s.1.max(*k);
             }
         }
-        Bowl.log_weights(xs, nx, ks, nk, out)
+        self.inner.log_weights(xs, nx, ks, nk, out)
     }
 }
 
@@ -233,9 +243,7 @@ fn a_per_dimension_k_box_bounds_every_candidate_and_the_result() {
         ..Jm2dConfig::default()
     };
     for seed in 0..4 {
-        let p = RecordingBowl {
-            seen: std::sync::Mutex::new((f32::INFINITY, f32::NEG_INFINITY)),
-        };
+        let p = RecordingK::new(Bowl);
         let (k, lw, _) = mbd_given_x(&p, &x, &config, seed).expect("mbd");
         let (lo, hi) = *p.seen.lock().expect("lock");
         assert!(
@@ -258,10 +266,10 @@ fn a_per_dimension_k_box_bounds_every_candidate_and_the_result() {
         common::gaussian_prior(2, 0.2, 0.3),
         NoiseSchedule::cosine(100).expect("valid"),
     );
-    for (bad, field) in [
-        (vec![[0.0, 1.0], [0.0, 1.0]], "clip_k_box"),
-        (vec![[1.0, 0.0]], "clip_k_box"),
-        (vec![[f32::NAN, 1.0]], "clip_k_box"),
+    for bad in [
+        vec![[0.0, 1.0], [0.0, 1.0]],
+        vec![[1.0, 0.0]],
+        vec![[f32::NAN, 1.0]],
     ] {
         let e = Jm2dSampler::new(
             InProcessBackend::new(&d, &Bowl, 4),
@@ -273,7 +281,7 @@ fn a_per_dimension_k_box_bounds_every_candidate_and_the_result() {
         .err();
         let named = matches!(
             &e,
-            Some(ConfigError::DimensionMismatch { field: f, .. } | ConfigError::Unsupported { field: f, .. }) if *f == field
+            Some(ConfigError::DimensionMismatch { field: f, .. } | ConfigError::Unsupported { field: f, .. }) if *f == "clip_k_box"
         );
         assert!(named, "{bad:?}: {e:?}");
     }

@@ -81,21 +81,14 @@ fn a_backup_bound_beyond_what_the_plant_can_track_is_refused() {
 /// goal two cells north, and the filtered method reports a backup and the filter's verdict.
 #[test]
 fn maze_plan_rolls_out_the_proposals_and_names_bad_input() {
-    let dp = common::sim_json(&[
-        "maze",
-        "plan",
-        "--pos",
-        "1",
-        "3",
-        "--goal",
-        "1",
-        "5",
-        "--method",
-        "dp",
-        "--proposals",
-        "4",
-        "--json",
-    ]);
+    // From rest at (1, 3) towards (1, 5), with the method's own flags.
+    let plan = |flags: &[&str]| {
+        let head = [
+            "maze", "plan", "--pos", "1", "3", "--goal", "1", "5", "--json",
+        ];
+        common::sim_json(&[head.as_slice(), flags].concat())
+    };
+    let dp = plan(&["--method", "dp", "--proposals", "4"]);
     let rows = dp["proposals"].as_array().expect("proposals");
     assert_eq!(rows.len(), 4, "{dp}");
     for r in rows {
@@ -103,15 +96,7 @@ fn maze_plan_rolls_out_the_proposals_and_names_bad_input() {
         assert!(r["head_end"][1].as_f64().expect("y") > 3.1, "{r}");
         assert!(r["k"].is_null() && r["accepted"] == true, "{r}");
     }
-    let jm2d = common::sim_json(&[
-        "maze",
-        "plan",
-        "--pos",
-        "1",
-        "3",
-        "--goal",
-        "1",
-        "5",
+    let jm2d = plan(&[
         "--padding",
         "0.1",
         "--n",
@@ -120,7 +105,6 @@ fn maze_plan_rolls_out_the_proposals_and_names_bad_input() {
         "16",
         "--proposals",
         "2",
-        "--json",
     ]);
     for r in jm2d["proposals"].as_array().expect("proposals") {
         assert!(r["k"].is_array(), "{r}");

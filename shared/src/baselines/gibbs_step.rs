@@ -81,7 +81,7 @@ pub fn gibbs_per_step<D: Denoiser + ?Sized, P: Potential + ?Sized>(
         for (o, v) in k_fixed.iter_mut().zip(&y.k) {
             *o = (*v as f64 / ak.sqrt()) as f32;
         }
-        for row in k_fixed.chunks_exact_mut(kd.max(1)) {
+        for row in k_fixed.chunks_exact_mut(kd) {
             clip.apply(row);
         }
         let input = StepInput {

@@ -289,7 +289,7 @@ impl Estimates {
 
 /// How model-based candidates are clipped: to [−clip_k, clip_k], then to the per-dimension box
 /// ([`Jm2dConfig::clip_k`], [`Jm2dConfig::clip_k_box`]).
-#[derive(Debug, Clone, Copy, Default)]
+#[derive(Debug, Clone, Copy)]
 pub(crate) struct KClip<'a> {
     symmetric: Option<f32>,
     per_dim: Option<&'a [[f32; 2]]>,

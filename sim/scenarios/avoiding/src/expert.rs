@@ -357,16 +357,24 @@ mod tests {
     fn expert_covers_all_24_modes_within_bounds_without_collision() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
         let demos = demonstrations(4, &mut rng).expect("in bounds: Reject would have failed");
-        let mut labels = Vec::new();
-        for d in &demos {
+        assert_each_demo_succeeds_in_its_mode(&demos);
+        let labels: Vec<Mode> = demos.iter().map(|d| d.mode).collect();
+        assert!((mode_entropy(&labels) - 1.0).abs() < 1e-12);
+    }
+
+    /// Every demonstration reaches the goal within the action bounds without touching an
+    /// obstacle, and D3IL's label of its rollout is the mode it was drawn for.
+    fn assert_each_demo_succeeds_in_its_mode(demos: &[Demo]) {
+        for d in demos {
             assert_eq!(d.termination, Termination::Success, "mode {:?}", d.mode);
             assert!(d.actions.iter().all(env::action_in_bounds));
             assert!(d.path.iter().all(|p| !env::collides(*p)));
-            let m = mode_of(&d.path).expect("reaches the top");
-            assert_eq!(m, d.mode, "the rollout's D3IL label is the intended mode");
-            labels.push(m);
+            assert_eq!(
+                mode_of(&d.path),
+                Some(d.mode),
+                "the rollout's D3IL label is the intended mode"
+            );
         }
-        assert!((mode_entropy(&labels) - 1.0).abs() < 1e-12);
     }
 
     #[test]
@@ -378,12 +386,7 @@ mod tests {
         };
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
         let demos = demonstrations_styled(4, &style, &mut rng).expect("in bounds");
-        for d in &demos {
-            assert_eq!(d.termination, Termination::Success, "mode {:?}", d.mode);
-            assert!(d.actions.iter().all(env::action_in_bounds));
-            assert!(d.path.iter().all(|p| !env::collides(*p)));
-            assert_eq!(mode_of(&d.path), Some(d.mode));
-        }
+        assert_each_demo_succeeds_in_its_mode(&demos);
         // A late decision is not a function of where the path is at the switch height: the
         // first-level pass-through x of late demos varies more, given x at y = −0.22, than that
         // of direct ones (the least-squares residual of pass-x on x(−0.22) within a gap).
@@ -427,12 +430,7 @@ mod tests {
         };
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
         let demos = demonstrations_styled(4, &style, &mut rng).expect("in bounds");
-        for d in &demos {
-            assert_eq!(d.termination, Termination::Success, "mode {:?}", d.mode);
-            assert!(d.actions.iter().all(env::action_in_bounds));
-            assert!(d.path.iter().all(|p| !env::collides(*p)));
-            assert_eq!(mode_of(&d.path), Some(d.mode));
-        }
+        assert_each_demo_succeeds_in_its_mode(&demos);
         // Below the delay range every delayed path is still on the start's line, whatever its
         // first pass-through x (in both gaps); a direct path has already turned.
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(8);
