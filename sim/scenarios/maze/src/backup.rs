@@ -207,35 +207,43 @@ impl Backup {
         p
     }
 
-    /// The exact box hull of the centre's path over [t0, t1] (both within one phase or split).
-    pub fn path_box(&self, t0: f64, t1: f64) -> Aabb {
-        let mut lo = [f64::INFINITY; 2];
-        let mut hi = [f64::NEG_INFINITY; 2];
-        let mut add = |i: usize, (a, b): (f64, f64)| {
-            lo[i] = lo[i].min(a);
-            hi[i] = hi[i].max(b);
+    /// The exact range of the centre's coordinate `axis` (0 = x, 1 = y) over [t0, t1] (both
+    /// within one phase or split). It depends on k only through `k[axis]` and is nondecreasing in
+    /// it at both ends (every p_i(t) is: ∂p/∂k = ½t² while accelerating, ½T_A² + T_A s (1 − s/(2d))
+    /// ≥ 0 while braking), which [`crate::trajopt`] relies on.
+    pub fn axis_range(&self, axis: usize, t0: f64, t1: f64) -> (f64, f64) {
+        let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+        let mut add = |(a, b): (f64, f64)| {
+            lo = lo.min(a);
+            hi = hi.max(b);
         };
+        let i = axis;
         if t0 < T_ACCEL {
             let e = t1.min(T_ACCEL);
-            for i in 0..2 {
-                add(
-                    i,
-                    quad_range(self.p0[i], self.v0[i], 0.5 * self.k[i], t0, e),
-                );
-            }
+            add(quad_range(self.p0[i], self.v0[i], 0.5 * self.k[i], t0, e));
         }
         if t1 > T_ACCEL {
             let (p1, v1) = (self.p1(), self.v1());
             let d = T_STOP - T_ACCEL;
             let (s0, s1) = (t0.max(T_ACCEL) - T_ACCEL, t1.min(T_STOP) - T_ACCEL);
-            for i in 0..2 {
-                add(
-                    i,
-                    quad_range(p1[i], v1[i], -v1[i] / (2.0 * d), s0, s1.max(s0)),
-                );
-            }
+            add(quad_range(p1[i], v1[i], -v1[i] / (2.0 * d), s0, s1.max(s0)));
         }
-        Aabb { lo, hi }
+        (lo, hi)
+    }
+
+    /// The exact box hull of the centre's path over [t0, t1] (both within one phase or split).
+    pub fn path_box(&self, t0: f64, t1: f64) -> Aabb {
+        let (x, y) = (self.axis_range(0, t0, t1), self.axis_range(1, t0, t1));
+        Aabb {
+            lo: [x.0, y.0],
+            hi: [x.1, y.1],
+        }
+    }
+
+    /// The radius the reachable-set bound inflates the path's boxes by: the agent's radius grown
+    /// by `robot_pad` (m), plus the round-off margin.
+    pub fn bound_radius(robot_pad: f64) -> f64 {
+        RADIUS + robot_pad + TRACK_MARGIN
     }
 
     /// Conservative safety of the whole maneuver (and the rest after it) against `walls`, with
@@ -243,26 +251,34 @@ impl Backup {
     /// grown by `robot_pad` (m). Never reports a maneuver safe whose swept disc (of the grown
     /// radius) touches a padded wall; may reject a few safe ones.
     pub fn is_safe(&self, walls: &Walls, slices_per_phase: usize, robot_pad: f64) -> bool {
-        let r = RADIUS + robot_pad + TRACK_MARGIN;
+        let r = Self::bound_radius(robot_pad);
         let hits = |b: Aabb| walls.box_hits([b.lo[0] - r, b.lo[1] - r], [b.hi[0] + r, b.hi[1] + r]);
-        let n = slices_per_phase.max(1);
-        let dt = T_ACCEL / n as f64;
         for phase in 0..2 {
             let start = phase as f64 * T_ACCEL;
             // Coarse first: the phase's hull clear ⇒ every slice of it is clear.
             if !hits(self.path_box(start, start + T_ACCEL)) {
                 continue;
             }
-            for s in 0..n {
-                let t0 = start + s as f64 * dt;
-                let t1 = if s + 1 == n { start + T_ACCEL } else { t0 + dt };
-                if hits(self.path_box(t0, t1)) {
-                    return false;
-                }
+            if phase_slices(phase, slices_per_phase).any(|(t0, t1)| hits(self.path_box(t0, t1))) {
+                return false;
             }
         }
         true
     }
+}
+
+/// The time slices (s) of backup phase `phase` (0: accelerate, 1: brake) that the reachable-set
+/// bound checks: `slices_per_phase` equal slices (at least 1), the last ending exactly at the
+/// phase's end.
+pub fn phase_slices(phase: usize, slices_per_phase: usize) -> impl Iterator<Item = (f64, f64)> {
+    let n = slices_per_phase.max(1);
+    let dt = T_ACCEL / n as f64;
+    let start = phase as f64 * T_ACCEL;
+    (0..n).map(move |s| {
+        let t0 = start + s as f64 * dt;
+        let t1 = if s + 1 == n { start + T_ACCEL } else { t0 + dt };
+        (t0, t1)
+    })
 }
 
 /// Executes a stored backup on the plant: at step n (0-based since the backup's start) the action

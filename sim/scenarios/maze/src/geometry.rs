@@ -147,6 +147,23 @@ impl Walls {
         false
     }
 
+    /// The padded boxes of the wall cells overlapping (or touching) the closed box [lo, hi],
+    /// cells outside the grid included (they are walls): what [`Self::box_hits`] tests, one box
+    /// at a time.
+    pub fn wall_boxes(&self, lo: [f64; 2], hi: [f64; 2]) -> Vec<Aabb> {
+        let (c0, c1) = self.cell_range(lo[0], hi[0], 0.0);
+        let (r0, r1) = self.cell_range(lo[1], hi[1], 0.0);
+        let mut out = Vec::new();
+        for r in r0..=r1 {
+            for c in c0..=c1 {
+                if self.is_wall(r, c) {
+                    out.push(self.cell_box(r, c));
+                }
+            }
+        }
+        out
+    }
+
     /// Exact clearance of a disc of radius `radius` at p: distance to the nearest padded wall
     /// minus the radius (≤ 0: collision). Searches cells within 2 m; returns that bound if none.
     pub fn clearance(&self, p: [f64; 2], radius: f64) -> f64 {

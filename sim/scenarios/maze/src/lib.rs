@@ -7,6 +7,7 @@
 //! - [`plan_layout`]: the planner's condition layouts and the maze a planner was trained on;
 //! - [`restart`]: the backup stored once the previous one has run out (the release's restart);
 //! - [`filter`]: the safety filter as JM2D's model-based module ([`jm2d_shared::Potential`]);
+//! - [`trajopt`]: RAIL's backup as the release finds it, a local trajectory optimisation from k = 0;
 //! - [`context`]: the filter as plain data for an evaluator process.
 
 pub mod backup;
@@ -25,6 +26,7 @@ pub mod plan_layout;
 pub mod restart;
 pub mod routes;
 pub mod run;
+pub mod trajopt;
 
 pub use backup::{Backup, BackupTracker, BackupVariant, KBox};
 pub use dynamics::State;

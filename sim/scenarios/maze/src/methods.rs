@@ -1,6 +1,8 @@
 //! The compared methods as in-process [`PlanSource`]s (paper Sec. 5.1):
 //! - `dp`: the Diffusion Policy alone, no filter;
-//! - `rail`: sequential — x ~ p_θ, then k | x by model-based diffusion (RAIL-style post-hoc);
+//! - `rail`: sequential — x ~ p_θ, then the backup k for it: by default the release's local
+//!   trajectory optimisation from k = 0 ([`crate::trajopt`]), or k | x by model-based diffusion
+//!   ([`RailBackup::Sampled`]);
 //! - `gibbs`: alternate x | k (conditional generation) and k | x (MBD);
 //! - `jm2d`: the joint sampler over (x, k) with the filter's potential.
 //!
@@ -16,6 +18,7 @@ use crate::controller::{PlanQuery, PlanSource, Proposal};
 use crate::error::MazeError;
 use crate::filter::{Affine, SafetyFilter, X_DIM};
 use crate::plan_layout::PlanLayout;
+use crate::trajopt::{RELEASED_TRAJOPT_ITERATIONS, RailBackup, local_backup};
 
 /// A trained planner, its normalisation of conditions (plans use the filter's ActionScale) and
 /// its row layout (which condition it reads).
@@ -142,6 +145,8 @@ pub struct InProcessSource<'a> {
     pub config: Jm2dConfig,
     /// Gibbs rounds after the initial sequential sample.
     pub gibbs_rounds: usize,
+    /// How RAIL finds its backup.
+    pub rail_backup: RailBackup,
 }
 
 impl PlanSource for InProcessSource<'_> {
@@ -177,6 +182,25 @@ impl PlanSource for InProcessSource<'_> {
                 )
                 .map_err(err)?;
                 (x, None)
+            }
+            Method::Rail if self.rail_backup == RailBackup::Trajopt => {
+                let x = baselines::sample_planner(
+                    d,
+                    PlainSettings::from(&config),
+                    req.seed,
+                    1,
+                    &req.cond,
+                )
+                .map_err(err)?;
+                let actions = q.filter.scale.actions(&x[..X_DIM]);
+                let r = q.filter.rollout(&q.state, &actions);
+                // The release optimises the backup only for a plan whose head is safe.
+                let k = if r.prefix_safe {
+                    local_backup(q.filter, &r, RELEASED_TRAJOPT_ITERATIONS)
+                } else {
+                    None
+                };
+                return Ok(Proposal { actions, k });
             }
             Method::Rail => {
                 let p = baselines::sequential(d, &potential, &config, &req).map_err(err)?;

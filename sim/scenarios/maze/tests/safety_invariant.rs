@@ -6,6 +6,7 @@ use jm2d_maze::controller::run_episode;
 use jm2d_maze::dynamics::State;
 use jm2d_maze::experiment::EpisodeRules;
 use jm2d_maze::methods::{InProcessSource, Method, PlannerModel};
+use jm2d_maze::trajopt::RailBackup;
 use jm2d_maze::{
     ActionScale, Affine, BackupVariant, FilterConfig, Maze, PlanLayout, SafetyFilter, Walls,
 };
@@ -97,14 +98,24 @@ fn filtered_methods_never_collide() {
                     ActionScale::identity(),
                 )
                 .expect("filter");
-                for method in [Method::Rail, Method::Gibbs, Method::Jm2d] {
+                // RAIL with both backup searches, Gibbs and JM2D.
+                for (mi, (method, rail_backup)) in [
+                    (Method::Rail, RailBackup::Trajopt),
+                    (Method::Rail, RailBackup::Sampled),
+                    (Method::Gibbs, RailBackup::default()),
+                    (Method::Jm2d, RailBackup::default()),
+                ]
+                .into_iter()
+                .enumerate()
+                {
                     let mut src = InProcessSource {
                         method,
                         model,
                         config: config.clone(),
                         gibbs_rounds: 1,
+                        rail_backup,
                     };
-                    let start = State::at_rest(starts[(pi + vi + method as usize) % starts.len()]);
+                    let start = State::at_rest(starts[(pi + vi + mi) % starts.len()]);
                     let r = run_episode(
                         &mut src,
                         &filter,
@@ -123,7 +134,7 @@ fn filtered_methods_never_collide() {
                     collisions += r.collided as usize;
                     assert!(
                         !r.collided,
-                        "{} collided at padding {pad} ({variant:?})",
+                        "{} ({rail_backup:?}) collided at padding {pad} ({variant:?})",
                         method.name()
                     );
                 }
@@ -149,6 +160,7 @@ fn filtered_methods_never_collide() {
         model,
         config,
         gibbs_rounds: 0,
+        rail_backup: RailBackup::default(),
     };
     let hits = starts
         .iter()

@@ -51,6 +51,7 @@ impl ReplanSampler {
             model: PlannerModel::new(&planner.model, &planner.cond, planner.layout)?,
             config,
             gibbs_rounds: 1,
+            rail_backup: jm2d_maze::trajopt::RailBackup::default(),
         })
     }
 

@@ -11,6 +11,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use jm2d_maze::controller::{EpisodeResult, PlanQuery, PlanSource, Proposal};
 use jm2d_maze::experiment::{EpisodeRules, Summary, run_seeds};
 use jm2d_maze::methods::{InProcessSource, Method, PlannerModel, released_backup_settings};
+use jm2d_maze::trajopt::RailBackup;
 use jm2d_maze::{BackupVariant, FilterConfig, Maze, MazeError, PlanLayout};
 use jm2d_shared::Jm2dConfig;
 use jm2d_sim::maze_service::ServiceSource;
@@ -79,6 +80,12 @@ pub struct CommonArgs {
     /// Gibbs rounds after the sequential initialisation.
     #[arg(long, default_value_t = 1)]
     pub gibbs_rounds: usize,
+    /// How RAIL finds the backup for its plan: `trajopt` = the release's local trajectory
+    /// optimisation from k = 0 (IPOPT there, at most 50 iterations); `sampled` = the engine's
+    /// model-based diffusion over the whole box with the final refinement (what JM2D's k-chains
+    /// use; a stronger RAIL than the paper's).
+    #[arg(long, value_enum, default_value_t = RailBackupArg::Trajopt)]
+    pub rail_backup: RailBackupArg,
     /// Print one JSON object instead of the table.
     #[arg(long)]
     pub json: bool,
@@ -181,9 +188,26 @@ impl CommonArgs {
             "n": r.config.n_chains, "nk": r.config.n_k, "steps": r.config.steps,
             "k_per_x": r.config.k_per_x, "k_refine": r.config.k_refine,
             "lambda": self.lambda, "gibbs_rounds": self.gibbs_rounds,
+            "rail_backup": RailBackup::from(self.rail_backup).name(),
             "threads": rayon::current_num_threads(),
             "jm2d_via_service": r.service.is_some(),
         })
+    }
+}
+
+/// `--rail-backup` (a clap mirror of [`RailBackup`], which stays free of CLI types).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum RailBackupArg {
+    Trajopt,
+    Sampled,
+}
+
+impl From<RailBackupArg> for RailBackup {
+    fn from(a: RailBackupArg) -> Self {
+        match a {
+            RailBackupArg::Trajopt => RailBackup::Trajopt,
+            RailBackupArg::Sampled => RailBackup::Sampled,
+        }
     }
 }
 
@@ -256,6 +280,7 @@ fn evaluate(
                 model,
                 config: r.config.clone(),
                 gibbs_rounds: a.gibbs_rounds,
+                rail_backup: a.rail_backup.into(),
             })),
         },
         &|| pb.inc(1),

@@ -155,6 +155,7 @@ fn dp_check(
             model: pm,
             config: cfg.clone(),
             gibbs_rounds: 0,
+            rail_backup: jm2d_maze::trajopt::RailBackup::default(),
         },
         &|| {},
     )?;
