@@ -7,11 +7,11 @@
 
 use std::path::PathBuf;
 
-use clap::Args;
-use jm2d_maze::FilterConfig;
+use clap::{Args, ValueEnum};
 use jm2d_maze::controller::{PlanQuery, PlanSource};
 use jm2d_maze::demos::condition;
 use jm2d_maze::dynamics::{DT, State, step};
+use jm2d_maze::{BackupVariant, FilterConfig};
 use serde::Serialize;
 
 use super::bench::ReplanSampler;
@@ -38,6 +38,9 @@ pub struct PlanArgs {
     /// Wall padding w (m).
     #[arg(long, default_value_t = 0.0)]
     pub padding: f64,
+    /// Backup family (paper Table 1): high-quality, x+y+ or x-y-.
+    #[arg(long, value_enum, default_value_t = BackupArg::HighQuality)]
+    pub backup: BackupArg,
     #[command(flatten)]
     pub sampler: ReplanSampler,
     /// Proposals to draw (seeds seed .. seed + proposals).
@@ -62,10 +65,33 @@ struct ProposalRow {
     plan_end: [f64; 2],
     /// Backup parameter (m/s², filtered methods).
     k: Option<[f64; 2]>,
+    /// J(k | x): mean squared deviation (m²) of that backup from the plan's tail (filtered
+    /// methods), to compare with the potential's temperature λ.
+    j: Option<f64>,
     head_safe: bool,
     backup_safe: bool,
     /// Whether the filter executes the plan (DP alone: always).
     accepted: bool,
+}
+
+/// `--backup` (a clap mirror of [`BackupVariant`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum BackupArg {
+    HighQuality,
+    #[value(name = "x+y+")]
+    XPlusYPlus,
+    #[value(name = "x-y-")]
+    XMinusYMinus,
+}
+
+impl From<BackupArg> for BackupVariant {
+    fn from(a: BackupArg) -> Self {
+        match a {
+            BackupArg::HighQuality => BackupVariant::HighQuality,
+            BackupArg::XPlusYPlus => BackupVariant::XPlusYPlus,
+            BackupArg::XMinusYMinus => BackupVariant::XMinusYMinus,
+        }
+    }
 }
 
 fn pair(v: &[f64], flag: &str) -> anyhow::Result<[f64; 2]> {
@@ -83,7 +109,11 @@ pub fn run(a: PlanArgs) -> anyhow::Result<()> {
         pair(&a.goal, "goal")?,
     );
     let (maze, model, planner) = load_maze_and_planner(&a.maze, a.model.as_deref())?;
-    let filter = planner.filter(&maze, a.padding, FilterConfig::default(), None)?;
+    let config = FilterConfig {
+        variant: a.backup.into(),
+        ..FilterConfig::default()
+    };
+    let filter = planner.filter(&maze, a.padding, config, None)?;
     let mut source = a.sampler.source(&planner)?;
     let method = source.method;
     let state = State { pos, vel };
@@ -119,6 +149,7 @@ pub fn run(a: PlanArgs) -> anyhow::Result<()> {
             head_end_speed: r.end.vel[0].hypot(r.end.vel[1]),
             plan_end,
             k: p.k,
+            j: p.k.map(|k| r.j(k)),
             head_safe: r.prefix_safe,
             backup_safe,
             accepted,
@@ -127,13 +158,14 @@ pub fn run(a: PlanArgs) -> anyhow::Result<()> {
     if a.json {
         let out = serde_json::json!({
             "maze": maze.name, "model": model.display().to_string(), "method": method.name(),
-            "pos": pos, "vel": vel, "goal": goal, "padding": a.padding, "proposals": rows,
+            "pos": pos, "vel": vel, "goal": goal, "padding": a.padding,
+            "backup": filter.config.variant.name(), "lambda": filter.config.lambda, "proposals": rows,
         });
         println!("{}", serde_json::to_string_pretty(&out)?);
         return Ok(());
     }
     println!(
-        "{} from ({:.2}, {:.2}) at ({:.2}, {:.2}) m/s to ({:.2}, {:.2}), w = {}:",
+        "{} from ({:.2}, {:.2}) at ({:.2}, {:.2}) m/s to ({:.2}, {:.2}), w = {}, {} backup (λ = {} m²):",
         method.name(),
         pos[0],
         pos[1],
@@ -141,21 +173,24 @@ pub fn run(a: PlanArgs) -> anyhow::Result<()> {
         vel[1],
         goal[0],
         goal[1],
-        a.padding
+        a.padding,
+        filter.config.variant.name(),
+        filter.config.lambda
     );
     println!(
-        "{:>5} {:>14} {:>6} {:>14} {:>16} {:>5} {:>6} {:>8}",
-        "seed", "head end", "speed", "plan end", "k", "head", "backup", "accepted"
+        "{:>5} {:>14} {:>6} {:>14} {:>16} {:>9} {:>5} {:>6} {:>8}",
+        "seed", "head end", "speed", "plan end", "k", "J m²", "head", "backup", "accepted"
     );
     let xy = |p: [f64; 2]| format!("({:.2}, {:.2})", p[0], p[1]);
     for r in &rows {
         println!(
-            "{:>5} {:>14} {:>6.2} {:>14} {:>16} {:>5} {:>6} {:>8}",
+            "{:>5} {:>14} {:>6.2} {:>14} {:>16} {:>9} {:>5} {:>6} {:>8}",
             r.seed,
             xy(r.head_end),
             r.head_end_speed,
             xy(r.plan_end),
             r.k.map_or("-".to_string(), xy),
+            r.j.map_or("-".to_string(), |j| format!("{j:.2e}")),
             r.head_safe,
             r.backup_safe,
             r.accepted
