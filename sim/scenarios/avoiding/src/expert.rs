@@ -43,6 +43,11 @@ pub enum PassDensity {
     /// obstacle is beyond the plans' horizon at the start, so what the data makes common there is
     /// what a constrained sampler gets (see sim/scenarios/avoiding/README.md).
     WideFirst,
+    /// `NearCentre` at the later levels, uniform over the first level's gaps: wide first passes
+    /// as common as narrow ones, without `WideFirst`'s shift away from the narrow side (which
+    /// Cluttered's first-level band needs). For data with delayed first turns, where a sampler
+    /// picks the first pass once the constraint is in view.
+    UniformFirst,
 }
 
 impl PassDensity {
@@ -53,18 +58,19 @@ impl PassDensity {
             Self::NearCentre if hi <= CENTRE_X => hi - (hi - lo) * (1.0 - (1.0 - u).sqrt()),
             Self::NearCentre if lo >= CENTRE_X => lo + (hi - lo) * (1.0 - (1.0 - u).sqrt()),
             Self::NearCentre | Self::Uniform => lo + (hi - lo) * u,
-            Self::WideFirst => Self::NearCentre.pass_x((lo, hi), u),
+            Self::WideFirst | Self::UniformFirst => Self::NearCentre.pass_x((lo, hi), u),
         }
     }
 
     /// The pass-through x at obstacle `level` (0 = first) from the uniform draw `u` ∈ [0, 1]: as
-    /// [`Self::pass_x`] except for `WideFirst` at the first level (one draw either way, so the
-    /// other levels of a seed's data are unchanged).
+    /// [`Self::pass_x`] except for `WideFirst` and `UniformFirst` at the first level (one draw
+    /// either way, so the other levels of a seed's data are unchanged).
     pub fn pass_x_at(self, level: usize, (lo, hi): (f64, f64), u: f64) -> f64 {
         match self {
             // Distance d from the near side with density 2d/L² (inverse CDF: d = L √u).
             Self::WideFirst if level == 0 && hi <= CENTRE_X => hi - (hi - lo) * u.sqrt(),
             Self::WideFirst if level == 0 && lo >= CENTRE_X => lo + (hi - lo) * u.sqrt(),
+            Self::UniformFirst if level == 0 => Self::Uniform.pass_x((lo, hi), u),
             _ => self.pass_x((lo, hi), u),
         }
     }
@@ -509,7 +515,7 @@ mod scenario_tests {
     }
 
     #[test]
-    fn wide_first_passes_the_first_obstacle_wide_and_leaves_the_other_levels_alone() {
+    fn wide_and_uniform_first_change_the_first_level_only() {
         let n = 10_000;
         let share_wide = |d: PassDensity| {
             (0..n)
@@ -522,22 +528,26 @@ mod scenario_tests {
         // triangle (0.03/0.07)².
         assert!((share_wide(PassDensity::WideFirst) - 0.6735).abs() < 0.01);
         assert!((share_wide(PassDensity::NearCentre) - 0.1837).abs() < 0.01);
-        for (level, gaps) in GAP_X.iter().enumerate().skip(1) {
-            for &gap in *gaps {
-                for u in [0.0, 0.3, 0.9] {
-                    let (a, b) = (
-                        PassDensity::WideFirst.pass_x_at(level, gap, u),
-                        PassDensity::NearCentre.pass_x_at(level, gap, u),
-                    );
-                    assert_eq!(a, b);
+        // Uniform: 0.03 of the gap's 0.07.
+        assert!((share_wide(PassDensity::UniformFirst) - 0.4286).abs() < 0.01);
+        for d in [PassDensity::WideFirst, PassDensity::UniformFirst] {
+            for (level, gaps) in GAP_X.iter().enumerate().skip(1) {
+                for &gap in *gaps {
+                    for u in [0.0, 0.3, 0.9] {
+                        let (a, b) = (
+                            d.pass_x_at(level, gap, u),
+                            PassDensity::NearCentre.pass_x_at(level, gap, u),
+                        );
+                        assert_eq!(a, b, "{d:?}");
+                    }
                 }
             }
-        }
-        // Every draw stays inside its gap.
-        for &(lo, hi) in GAP_X[0] {
-            for u in [0.0, 0.5, 1.0] {
-                let x = PassDensity::WideFirst.pass_x_at(0, (lo, hi), u);
-                assert!((lo..=hi).contains(&x), "{x} outside ({lo}, {hi})");
+            // Every draw stays inside its gap.
+            for &(lo, hi) in GAP_X[0] {
+                for u in [0.0, 0.5, 1.0] {
+                    let x = d.pass_x_at(0, (lo, hi), u);
+                    assert!((lo..=hi).contains(&x), "{d:?}: {x} outside ({lo}, {hi})");
+                }
             }
         }
     }

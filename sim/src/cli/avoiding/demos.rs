@@ -58,6 +58,8 @@ pub(super) enum PassesFlag {
     /// Near-centre, except a wide berth round the first obstacle (densest on the far side of its
     /// gaps; `PassDensity::WideFirst`).
     WideFirst,
+    /// Near-centre, except uniform over the first obstacle's gaps (`PassDensity::UniformFirst`).
+    UniformFirst,
 }
 
 impl From<PassesFlag> for PassDensity {
@@ -66,6 +68,7 @@ impl From<PassesFlag> for PassDensity {
             PassesFlag::NearCentre => Self::NearCentre,
             PassesFlag::Uniform => Self::Uniform,
             PassesFlag::WideFirst => Self::WideFirst,
+            PassesFlag::UniformFirst => Self::UniformFirst,
         }
     }
 }
