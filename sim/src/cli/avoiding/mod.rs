@@ -1,5 +1,6 @@
 //! `jm2d-sim avoiding`: the D3IL Avoiding experiments (paper Sec. 6.2): demonstrations, planner
-//! training, the unconstrained planner check, Table 2 (`eval`) and Table 3 (`ablation-u`).
+//! training, the unconstrained planner check, Table 2 (`eval`), Table 3 (`ablation-u`), and what
+//! the methods propose from one state (`plan`).
 //!
 //! Each experiment prints a table (or one JSON object with `--json`) and writes a PNG of the
 //! executed trajectories, one panel per method (and scenario).
@@ -10,6 +11,7 @@ mod demos;
 mod grid;
 mod planner;
 mod plot;
+mod probe;
 mod report;
 mod setup;
 mod train;
@@ -19,6 +21,7 @@ use clap::{Args, Subcommand};
 use commands::{ablation_cmd, eval_cmd, modes_cmd};
 use cost::{CostArgs, plan_cost_cmd};
 use demos::{DemoArgs, demos_cmd};
+use probe::{ProbeArgs, probe_cmd};
 use setup::EvalArgs;
 pub use train::{TrainArgs, train};
 
@@ -43,6 +46,9 @@ enum AvoidingCommand {
     AblationU(EvalArgs),
     /// What one JM2D plan costs (plans/s, planner rows, batch per forward) and where its time goes.
     PlanCost(CostArgs),
+    /// What the methods propose from one given state under one scenario: each proposal's
+    /// planned positions, heading and violation g.
+    Plan(ProbeArgs),
 }
 
 pub fn run(args: AvoidingArgs) -> anyhow::Result<()> {
@@ -53,5 +59,6 @@ pub fn run(args: AvoidingArgs) -> anyhow::Result<()> {
         AvoidingCommand::Eval(a) => eval_cmd(&a),
         AvoidingCommand::AblationU(a) => ablation_cmd(&a),
         AvoidingCommand::PlanCost(a) => plan_cost_cmd(&a),
+        AvoidingCommand::Plan(a) => probe_cmd(&a),
     }
 }
