@@ -67,4 +67,20 @@ fn bad_state_and_several_scenarios_are_refused() {
         "0.1",
     ]);
     assert!(e.contains("one scenario"), "{e}");
+    let e = sim_error(&[
+        "avoiding",
+        "plan",
+        "--planner",
+        "kde",
+        "--kde-delay-share",
+        "1.5",
+        "--scenarios",
+        "both",
+        "--state",
+        "0.5",
+        "0.1",
+        "0.5",
+        "0.1",
+    ]);
+    assert!(e.contains("--kde-delay-share"), "{e}");
 }

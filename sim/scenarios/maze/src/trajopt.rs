@@ -49,7 +49,8 @@ pub enum RailBackup {
     #[default]
     Trajopt,
     /// The engine's model-based diffusion over the whole box with the final refinement, the same
-    /// search JM2D's k-chains use (stronger than the release's RAIL).
+    /// search JM2D's k-chains use: global, not the release's (the two side by side are in
+    /// sim/scenarios/maze/README.md).
     Sampled,
 }
 

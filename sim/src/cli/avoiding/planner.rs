@@ -59,13 +59,18 @@ pub(super) fn load_planner(a: &EvalArgs) -> anyhow::Result<LoadedPlanner> {
             })
         }
         PlannerKind::Kde => {
+            anyhow::ensure!(
+                (0.0..=1.0).contains(&a.kde_delay_share),
+                "`--kde-delay-share` must be in [0, 1], got {}",
+                a.kde_delay_share
+            );
             let demos = make_demos(&DemoArgs {
                 per_mode: a.kde_per_mode,
                 seed: 0,
-                passes: super::demos::PassesFlag::NearCentre,
+                passes: a.kde_passes,
                 late_share: 0.0,
                 late_levels: 1,
-                delay_share: 0.0,
+                delay_share: a.kde_delay_share,
                 json: false,
                 out_dir: a.out_dir.clone(),
             })?;
@@ -76,7 +81,12 @@ pub(super) fn load_planner(a: &EvalArgs) -> anyhow::Result<LoadedPlanner> {
             Ok(LoadedPlanner {
                 den: Box::new(Inpainting::new(den, COND_COORDS.to_vec())?),
                 codec,
-                label: format!("kde({} windows, std 0.04)", rows.len() / X_DIM),
+                label: format!(
+                    "kde({} windows, std 0.04, passes {:?}, delay share {})",
+                    rows.len() / X_DIM,
+                    a.kde_passes,
+                    a.kde_delay_share
+                ),
                 norm: None,
                 service: None,
             })

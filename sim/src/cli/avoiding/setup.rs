@@ -7,6 +7,8 @@ use clap::{Args, ValueEnum};
 use jm2d_avoiding::methods::MethodSettings;
 use jm2d_avoiding::scenario::{BUILTIN, Scenario};
 
+use super::demos::PassesFlag;
+
 /// Which planner the methods share.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub(super) enum PlannerKind {
@@ -79,6 +81,14 @@ pub(super) struct EvalArgs {
     /// Demonstrations per mode for `--planner kde` (same expert seed as `demos`).
     #[arg(long, default_value_t = 4)]
     pub(super) kde_per_mode: usize,
+    /// `--planner kde`: how the demonstrations' pass-through x are drawn (as `avoiding demos
+    /// --passes`), to test a data design without training a network.
+    #[arg(long, value_enum, default_value_t = PassesFlag::NearCentre)]
+    pub(super) kde_passes: PassesFlag,
+    /// `--planner kde`: share of demonstrations whose first turn starts late (as `avoiding demos
+    /// --delay-share`).
+    #[arg(long, default_value_t = 0.0)]
+    pub(super) kde_delay_share: f64,
     /// Print one JSON object instead of the table.
     #[arg(long)]
     pub(super) json: bool,
