@@ -43,44 +43,34 @@ fn proposals_from_one_state_report_positions_heading_and_violation() {
 
 #[test]
 fn bad_state_and_several_scenarios_are_refused() {
-    let e = sim_error(&[
-        "avoiding",
-        "plan",
-        "--scenarios",
-        "both",
-        "--state",
-        "0.5",
-        "0.1",
-        "0.5",
-    ]);
-    assert!(e.contains("--state"), "{e}");
-    let e = sim_error(&[
-        "avoiding",
-        "plan",
-        "--scenarios",
-        "both",
-        "cluttered",
-        "--state",
-        "0.5",
-        "0.1",
-        "0.5",
-        "0.1",
-    ]);
-    assert!(e.contains("one scenario"), "{e}");
-    let e = sim_error(&[
-        "avoiding",
-        "plan",
-        "--planner",
-        "kde",
-        "--kde-delay-share",
-        "1.5",
-        "--scenarios",
-        "both",
-        "--state",
-        "0.5",
-        "0.1",
-        "0.5",
-        "0.1",
-    ]);
-    assert!(e.contains("--kde-delay-share"), "{e}");
+    let state = ["--state", "0.5", "0.1", "0.5", "0.1"];
+    for (extra, state, expected) in [
+        (&["--scenarios", "both"][..], &state[..4], "--state"),
+        (
+            &["--scenarios", "both", "cluttered"][..],
+            &state[..],
+            "one scenario",
+        ),
+        (
+            &[
+                "--planner",
+                "kde",
+                "--kde-delay-share",
+                "1.5",
+                "--scenarios",
+                "both",
+            ][..],
+            &state[..],
+            "--kde-delay-share",
+        ),
+    ] {
+        let args: Vec<&str> = ["avoiding", "plan"]
+            .iter()
+            .chain(extra)
+            .chain(state)
+            .copied()
+            .collect();
+        let e = sim_error(&args);
+        assert!(e.contains(expected), "{args:?}: {e}");
+    }
 }

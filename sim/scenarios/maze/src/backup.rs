@@ -57,6 +57,9 @@ pub enum BackupVariant {
 }
 
 impl BackupVariant {
+    /// The three families of paper Table 1, in its order.
+    pub const ALL: [BackupVariant; 3] = [Self::HighQuality, Self::XPlusYPlus, Self::XMinusYMinus];
+
     pub fn name(self) -> &'static str {
         match self {
             Self::HighQuality => "high-quality",
@@ -336,11 +339,7 @@ mod tests {
     #[test]
     fn variants_are_sub_boxes_of_one_normalisation() {
         for k_max in [K_MAX, 15.0] {
-            for variant in [
-                BackupVariant::HighQuality,
-                BackupVariant::XPlusYPlus,
-                BackupVariant::XMinusYMinus,
-            ] {
+            for variant in BackupVariant::ALL {
                 let b = KBox { variant, k_max };
                 // One normalisation for every variant: k = k_max k_n, k_n = 0 ↦ k = 0.
                 assert_eq!(b.k_from_norm([0.5, -0.25]), [0.5 * k_max, -0.25 * k_max]);

@@ -171,27 +171,15 @@ impl PlanSource for InProcessSource<'_> {
         let d = self.model.denoiser;
         let err =
             |e: jm2d_shared::SampleError| MazeError::Other(format!("{}: {e}", self.method.name()));
+        // One plain reverse diffusion of the planner (DP alone, and RAIL's plan before its backup).
+        let plain_plan = || {
+            baselines::sample_planner(d, PlainSettings::from(&config), req.seed, 1, &req.cond)
+                .map_err(err)
+        };
         let (x, k) = match self.method {
-            Method::Dp => {
-                let x = baselines::sample_planner(
-                    d,
-                    PlainSettings::from(&config),
-                    req.seed,
-                    1,
-                    &req.cond,
-                )
-                .map_err(err)?;
-                (x, None)
-            }
+            Method::Dp => (plain_plan()?, None),
             Method::Rail if self.rail_backup == RailBackup::Trajopt => {
-                let x = baselines::sample_planner(
-                    d,
-                    PlainSettings::from(&config),
-                    req.seed,
-                    1,
-                    &req.cond,
-                )
-                .map_err(err)?;
+                let x = plain_plan()?;
                 let actions = q.filter.scale.actions(&x[..X_DIM]);
                 let r = q.filter.rollout(&q.state, &actions);
                 // The release optimises the backup only for a plan whose head is safe.

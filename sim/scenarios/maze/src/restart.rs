@@ -89,11 +89,7 @@ mod tests {
     fn restarts_are_safe_in_the_box_varied_and_reproducible() {
         // The centre of free cell (row 1, column 1) of maze2d-large, at rest.
         let state = State::at_rest([1.0, 1.0]);
-        for variant in [
-            BackupVariant::HighQuality,
-            BackupVariant::XPlusYPlus,
-            BackupVariant::XMinusYMinus,
-        ] {
+        for variant in BackupVariant::ALL {
             let f = filter(variant, 0.25);
             let mut rng = ChaCha8Rng::seed_from_u64(7);
             let ks: Vec<[f64; 2]> = (0..20)

@@ -334,11 +334,16 @@ mod tests {
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
-    fn filter(variant: BackupVariant, padding: f64) -> SafetyFilter {
-        let m = match Maze::builtin("medium") {
+    /// The built-in medium maze.
+    fn medium() -> Maze {
+        match Maze::builtin("medium") {
             Some(Ok(m)) => m,
             other => panic!("{other:?}"),
-        };
+        }
+    }
+
+    fn filter(variant: BackupVariant, padding: f64) -> SafetyFilter {
+        let m = medium();
         let config = FilterConfig {
             variant,
             exec_steps: 16,
@@ -356,10 +361,7 @@ mod tests {
 
     /// A random state in a free cell of the medium maze, moving at up to 2 m/s per axis.
     fn random_state(rng: &mut ChaCha8Rng) -> State {
-        let m = match Maze::builtin("medium") {
-            Some(Ok(m)) => m,
-            other => panic!("{other:?}"),
-        };
+        let m = medium();
         let cells = m.free_cells();
         let c = Maze::cell_center(cells[rng.random_range(0..cells.len())]);
         State {
@@ -375,11 +377,7 @@ mod tests {
     fn forbidden_boxes_are_exactly_the_unsafe_backups() {
         let mut rng = ChaCha8Rng::seed_from_u64(11);
         let (mut unsafe_seen, mut safe_seen) = (0, 0);
-        for variant in [
-            BackupVariant::HighQuality,
-            BackupVariant::XPlusYPlus,
-            BackupVariant::XMinusYMinus,
-        ] {
+        for variant in BackupVariant::ALL {
             let f = filter(variant, 0.1);
             for _ in 0..40 {
                 let s = random_state(&mut rng);
@@ -427,11 +425,7 @@ mod tests {
     fn a_found_backup_is_safe_and_a_feasible_start_is_never_lost_or_worsened() {
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         let (mut found, mut from_feasible_start) = (0, 0);
-        for variant in [
-            BackupVariant::HighQuality,
-            BackupVariant::XPlusYPlus,
-            BackupVariant::XMinusYMinus,
-        ] {
+        for variant in BackupVariant::ALL {
             let f = filter(variant, 0.1);
             for _ in 0..150 {
                 let s = random_state(&mut rng);
@@ -464,17 +458,9 @@ mod tests {
     fn in_open_space_the_optimum_is_the_clamped_unconstrained_minimiser() {
         // With k ≤ 1 m/s² a backup from rest at a cell's centre moves at most 0.25 m: it never
         // reaches a wall, so the problem is J over the box alone.
-        let f = SafetyFilter {
-            config: FilterConfig {
-                k_max: 1.0,
-                ..filter(BackupVariant::XPlusYPlus, 0.0).config
-            },
-            ..filter(BackupVariant::XPlusYPlus, 0.0)
-        };
-        let m = match Maze::builtin("medium") {
-            Some(Ok(m)) => m,
-            other => panic!("{other:?}"),
-        };
+        let mut f = filter(BackupVariant::XPlusYPlus, 0.0);
+        f.config.k_max = 1.0;
+        let m = medium();
         for cell in m.free_cells() {
             let s = State::at_rest(Maze::cell_center(cell));
             let r = f.rollout(&s, &vec![[0.01, -0.006]; HORIZON]);
@@ -502,10 +488,7 @@ mod tests {
         // At rest just below a wall, the plan drives straight into it: the best safe backup
         // accelerates towards it as far as the bound allows, the same k a grid finds.
         let f = filter(BackupVariant::HighQuality, 0.0);
-        let m = match Maze::builtin("medium") {
-            Some(Ok(m)) => m,
-            other => panic!("{other:?}"),
-        };
+        let m = medium();
         let mut checked = 0;
         for (r0, c0) in m.free_cells() {
             if !m.is_wall(r0 + 1, c0) || m.is_wall(r0 - 1, c0) {

@@ -81,14 +81,7 @@ fn filtered_methods_never_collide() {
         let model = PlannerModel::new(planner, &cond_scale, PlanLayout::Legacy).expect("model");
         for (pi, &pad) in [0.0, 0.1, 0.2, 0.3].iter().enumerate() {
             let walls = Walls::new(&maze, pad).expect("walls");
-            for (vi, variant) in [
-                BackupVariant::HighQuality,
-                BackupVariant::XPlusYPlus,
-                BackupVariant::XMinusYMinus,
-            ]
-            .into_iter()
-            .enumerate()
-            {
+            for (vi, variant) in BackupVariant::ALL.into_iter().enumerate() {
                 let filter = SafetyFilter::new(
                     walls.clone(),
                     FilterConfig {

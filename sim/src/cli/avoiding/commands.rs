@@ -2,7 +2,6 @@
 
 use std::time::Instant;
 
-use anyhow::Context;
 use jm2d_avoiding::env::{self};
 use jm2d_avoiding::methods::{Method, MethodSettings};
 use jm2d_avoiding::modes::{Mode, N_MODES};
@@ -16,7 +15,9 @@ use super::plot::plot_cells;
 use super::report::{
     VariantKey, admitted_json, admitted_line, eval_config, extras_json, print_table, result_rows,
 };
-use super::setup::{EvalArgs, Protocol, Trials, load_scenarios, load_settings, protocol};
+use super::setup::{
+    EvalArgs, Protocol, Trials, load_methods, load_scenarios, load_settings, protocol,
+};
 use crate::cli::report::{MeanStd, Table};
 
 /// Runs the grid and writes its trajectory PNG `out_dir/png_name`.
@@ -50,18 +51,7 @@ pub(super) fn eval_cmd(a: &EvalArgs) -> anyhow::Result<()> {
     let scenarios = load_scenarios(a)?;
     let trials = protocol(a)?;
     let (seeds, episodes) = (trials.seeds, trials.episodes);
-    let methods: Vec<Method> = if a.methods.is_empty() {
-        Method::ALL.to_vec()
-    } else {
-        a.methods
-            .iter()
-            .map(|m| {
-                Method::parse(m).with_context(|| {
-                    format!("unknown method `{m}` (planner, jm2d, dpcc, safediffuser, mpd)")
-                })
-            })
-            .collect::<anyhow::Result<_>>()?
-    };
+    let methods = load_methods(a, &Method::ALL)?;
     let variants: Vec<(String, Method, MethodSettings)> = methods
         .iter()
         .map(|m| (m.name().to_string(), *m, settings.clone()))

@@ -10,7 +10,7 @@ use jm2d_avoiding::plan::{H, current_xy};
 use serde::Serialize;
 
 use super::planner::load_planner;
-use super::setup::{EvalArgs, load_scenarios, load_settings};
+use super::setup::{EvalArgs, load_methods, load_scenarios, load_settings};
 use crate::cli::report::Table;
 
 /// Options of `avoiding plan`.
@@ -55,19 +55,7 @@ pub(super) fn probe_cmd(a: &ProbeArgs) -> anyhow::Result<()> {
             scenarios.len()
         );
     };
-    let method_names: Vec<String> = if a.eval.methods.is_empty() {
-        vec!["planner".into(), "jm2d".into()]
-    } else {
-        a.eval.methods.clone()
-    };
-    let methods: Vec<Method> = method_names
-        .iter()
-        .map(|m| {
-            Method::parse(m).ok_or_else(|| {
-                anyhow::anyhow!("unknown method {m:?} (planner, jm2d, dpcc, safediffuser, mpd)")
-            })
-        })
-        .collect::<anyhow::Result<_>>()?;
+    let methods = load_methods(&a.eval, &[Method::Planner, Method::Jm2d])?;
     let settings = load_settings(&a.eval)?;
     let planner = load_planner(&a.eval)?;
     let pot = AvoidingPotential {

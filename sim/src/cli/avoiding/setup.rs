@@ -4,7 +4,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
 use clap::{Args, ValueEnum};
-use jm2d_avoiding::methods::MethodSettings;
+use jm2d_avoiding::methods::{Method, MethodSettings};
 use jm2d_avoiding::scenario::{BUILTIN, Scenario};
 
 use super::demos::PassesFlag;
@@ -128,6 +128,22 @@ pub(super) fn load_settings(a: &EvalArgs) -> anyhow::Result<MethodSettings> {
         .validate()
         .map_err(|e| anyhow::anyhow!("settings `weights`: {e}"))?;
     Ok(s)
+}
+
+/// The methods of `--methods`, or `default` when none are given; an unknown name is an error that
+/// lists the known ones.
+pub(super) fn load_methods(a: &EvalArgs, default: &[Method]) -> anyhow::Result<Vec<Method>> {
+    if a.methods.is_empty() {
+        return Ok(default.to_vec());
+    }
+    a.methods
+        .iter()
+        .map(|m| {
+            Method::parse(m).with_context(|| {
+                format!("unknown method `{m}` (planner, jm2d, dpcc, safediffuser, mpd)")
+            })
+        })
+        .collect()
 }
 
 pub(super) fn load_scenarios(a: &EvalArgs) -> anyhow::Result<Vec<Scenario>> {

@@ -83,7 +83,7 @@ pub struct CommonArgs {
     /// How RAIL finds the backup for its plan: `trajopt` = the release's local trajectory
     /// optimisation from k = 0 (IPOPT there, at most 50 iterations); `sampled` = the engine's
     /// model-based diffusion over the whole box with the final refinement (what JM2D's k-chains
-    /// use; a stronger RAIL than the paper's).
+    /// use; a global search, not the release's).
     #[arg(long, value_enum, default_value_t = RailBackupArg::Trajopt)]
     pub rail_backup: RailBackupArg,
     /// Print one JSON object instead of the table.
@@ -591,11 +591,7 @@ pub struct AblationBackupArgs {
 pub fn run_ablation_backup(a: AblationBackupArgs) -> anyhow::Result<()> {
     let started = Instant::now();
     let (planner, maze, r, _service) = setup(&a.common, 25)?;
-    let variants = [
-        BackupVariant::HighQuality,
-        BackupVariant::XPlusYPlus,
-        BackupVariant::XMinusYMinus,
-    ];
+    let variants = BackupVariant::ALL;
     let methods = [Method::Rail, Method::Jm2d];
     let pb = progress(
         variants.len() * methods.len() * r.seeds.len() * r.episodes,
