@@ -63,6 +63,18 @@ fn bad_state_and_several_scenarios_are_refused() {
             &state[..],
             "--kde-delay-share",
         ),
+        (
+            &[
+                "--planner",
+                "kde",
+                "--kde-late-levels",
+                "4",
+                "--scenarios",
+                "both",
+            ][..],
+            &state[..],
+            "--kde-late-levels",
+        ),
     ] {
         let args: Vec<&str> = ["avoiding", "plan"]
             .iter()

@@ -123,8 +123,8 @@ pub const LATE_SWITCH_Y: (f64, f64) = (-0.25, -0.20);
 
 /// The knot (y, x) where a late-deciding path turns: on the way from `prev` (the last knot: the
 /// start, or the previous level's band end) towards a provisional pass-through x of `level`, at a
-/// height drawn from [`LATE_SWITCH_Y`] (first level) or from the first half of the way up to the
-/// level's band (later levels). The provisional x lies in the same gap at the first level (the
+/// height drawn from [`LATE_SWITCH_Y`] (first level, leaving from the start) or from the first
+/// half of the way up to the level's band (later levels, and the first after a delayed turn). The provisional x lies in the same gap at the first level (the
 /// obstacle straight ahead leaves no room to change sides late) and in any gap of later levels.
 fn late_knot(
     level: usize,
@@ -142,7 +142,10 @@ fn late_knot(
     let provisional = density.pass_x_at(level, gaps[provisional_gap], rng.random_range(0.0..=1.0));
     let (y0, x0) = prev;
     let band = LEVEL_Y[level] - BAND;
-    let y_switch = if level == 0 {
+    // The first level's fixed switch range is below the band only when the path leaves from the
+    // start; after a delayed turn (`ExpertStyle::delay_share`, a knot up to `DELAY_Y.1`) it could
+    // lie below the last knot, so then the switch is drawn on the way up as at later levels.
+    let y_switch = if level == 0 && y0 < LATE_SWITCH_Y.0 {
         rng.random_range(LATE_SWITCH_Y.0..=LATE_SWITCH_Y.1)
     } else {
         y0 + (band - y0) * rng.random_range(0.2..=0.5)
@@ -450,6 +453,35 @@ mod tests {
         assert!(passes.iter().any(|x| *x < 0.42) && passes.iter().any(|x| *x > 0.58));
         let direct = ExpertPath::sample(Mode([0, 0, 0]), &mut rng);
         assert!(direct.x_at(DELAY_Y.0) < env::START[0] - 1e-3);
+    }
+
+    #[test]
+    fn delayed_and_late_decisions_together_keep_the_path_a_function_of_y() {
+        // Every first turn delayed and every level decided late: the late first-level knot lies
+        // above the delay knot (else x(y) would jump there), and the rollouts stay in bounds and
+        // in their modes.
+        let style = ExpertStyle {
+            passes: PassDensity::UniformFirst,
+            late_share: 1.0,
+            late_levels: 3,
+            delay_share: 1.0,
+        };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        for _ in 0..200 {
+            let mode = Mode([
+                rng.random_range(0..2),
+                rng.random_range(0..3),
+                rng.random_range(0..4),
+            ]);
+            let p = ExpertPath::sample_styled(mode, &style, &mut rng);
+            assert!(
+                p.knots.windows(2).all(|w| w[1].0 > w[0].0),
+                "knots not increasing in y: {:?}",
+                p.knots
+            );
+        }
+        let demos = demonstrations_styled(2, &style, &mut rng).expect("in bounds");
+        assert_each_demo_succeeds_in_its_mode(&demos);
     }
 
     /// The data of the late-decision planner's fine-tuning run (`--late-share 0.5`, first level,

@@ -29,8 +29,9 @@ pub(super) struct DemoArgs {
     #[arg(long, value_enum, default_value_t = PassesFlag::NearCentre)]
     pub(super) passes: PassesFlag,
     /// Share of level approaches (0..=1) decided late: head for a provisional pass-through x, then
-    /// turn towards the final one (first level: same gap, at y ∈ [−0.25, −0.20]; later levels: any
-    /// gap) (`ExpertStyle::late_share`; 0: every approach direct).
+    /// turn towards the final one (first level: same gap, at y ∈ [−0.25, −0.20], or on the way up
+    /// after a delayed turn; later levels: any gap) (`ExpertStyle::late_share`; 0: every approach
+    /// direct).
     #[arg(long, default_value_t = 0.0)]
     pub(super) late_share: f64,
     /// Levels (from the first, 1..=3) whose approach may be decided late (`--late-share`).

@@ -64,12 +64,22 @@ pub(super) fn load_planner(a: &EvalArgs) -> anyhow::Result<LoadedPlanner> {
                 "`--kde-delay-share` must be in [0, 1], got {}",
                 a.kde_delay_share
             );
+            anyhow::ensure!(
+                (0.0..=1.0).contains(&a.kde_late_share),
+                "`--kde-late-share` must be in [0, 1], got {}",
+                a.kde_late_share
+            );
+            anyhow::ensure!(
+                (1..=3).contains(&a.kde_late_levels),
+                "`--kde-late-levels` must be in 1..=3, got {}",
+                a.kde_late_levels
+            );
             let demos = make_demos(&DemoArgs {
                 per_mode: a.kde_per_mode,
                 seed: 0,
                 passes: a.kde_passes,
-                late_share: 0.0,
-                late_levels: 1,
+                late_share: a.kde_late_share,
+                late_levels: a.kde_late_levels,
                 delay_share: a.kde_delay_share,
                 json: false,
                 out_dir: a.out_dir.clone(),
@@ -82,10 +92,12 @@ pub(super) fn load_planner(a: &EvalArgs) -> anyhow::Result<LoadedPlanner> {
                 den: Box::new(Inpainting::new(den, COND_COORDS.to_vec())?),
                 codec,
                 label: format!(
-                    "kde({} windows, std 0.04, passes {:?}, delay share {})",
+                    "kde({} windows, std 0.04, passes {:?}, delay share {}, late share {} over {} levels)",
                     rows.len() / X_DIM,
                     a.kde_passes,
-                    a.kde_delay_share
+                    a.kde_delay_share,
+                    a.kde_late_share,
+                    a.kde_late_levels
                 ),
                 norm: None,
                 service: None,

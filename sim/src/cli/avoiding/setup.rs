@@ -89,6 +89,14 @@ pub(super) struct EvalArgs {
     /// --delay-share`).
     #[arg(long, default_value_t = 0.0)]
     pub(super) kde_delay_share: f64,
+    /// `--planner kde`: share of level approaches decided late (as `avoiding demos
+    /// --late-share`).
+    #[arg(long, default_value_t = 0.0)]
+    pub(super) kde_late_share: f64,
+    /// `--planner kde`: how many levels, from the first, may be approached late (1..=3; as
+    /// `avoiding demos --late-levels`).
+    #[arg(long, default_value_t = 1)]
+    pub(super) kde_late_levels: usize,
     /// Print one JSON object instead of the table.
     #[arg(long)]
     pub(super) json: bool,
