@@ -75,6 +75,20 @@ fn bad_state_and_several_scenarios_are_refused() {
             &state[..],
             "--kde-late-levels",
         ),
+        (
+            &[
+                "--planner",
+                "kde",
+                "--kde-late-levels",
+                "2",
+                "--kde-late-from",
+                "3",
+                "--scenarios",
+                "both",
+            ][..],
+            &state[..],
+            "--kde-late-from",
+        ),
     ] {
         let args: Vec<&str> = ["avoiding", "plan"]
             .iter()

@@ -91,6 +91,12 @@ pub struct ExpertStyle {
     /// How many obstacle levels, from the first, may be approached late (1..=3; 1: the first
     /// level only).
     pub late_levels: usize,
+    /// The first level (1..=`late_levels`) that may be approached late: levels `late_from` ..=
+    /// `late_levels` are. Why: a late decision leaves several continuations from one state, and
+    /// the planner's reduced sampling noise (× 0.5) then favours the middle one, which costs the
+    /// outer gaps of that level; a later `late_from` keeps the earlier levels' decisions direct.
+    #[serde(default = "first_level")]
+    pub late_from: usize,
     /// Share of demonstrations (0..=1) whose first lateral move starts late: the path goes
     /// straight up from the start to a height drawn from [`DELAY_Y`] and only then turns to its
     /// first pass-through x (steeper, so slower forward). Why: with the turn starting at the
@@ -108,9 +114,14 @@ impl Default for ExpertStyle {
             passes: PassDensity::NearCentre,
             late_share: 0.0,
             late_levels: 1,
+            late_from: 1,
             delay_share: 0.0,
         }
     }
+}
+
+fn first_level() -> usize {
+    1
 }
 
 /// Range of the height (m) up to which a delayed first turn goes straight up from the start
@@ -211,6 +222,7 @@ impl ExpertPath {
                 knots.push((rng.random_range(DELAY_Y.0..=DELAY_Y.1), env::START[0]));
             }
             if level < style.late_levels
+                && level + 1 >= style.late_from
                 && style.late_share > 0.0
                 && rng.random_bool(style.late_share)
             {
@@ -464,6 +476,7 @@ mod tests {
             passes: PassDensity::UniformFirst,
             late_share: 1.0,
             late_levels: 3,
+            late_from: 1,
             delay_share: 1.0,
         };
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
@@ -481,6 +494,35 @@ mod tests {
             );
         }
         let demos = demonstrations_styled(2, &style, &mut rng).expect("in bounds");
+        assert_each_demo_succeeds_in_its_mode(&demos);
+    }
+
+    #[test]
+    fn late_from_keeps_the_earlier_levels_direct() {
+        // Every approach late from the third level on: one extra knot (the third level's), where
+        // late decisions at every level add three.
+        let late3 = ExpertStyle {
+            late_share: 1.0,
+            late_levels: 3,
+            late_from: 3,
+            ..ExpertStyle::default()
+        };
+        let all = ExpertStyle {
+            late_from: 1,
+            ..late3
+        };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(10);
+        for _ in 0..50 {
+            let mode = Mode([rng.random_range(0..2), rng.random_range(0..3), 3]);
+            let p = ExpertPath::sample_styled(mode, &late3, &mut rng);
+            assert_eq!(p.knots.len(), 1 + 2 * 3 + 1, "{:?}", p.knots);
+            // The late knot lies between the second band's end and the third band's start.
+            let (y, _) = p.knots[5];
+            assert!(y > LEVEL_Y[1] + BAND && y < LEVEL_Y[2] - BAND, "{y}");
+            let q = ExpertPath::sample_styled(mode, &all, &mut rng);
+            assert_eq!(q.knots.len(), 1 + 2 * 3 + 3);
+        }
+        let demos = demonstrations_styled(2, &late3, &mut rng).expect("in bounds");
         assert_each_demo_succeeds_in_its_mode(&demos);
     }
 

@@ -37,6 +37,11 @@ pub(super) struct DemoArgs {
     /// Levels (from the first, 1..=3) whose approach may be decided late (`--late-share`).
     #[arg(long, default_value_t = 1)]
     pub(super) late_levels: usize,
+    /// The first level (1..=`--late-levels`) whose approach may be decided late: levels
+    /// `--late-from` ..= `--late-levels` are (`ExpertStyle::late_from`; 3 with `--late-levels 3`:
+    /// the third level only).
+    #[arg(long, default_value_t = 1)]
+    pub(super) late_from: usize,
     /// Share of demonstrations (0..=1) whose first turn starts late: straight up from the start
     /// to y ∈ [−0.26, −0.21], then to the first pass-through x (`ExpertStyle::delay_share`).
     #[arg(long, default_value_t = 0.0)]
@@ -83,6 +88,7 @@ pub(super) fn make_demos(a: &DemoArgs) -> anyhow::Result<Vec<Demo>> {
         passes: a.passes.into(),
         late_share: a.late_share,
         late_levels: a.late_levels,
+        late_from: a.late_from,
         delay_share: a.delay_share,
     };
     if !(0.0..=1.0).contains(&a.late_share) {
@@ -93,6 +99,13 @@ pub(super) fn make_demos(a: &DemoArgs) -> anyhow::Result<Vec<Demo>> {
     }
     if !(1..=3).contains(&a.late_levels) {
         bail!("`--late-levels` must be in 1..=3, got {}", a.late_levels);
+    }
+    if !(1..=a.late_levels).contains(&a.late_from) {
+        bail!(
+            "`--late-from` must be in 1..=`--late-levels` ({}), got {}",
+            a.late_levels,
+            a.late_from
+        );
     }
     Ok(demonstrations_styled(a.per_mode, &style, &mut rng)?)
 }

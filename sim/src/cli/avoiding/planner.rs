@@ -74,12 +74,19 @@ pub(super) fn load_planner(a: &EvalArgs) -> anyhow::Result<LoadedPlanner> {
                 "`--kde-late-levels` must be in 1..=3, got {}",
                 a.kde_late_levels
             );
+            anyhow::ensure!(
+                (1..=a.kde_late_levels).contains(&a.kde_late_from),
+                "`--kde-late-from` must be in 1..=`--kde-late-levels` ({}), got {}",
+                a.kde_late_levels,
+                a.kde_late_from
+            );
             let demos = make_demos(&DemoArgs {
                 per_mode: a.kde_per_mode,
                 seed: 0,
                 passes: a.kde_passes,
                 late_share: a.kde_late_share,
                 late_levels: a.kde_late_levels,
+                late_from: a.kde_late_from,
                 delay_share: a.kde_delay_share,
                 json: false,
                 out_dir: a.out_dir.clone(),

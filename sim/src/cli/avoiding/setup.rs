@@ -97,6 +97,10 @@ pub(super) struct EvalArgs {
     /// `avoiding demos --late-levels`).
     #[arg(long, default_value_t = 1)]
     pub(super) kde_late_levels: usize,
+    /// `--planner kde`: the first level that may be approached late (as `avoiding demos
+    /// --late-from`).
+    #[arg(long, default_value_t = 1)]
+    pub(super) kde_late_from: usize,
     /// Print one JSON object instead of the table.
     #[arg(long)]
     pub(super) json: bool,

@@ -201,7 +201,7 @@ pub fn train(a: &TrainArgs) -> anyhow::Result<()> {
     if let Some(dir) = a.model.parent() {
         std::fs::create_dir_all(dir)?;
     }
-    let meta = json!({"scenario": "avoiding", "paused_at": report.paused_at, "demos": demos.len(), "per_mode": a.demos.per_mode, "passes": jm2d_avoiding::expert::PassDensity::from(a.demos.passes), "late_share": a.demos.late_share, "late_levels": a.demos.late_levels, "delay_share": a.demos.delay_share,
+    let meta = json!({"scenario": "avoiding", "paused_at": report.paused_at, "demos": demos.len(), "per_mode": a.demos.per_mode, "passes": jm2d_avoiding::expert::PassDensity::from(a.demos.passes), "late_share": a.demos.late_share, "late_levels": a.demos.late_levels, "late_from": a.demos.late_from, "delay_share": a.demos.delay_share,
         "expert_seed": a.demos.seed, "windows": n, "init_from": a.init_from, "config": config, "report": report,
         "selection": {"every": a.select_every, "episodes": a.select_episodes,
                       "score": "success + 0.25 × D3IL mode entropy, unconstrained, planner alone"}});
