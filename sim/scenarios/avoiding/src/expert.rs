@@ -92,9 +92,9 @@ pub struct ExpertStyle {
     /// level only).
     pub late_levels: usize,
     /// The first level (1..=`late_levels`) that may be approached late: levels `late_from` ..=
-    /// `late_levels` are. Why: a late decision leaves several continuations from one state, and
-    /// the planner's reduced sampling noise (× 0.5) then favours the middle one, which costs the
-    /// outer gaps of that level; a later `late_from` keeps the earlier levels' decisions direct.
+    /// `late_levels` are. Why: to make one level's decisions ambiguous and keep the earlier ones
+    /// direct (measured in sim/scenarios/avoiding/README.md: late decisions at every level
+    /// concentrate the planner on some gaps).
     #[serde(default = "first_level")]
     pub late_from: usize,
     /// Share of demonstrations (0..=1) whose first lateral move starts late: the path goes
@@ -135,8 +135,9 @@ pub const LATE_SWITCH_Y: (f64, f64) = (-0.25, -0.20);
 /// The knot (y, x) where a late-deciding path turns: on the way from `prev` (the last knot: the
 /// start, or the previous level's band end) towards a provisional pass-through x of `level`, at a
 /// height drawn from [`LATE_SWITCH_Y`] (first level, leaving from the start) or from the first
-/// half of the way up to the level's band (later levels, and the first after a delayed turn). The provisional x lies in the same gap at the first level (the
-/// obstacle straight ahead leaves no room to change sides late) and in any gap of later levels.
+/// half of the way up to the level's band (later levels, and the first after a delayed turn).
+/// The provisional x lies in the same gap at the first level (the obstacle straight ahead leaves
+/// no room to change sides late) and in any gap of later levels.
 fn late_knot(
     level: usize,
     gap: usize,

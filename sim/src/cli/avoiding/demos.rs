@@ -91,23 +91,41 @@ pub(super) fn make_demos(a: &DemoArgs) -> anyhow::Result<Vec<Demo>> {
         late_from: a.late_from,
         delay_share: a.delay_share,
     };
-    if !(0.0..=1.0).contains(&a.late_share) {
-        bail!("`--late-share` must be in [0, 1], got {}", a.late_share);
-    }
-    if !(0.0..=1.0).contains(&a.delay_share) {
-        bail!("`--delay-share` must be in [0, 1], got {}", a.delay_share);
-    }
-    if !(1..=3).contains(&a.late_levels) {
-        bail!("`--late-levels` must be in 1..=3, got {}", a.late_levels);
-    }
-    if !(1..=a.late_levels).contains(&a.late_from) {
+    check_style(&style, "--")?;
+    Ok(demonstrations_styled(a.per_mode, &style, &mut rng)?)
+}
+
+/// Range checks of an expert style given on the command line; `flag_prefix` is what precedes
+/// the option names (`--` for `avoiding demos` / `train`, `--kde-` for `--planner kde`), so the
+/// error names the flag the user typed.
+pub(super) fn check_style(style: &ExpertStyle, flag_prefix: &str) -> anyhow::Result<()> {
+    let p = flag_prefix;
+    if !(0.0..=1.0).contains(&style.late_share) {
         bail!(
-            "`--late-from` must be in 1..=`--late-levels` ({}), got {}",
-            a.late_levels,
-            a.late_from
+            "`{p}late-share` must be in [0, 1], got {}",
+            style.late_share
         );
     }
-    Ok(demonstrations_styled(a.per_mode, &style, &mut rng)?)
+    if !(0.0..=1.0).contains(&style.delay_share) {
+        bail!(
+            "`{p}delay-share` must be in [0, 1], got {}",
+            style.delay_share
+        );
+    }
+    if !(1..=3).contains(&style.late_levels) {
+        bail!(
+            "`{p}late-levels` must be in 1..=3, got {}",
+            style.late_levels
+        );
+    }
+    if !(1..=style.late_levels).contains(&style.late_from) {
+        bail!(
+            "`{p}late-from` must be in 1..=`{p}late-levels` ({}), got {}",
+            style.late_levels,
+            style.late_from
+        );
+    }
+    Ok(())
 }
 
 pub(super) fn demos_cmd(a: &DemoArgs) -> anyhow::Result<()> {

@@ -6,8 +6,9 @@ use jm2d_avoiding::kde::{demo_windows, kde_denoiser};
 use jm2d_avoiding::plan::{COND_COORDS, Inpainting, PlanCodec, X_DIM};
 use jm2d_shared::{Denoiser, Jm2dConfig, NoiseSchedule};
 
-use super::demos::{DemoArgs, make_demos};
+use super::demos::{DemoArgs, check_style, make_demos};
 use super::setup::{EvalArgs, PlannerKind};
+use jm2d_avoiding::expert::ExpertStyle;
 
 /// The shared planner: the inpainting-wrapped denoiser and its codec.
 pub(super) struct LoadedPlanner {
@@ -59,27 +60,16 @@ pub(super) fn load_planner(a: &EvalArgs) -> anyhow::Result<LoadedPlanner> {
             })
         }
         PlannerKind::Kde => {
-            anyhow::ensure!(
-                (0.0..=1.0).contains(&a.kde_delay_share),
-                "`--kde-delay-share` must be in [0, 1], got {}",
-                a.kde_delay_share
-            );
-            anyhow::ensure!(
-                (0.0..=1.0).contains(&a.kde_late_share),
-                "`--kde-late-share` must be in [0, 1], got {}",
-                a.kde_late_share
-            );
-            anyhow::ensure!(
-                (1..=3).contains(&a.kde_late_levels),
-                "`--kde-late-levels` must be in 1..=3, got {}",
-                a.kde_late_levels
-            );
-            anyhow::ensure!(
-                (1..=a.kde_late_levels).contains(&a.kde_late_from),
-                "`--kde-late-from` must be in 1..=`--kde-late-levels` ({}), got {}",
-                a.kde_late_levels,
-                a.kde_late_from
-            );
+            check_style(
+                &ExpertStyle {
+                    passes: a.kde_passes.into(),
+                    late_share: a.kde_late_share,
+                    late_levels: a.kde_late_levels,
+                    late_from: a.kde_late_from,
+                    delay_share: a.kde_delay_share,
+                },
+                "--kde-",
+            )?;
             let demos = make_demos(&DemoArgs {
                 per_mode: a.kde_per_mode,
                 seed: 0,
@@ -99,11 +89,12 @@ pub(super) fn load_planner(a: &EvalArgs) -> anyhow::Result<LoadedPlanner> {
                 den: Box::new(Inpainting::new(den, COND_COORDS.to_vec())?),
                 codec,
                 label: format!(
-                    "kde({} windows, std 0.04, passes {:?}, delay share {}, late share {} over {} levels)",
+                    "kde({} windows, std 0.04, passes {:?}, delay share {}, late share {} at levels {}..={})",
                     rows.len() / X_DIM,
                     a.kde_passes,
                     a.kde_delay_share,
                     a.kde_late_share,
+                    a.kde_late_from,
                     a.kde_late_levels
                 ),
                 norm: None,
