@@ -76,8 +76,9 @@ impl PassDensity {
     }
 }
 
-/// How the demonstrator approaches the first obstacle level.
+/// How the demonstrator approaches the obstacle levels.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ExpertStyle {
     /// How each gap's pass-through x is drawn.
     pub passes: PassDensity,
@@ -122,6 +123,64 @@ impl Default for ExpertStyle {
 
 fn first_level() -> usize {
     1
+}
+
+/// A field of [`ExpertStyle`] outside its range (named as in the struct and in TOML; a command
+/// line renders it as its flag with [`StyleError::describe`]).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum StyleError {
+    /// `late_share` or `delay_share` outside [0, 1].
+    #[error("`{field}` must be in [0, 1], got {got}")]
+    Share { field: &'static str, got: f64 },
+    /// `late_levels` outside 1..=3.
+    #[error("`late_levels` must be in 1..=3, got {got}")]
+    LateLevels { got: usize },
+    /// `late_from` outside 1..=`late_levels`.
+    #[error("`late_from` must be in 1..=`late_levels` ({late_levels}), got {got}")]
+    LateFrom { late_levels: usize, got: usize },
+}
+
+impl StyleError {
+    /// The message with each field named by `name` (e.g. a field's command-line flag).
+    pub fn describe(&self, name: impl Fn(&str) -> String) -> String {
+        match self {
+            Self::Share { field, got } => format!("`{}` must be in [0, 1], got {got}", name(field)),
+            Self::LateLevels { got } => {
+                format!("`{}` must be in 1..=3, got {got}", name("late_levels"))
+            }
+            Self::LateFrom { late_levels, got } => format!(
+                "`{}` must be in 1..=`{}` ({late_levels}), got {got}",
+                name("late_from"),
+                name("late_levels")
+            ),
+        }
+    }
+}
+
+impl ExpertStyle {
+    /// Checks every field's range (the shares are probabilities; levels count obstacle rows).
+    pub fn validate(&self) -> Result<(), StyleError> {
+        for (field, got) in [
+            ("late_share", self.late_share),
+            ("delay_share", self.delay_share),
+        ] {
+            if !(0.0..=1.0).contains(&got) {
+                return Err(StyleError::Share { field, got });
+            }
+        }
+        if !(1..=3).contains(&self.late_levels) {
+            return Err(StyleError::LateLevels {
+                got: self.late_levels,
+            });
+        }
+        if !(1..=self.late_levels).contains(&self.late_from) {
+            return Err(StyleError::LateFrom {
+                late_levels: self.late_levels,
+                got: self.late_from,
+            });
+        }
+        Ok(())
+    }
 }
 
 /// Range of the height (m) up to which a delayed first turn goes straight up from the start

@@ -4,6 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::bail;
 use clap::Args;
+use jm2d_avoiding::demo_set::DemoSet;
 use jm2d_avoiding::env::{self};
 use jm2d_avoiding::expert::{Demo, ExpertStyle, PassDensity, demonstrations_styled};
 use jm2d_avoiding::kde::demo_windows;
@@ -46,6 +47,11 @@ pub(super) struct DemoArgs {
     /// to y ∈ [−0.26, −0.21], then to the first pass-through x (`ExpertStyle::delay_share`).
     #[arg(long, default_value_t = 0.0)]
     pub(super) delay_share: f64,
+    /// Add the demonstrations of this demonstration set (TOML: `per_mode`, `seed`, `[style]`;
+    /// e.g. sim/scenarios/avoiding/demos/late-decisions.toml) to those of the flags above;
+    /// repeat the flag for several sets.
+    #[arg(long, value_name = "FILE")]
+    pub(super) extra_demos: Vec<PathBuf>,
     /// Print one JSON object instead of the table.
     #[arg(long)]
     pub(super) json: bool,
@@ -92,40 +98,28 @@ pub(super) fn make_demos(a: &DemoArgs) -> anyhow::Result<Vec<Demo>> {
         delay_share: a.delay_share,
     };
     check_style(&style, "--")?;
-    Ok(demonstrations_styled(a.per_mode, &style, &mut rng)?)
+    let mut demos = demonstrations_styled(a.per_mode, &style, &mut rng)?;
+    for (path, set) in extra_sets(a)? {
+        demos.extend(set.demonstrations(&path)?);
+    }
+    Ok(demos)
+}
+
+/// The `--extra-demos` sets, loaded and checked, each with its file's path.
+pub(super) fn extra_sets(a: &DemoArgs) -> anyhow::Result<Vec<(PathBuf, DemoSet)>> {
+    a.extra_demos
+        .iter()
+        .map(|p| Ok((p.clone(), DemoSet::load(p)?)))
+        .collect()
 }
 
 /// Range checks of an expert style given on the command line; `flag_prefix` is what precedes
 /// the option names (`--` for `avoiding demos` / `train`, `--kde-` for `--planner kde`), so the
 /// error names the flag the user typed.
 pub(super) fn check_style(style: &ExpertStyle, flag_prefix: &str) -> anyhow::Result<()> {
-    let p = flag_prefix;
-    if !(0.0..=1.0).contains(&style.late_share) {
-        bail!(
-            "`{p}late-share` must be in [0, 1], got {}",
-            style.late_share
-        );
-    }
-    if !(0.0..=1.0).contains(&style.delay_share) {
-        bail!(
-            "`{p}delay-share` must be in [0, 1], got {}",
-            style.delay_share
-        );
-    }
-    if !(1..=3).contains(&style.late_levels) {
-        bail!(
-            "`{p}late-levels` must be in 1..=3, got {}",
-            style.late_levels
-        );
-    }
-    if !(1..=style.late_levels).contains(&style.late_from) {
-        bail!(
-            "`{p}late-from` must be in 1..=`{p}late-levels` ({}), got {}",
-            style.late_levels,
-            style.late_from
-        );
-    }
-    Ok(())
+    style.validate().map_err(|e| {
+        anyhow::anyhow!(e.describe(|field| format!("{flag_prefix}{}", field.replace('_', "-"))))
+    })
 }
 
 pub(super) fn demos_cmd(a: &DemoArgs) -> anyhow::Result<()> {

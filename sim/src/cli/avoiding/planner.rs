@@ -78,6 +78,7 @@ pub(super) fn load_planner(a: &EvalArgs) -> anyhow::Result<LoadedPlanner> {
                 late_levels: a.kde_late_levels,
                 late_from: a.kde_late_from,
                 delay_share: a.kde_delay_share,
+                extra_demos: Vec::new(),
                 json: false,
                 out_dir: a.out_dir.clone(),
             })?;
