@@ -107,6 +107,24 @@ pub struct ExpertStyle {
     /// ahead can still choose a wide one. 0: every turn starts at the start (the shipped data).
     #[serde(default)]
     pub delay_share: f64,
+    /// Which gaps a late decision's provisional pass-through x may lie in at the later levels
+    /// (the first level's is always in the final gap).
+    #[serde(default)]
+    pub late_gaps: LateGaps,
+}
+
+/// Where a late decision at the second or third level may provisionally head.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LateGaps {
+    /// Any gap of the level (the late-decision planner's data).
+    #[default]
+    Any,
+    /// The final gap or one next to it. Why: with any gap, a path can turn from one side of the
+    /// arena to the other between two rows, and the planner's closed loop learns such crossings
+    /// (measured: sim/scenarios/avoiding/README.md); a neighbouring gap still gives a state
+    /// heading for an outer gap a continuation into the inner one beside it.
+    Adjacent,
 }
 
 impl Default for ExpertStyle {
@@ -117,6 +135,7 @@ impl Default for ExpertStyle {
             late_levels: 1,
             late_from: 1,
             delay_share: 0.0,
+            late_gaps: LateGaps::Any,
         }
     }
 }
@@ -196,19 +215,23 @@ pub const LATE_SWITCH_Y: (f64, f64) = (-0.25, -0.20);
 /// height drawn from [`LATE_SWITCH_Y`] (first level, leaving from the start) or from the first
 /// half of the way up to the level's band (later levels, and the first after a delayed turn).
 /// The provisional x lies in the same gap at the first level (the obstacle straight ahead leaves
-/// no room to change sides late) and in any gap of later levels.
+/// no room to change sides late) and, at later levels, in a gap drawn uniformly from those
+/// `late_gaps` allows.
 fn late_knot(
     level: usize,
     gap: usize,
     density: PassDensity,
+    late_gaps: LateGaps,
     prev: (f64, f64),
     rng: &mut impl Rng,
 ) -> (f64, f64) {
     let gaps = GAP_X[level];
-    let provisional_gap = if level == 0 {
-        gap
-    } else {
-        rng.random_range(0..gaps.len())
+    let provisional_gap = match late_gaps {
+        _ if level == 0 => gap,
+        LateGaps::Any => rng.random_range(0..gaps.len()),
+        LateGaps::Adjacent => {
+            rng.random_range(gap.saturating_sub(1)..=(gap + 1).min(gaps.len() - 1))
+        }
     };
     let provisional = density.pass_x_at(level, gaps[provisional_gap], rng.random_range(0.0..=1.0));
     let (y0, x0) = prev;
@@ -286,7 +309,8 @@ impl ExpertPath {
                 && style.late_share > 0.0
                 && rng.random_bool(style.late_share)
             {
-                knots.push(late_knot(level, g, density, knots[knots.len() - 1], rng));
+                let prev = knots[knots.len() - 1];
+                knots.push(late_knot(level, g, density, style.late_gaps, prev, rng));
             }
             knots.push((LEVEL_Y[level] - BAND, x));
             knots.push((LEVEL_Y[level] + BAND, x));
@@ -538,6 +562,7 @@ mod tests {
             late_levels: 3,
             late_from: 1,
             delay_share: 1.0,
+            late_gaps: LateGaps::Any,
         };
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
         for _ in 0..200 {
@@ -583,6 +608,43 @@ mod tests {
             assert_eq!(q.knots.len(), 1 + 2 * 3 + 3);
         }
         let demos = demonstrations_styled(2, &late3, &mut rng).expect("in bounds");
+        assert_each_demo_succeeds_in_its_mode(&demos);
+    }
+
+    #[test]
+    fn adjacent_late_gaps_never_head_across_the_arena() {
+        // Mode (left, left, far left): every approach late. The third level's late knot lies
+        // on the way from the second band's end towards the provisional x, past a quarter of
+        // it (smoothstep(0.2) > 0.1); with `Adjacent` the provisional x is at most the inner-left
+        // gap's right edge, with `Any` it is sometimes in a right-hand gap.
+        let adjacent = ExpertStyle {
+            late_share: 1.0,
+            late_levels: 3,
+            late_gaps: LateGaps::Adjacent,
+            ..ExpertStyle::default()
+        };
+        let any = ExpertStyle {
+            late_gaps: LateGaps::Any,
+            ..adjacent
+        };
+        let mode = Mode([0, 0, 0]);
+        let limit = GAP_X[2][1].1;
+        let heads_right = |style: &ExpertStyle, seed: u64| {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            (0..200)
+                .filter(|_| {
+                    let p = ExpertPath::sample_styled(mode, style, &mut rng);
+                    assert_eq!(p.knots.len(), 10, "{:?}", p.knots);
+                    let (_, x0) = p.knots[6];
+                    let (_, x) = p.knots[7];
+                    x > x0.max(limit) + 1e-12
+                })
+                .count()
+        };
+        assert_eq!(heads_right(&adjacent, 12), 0);
+        assert!(heads_right(&any, 12) > 20, "any gap heads right too");
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(13);
+        let demos = demonstrations_styled(2, &adjacent, &mut rng).expect("in bounds");
         assert_each_demo_succeeds_in_its_mode(&demos);
     }
 

@@ -6,7 +6,7 @@ use anyhow::bail;
 use clap::Args;
 use jm2d_avoiding::demo_set::DemoSet;
 use jm2d_avoiding::env::{self};
-use jm2d_avoiding::expert::{Demo, ExpertStyle, PassDensity, demonstrations_styled};
+use jm2d_avoiding::expert::{Demo, ExpertStyle, LateGaps, PassDensity, demonstrations_styled};
 use jm2d_avoiding::kde::demo_windows;
 use jm2d_avoiding::modes::{Mode, N_MODES, mode_entropy};
 use jm2d_avoiding::plan::X_DIM;
@@ -43,6 +43,10 @@ pub(super) struct DemoArgs {
     /// the third level only).
     #[arg(long, default_value_t = 1)]
     pub(super) late_from: usize,
+    /// Gaps a late decision at the second or third level may provisionally head for
+    /// (`ExpertStyle::late_gaps`).
+    #[arg(long, value_enum, default_value_t = LateGapsFlag::Any)]
+    pub(super) late_gaps: LateGapsFlag,
     /// Share of demonstrations (0..=1) whose first turn starts late: straight up from the start
     /// to y ∈ [−0.26, −0.21], then to the first pass-through x (`ExpertStyle::delay_share`).
     #[arg(long, default_value_t = 0.0)]
@@ -74,6 +78,24 @@ pub(super) enum PassesFlag {
     UniformFirst,
 }
 
+/// `--late-gaps`: where a late decision may provisionally head.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub(super) enum LateGapsFlag {
+    /// Any gap of the level (the late-decision planner's data).
+    Any,
+    /// The final gap or a neighbour of it (no turns across the arena between rows).
+    Adjacent,
+}
+
+impl From<LateGapsFlag> for LateGaps {
+    fn from(g: LateGapsFlag) -> Self {
+        match g {
+            LateGapsFlag::Any => Self::Any,
+            LateGapsFlag::Adjacent => Self::Adjacent,
+        }
+    }
+}
+
 impl From<PassesFlag> for PassDensity {
     fn from(p: PassesFlag) -> Self {
         match p {
@@ -96,6 +118,7 @@ pub(super) fn make_demos(a: &DemoArgs) -> anyhow::Result<Vec<Demo>> {
         late_levels: a.late_levels,
         late_from: a.late_from,
         delay_share: a.delay_share,
+        late_gaps: a.late_gaps.into(),
     };
     check_style(&style, "--")?;
     let mut demos = demonstrations_styled(a.per_mode, &style, &mut rng)?;

@@ -67,6 +67,7 @@ pub(super) fn load_planner(a: &EvalArgs) -> anyhow::Result<LoadedPlanner> {
                     late_levels: a.kde_late_levels,
                     late_from: a.kde_late_from,
                     delay_share: a.kde_delay_share,
+                    late_gaps: a.kde_late_gaps.into(),
                 },
                 "--kde-",
             )?;
@@ -78,6 +79,7 @@ pub(super) fn load_planner(a: &EvalArgs) -> anyhow::Result<LoadedPlanner> {
                 late_levels: a.kde_late_levels,
                 late_from: a.kde_late_from,
                 delay_share: a.kde_delay_share,
+                late_gaps: a.kde_late_gaps,
                 extra_demos: Vec::new(),
                 json: false,
                 out_dir: a.out_dir.clone(),
@@ -90,13 +92,14 @@ pub(super) fn load_planner(a: &EvalArgs) -> anyhow::Result<LoadedPlanner> {
                 den: Box::new(Inpainting::new(den, COND_COORDS.to_vec())?),
                 codec,
                 label: format!(
-                    "kde({} windows, std 0.04, passes {:?}, delay share {}, late share {} at levels {}..={})",
+                    "kde({} windows, std 0.04, passes {:?}, delay share {}, late share {} at levels {}..={}, late gaps {:?})",
                     rows.len() / X_DIM,
                     a.kde_passes,
                     a.kde_delay_share,
                     a.kde_late_share,
                     a.kde_late_from,
-                    a.kde_late_levels
+                    a.kde_late_levels,
+                    a.kde_late_gaps
                 ),
                 norm: None,
                 service: None,

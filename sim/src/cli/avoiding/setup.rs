@@ -7,7 +7,7 @@ use clap::{Args, ValueEnum};
 use jm2d_avoiding::methods::{Method, MethodSettings};
 use jm2d_avoiding::scenario::{BUILTIN, Scenario};
 
-use super::demos::PassesFlag;
+use super::demos::{LateGapsFlag, PassesFlag};
 
 /// Which planner the methods share.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -101,6 +101,10 @@ pub(super) struct EvalArgs {
     /// --late-from`).
     #[arg(long, default_value_t = 1)]
     pub(super) kde_late_from: usize,
+    /// `--planner kde`: gaps a late decision may provisionally head for (as `avoiding demos
+    /// --late-gaps`).
+    #[arg(long, value_enum, default_value_t = LateGapsFlag::Any)]
+    pub(super) kde_late_gaps: LateGapsFlag,
     /// Print one JSON object instead of the table.
     #[arg(long)]
     pub(super) json: bool,

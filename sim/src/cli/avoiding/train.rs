@@ -202,7 +202,7 @@ pub fn train(a: &TrainArgs) -> anyhow::Result<()> {
     if let Some(dir) = a.model.parent() {
         std::fs::create_dir_all(dir)?;
     }
-    let meta = json!({"scenario": "avoiding", "paused_at": report.paused_at, "demos": demos.len(), "per_mode": a.demos.per_mode, "passes": jm2d_avoiding::expert::PassDensity::from(a.demos.passes), "late_share": a.demos.late_share, "late_levels": a.demos.late_levels, "late_from": a.demos.late_from, "delay_share": a.demos.delay_share,
+    let meta = json!({"scenario": "avoiding", "paused_at": report.paused_at, "demos": demos.len(), "per_mode": a.demos.per_mode, "passes": jm2d_avoiding::expert::PassDensity::from(a.demos.passes), "late_share": a.demos.late_share, "late_levels": a.demos.late_levels, "late_from": a.demos.late_from, "delay_share": a.demos.delay_share, "late_gaps": jm2d_avoiding::expert::LateGaps::from(a.demos.late_gaps),
         // The set's contents, not only its path: a later edit of the file cannot change the record.
         "extra_demos": extra.iter().map(|(path, set)| json!({"path": path, "set": set})).collect::<Vec<_>>(),
         "expert_seed": a.demos.seed, "windows": n, "init_from": a.init_from, "config": config, "report": report,
