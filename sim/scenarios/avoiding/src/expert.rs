@@ -144,18 +144,16 @@ fn first_level() -> usize {
     1
 }
 
-/// A field of [`ExpertStyle`] outside its range (named as in the struct and in TOML; a command
-/// line renders it as its flag with [`StyleError::describe`]).
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+/// A field of [`ExpertStyle`] outside its range. `Display` names the fields as in the struct and
+/// in TOML; a command line renders them as its flags with [`StyleError::describe`] (one message
+/// text for both).
+#[derive(Debug, Clone, PartialEq)]
 pub enum StyleError {
     /// `late_share` or `delay_share` outside [0, 1].
-    #[error("`{field}` must be in [0, 1], got {got}")]
     Share { field: &'static str, got: f64 },
     /// `late_levels` outside 1..=3.
-    #[error("`late_levels` must be in 1..=3, got {got}")]
     LateLevels { got: usize },
     /// `late_from` outside 1..=`late_levels`.
-    #[error("`late_from` must be in 1..=`late_levels` ({late_levels}), got {got}")]
     LateFrom { late_levels: usize, got: usize },
 }
 
@@ -175,6 +173,14 @@ impl StyleError {
         }
     }
 }
+
+impl std::fmt::Display for StyleError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.describe(str::to_string))
+    }
+}
+
+impl std::error::Error for StyleError {}
 
 impl ExpertStyle {
     /// Checks every field's range (the shares are probabilities; levels count obstacle rows).

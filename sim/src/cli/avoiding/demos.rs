@@ -107,33 +107,47 @@ impl From<PassesFlag> for PassDensity {
     }
 }
 
+impl DemoArgs {
+    /// The expert style of these flags.
+    pub(super) fn style(&self) -> ExpertStyle {
+        ExpertStyle {
+            passes: self.passes.into(),
+            late_share: self.late_share,
+            late_levels: self.late_levels,
+            late_from: self.late_from,
+            delay_share: self.delay_share,
+            late_gaps: self.late_gaps.into(),
+        }
+    }
+}
+
+/// The demonstrations of the flags followed by those of each `--extra-demos` set.
 pub(super) fn make_demos(a: &DemoArgs) -> anyhow::Result<Vec<Demo>> {
+    Ok(make_demos_and_sets(a)?.0)
+}
+
+/// The `--extra-demos` sets as loaded, each with its file's path.
+pub(super) type ExtraSets = Vec<(PathBuf, DemoSet)>;
+
+/// As [`make_demos`], also returning the `--extra-demos` sets as loaded, so a caller recording
+/// them reads each file once.
+pub(super) fn make_demos_and_sets(a: &DemoArgs) -> anyhow::Result<(Vec<Demo>, ExtraSets)> {
     if a.per_mode == 0 {
         bail!("`--per-mode` must be at least 1");
     }
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(a.seed);
-    let style = ExpertStyle {
-        passes: a.passes.into(),
-        late_share: a.late_share,
-        late_levels: a.late_levels,
-        late_from: a.late_from,
-        delay_share: a.delay_share,
-        late_gaps: a.late_gaps.into(),
-    };
+    let style = a.style();
     check_style(&style, "--")?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(a.seed);
     let mut demos = demonstrations_styled(a.per_mode, &style, &mut rng)?;
-    for (path, set) in extra_sets(a)? {
-        demos.extend(set.demonstrations(&path)?);
-    }
-    Ok(demos)
-}
-
-/// The `--extra-demos` sets, loaded and checked, each with its file's path.
-pub(super) fn extra_sets(a: &DemoArgs) -> anyhow::Result<Vec<(PathBuf, DemoSet)>> {
-    a.extra_demos
+    let sets = a
+        .extra_demos
         .iter()
         .map(|p| Ok((p.clone(), DemoSet::load(p)?)))
-        .collect()
+        .collect::<anyhow::Result<ExtraSets>>()?;
+    for (path, set) in &sets {
+        demos.extend(set.demonstrations(path)?);
+    }
+    Ok((demos, sets))
 }
 
 /// Range checks of an expert style given on the command line; `flag_prefix` is what precedes

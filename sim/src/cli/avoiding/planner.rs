@@ -8,7 +8,6 @@ use jm2d_shared::{Denoiser, Jm2dConfig, NoiseSchedule};
 
 use super::demos::{DemoArgs, check_style, make_demos};
 use super::setup::{EvalArgs, PlannerKind};
-use jm2d_avoiding::expert::ExpertStyle;
 
 /// The shared planner: the inpainting-wrapped denoiser and its codec.
 pub(super) struct LoadedPlanner {
@@ -60,18 +59,7 @@ pub(super) fn load_planner(a: &EvalArgs) -> anyhow::Result<LoadedPlanner> {
             })
         }
         PlannerKind::Kde => {
-            check_style(
-                &ExpertStyle {
-                    passes: a.kde_passes.into(),
-                    late_share: a.kde_late_share,
-                    late_levels: a.kde_late_levels,
-                    late_from: a.kde_late_from,
-                    delay_share: a.kde_delay_share,
-                    late_gaps: a.kde_late_gaps.into(),
-                },
-                "--kde-",
-            )?;
-            let demos = make_demos(&DemoArgs {
+            let demo_args = DemoArgs {
                 per_mode: a.kde_per_mode,
                 seed: 0,
                 passes: a.kde_passes,
@@ -83,7 +71,10 @@ pub(super) fn load_planner(a: &EvalArgs) -> anyhow::Result<LoadedPlanner> {
                 extra_demos: Vec::new(),
                 json: false,
                 out_dir: a.out_dir.clone(),
-            })?;
+            };
+            // Checked here first so that an error names the `--kde-` flag the user typed.
+            check_style(&demo_args.style(), "--kde-")?;
+            let demos = make_demos(&demo_args)?;
             let rows = demo_windows(&demos, 2);
             let (den, codec) =
                 kde_denoiser(&rows, 0.04, &COND_COORDS, NoiseSchedule::cosine(100)?)?;

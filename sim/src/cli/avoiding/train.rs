@@ -19,7 +19,7 @@ use serde_json::json;
 
 use crate::cli::net_flags::{ArchFlag, UnetFlags};
 
-use super::demos::{DemoArgs, extra_sets, make_demos};
+use super::demos::{DemoArgs, make_demos_and_sets};
 use super::grid::run_grid;
 use super::planner::LoadedPlanner;
 
@@ -130,8 +130,7 @@ pub(super) fn default_train_config(arch: ArchFlag) -> TrainConfig {
 /// `jm2d-sim train avoiding` / `jm2d-sim avoiding train`.
 pub fn train(a: &TrainArgs) -> anyhow::Result<()> {
     let started = Instant::now();
-    let demos = make_demos(&a.demos)?;
-    let extra = extra_sets(&a.demos)?;
+    let (demos, extra) = make_demos_and_sets(&a.demos)?;
     let rows = demo_windows(&demos, 1);
     let n = rows.len() / X_DIM;
     let mut config = match &a.config {
@@ -202,7 +201,7 @@ pub fn train(a: &TrainArgs) -> anyhow::Result<()> {
     if let Some(dir) = a.model.parent() {
         std::fs::create_dir_all(dir)?;
     }
-    let meta = json!({"scenario": "avoiding", "paused_at": report.paused_at, "demos": demos.len(), "per_mode": a.demos.per_mode, "passes": jm2d_avoiding::expert::PassDensity::from(a.demos.passes), "late_share": a.demos.late_share, "late_levels": a.demos.late_levels, "late_from": a.demos.late_from, "delay_share": a.demos.delay_share, "late_gaps": jm2d_avoiding::expert::LateGaps::from(a.demos.late_gaps),
+    let meta = json!({"scenario": "avoiding", "paused_at": report.paused_at, "demos": demos.len(), "per_mode": a.demos.per_mode, "passes": jm2d_avoiding::expert::PassDensity::from(a.demos.passes), "late_share": a.demos.late_share, "late_levels": a.demos.late_levels, "late_from": a.demos.late_from, "delay_share": a.demos.delay_share, "late_gaps": a.demos.style().late_gaps,
         // The set's contents, not only its path: a later edit of the file cannot change the record.
         "extra_demos": extra.iter().map(|(path, set)| json!({"path": path, "set": set})).collect::<Vec<_>>(),
         "expert_seed": a.demos.seed, "windows": n, "init_from": a.init_from, "config": config, "report": report,
