@@ -18,13 +18,27 @@ fn small_arch(cond_dim: usize, film_scale: bool, levels: usize) -> UnetArchitect
         horizon: 8,
         transition_dim: 3,
         cond_dim,
-        down_dims: [4, 8, 8][..levels].to_vec(),
+        down_dims: [4, 8, 8, 8][..levels].to_vec(),
         kernel_size: 3,
         n_groups: 2,
         time_embed_dim: 8,
         film_scale,
         cond_fourier: None,
     }
+}
+
+/// The architectures the reference and gradient tests cover: 1 level with every convolution
+/// 1×1 (the no-im2col path); 4 levels with kernel 5, so the deepest level runs at horizon 1
+/// (one live tap of five: the pointwise path of a wide kernel) and the one above at 2 (three
+/// live taps: a trimmed im2col).
+fn test_arch(cond_dim: usize, film_scale: bool, levels: usize) -> UnetArchitecture {
+    let mut arch = small_arch(cond_dim, film_scale, levels);
+    match levels {
+        1 => arch.kernel_size = 1,
+        4 => arch.kernel_size = 5,
+        _ => {}
+    }
+    arch
 }
 
 /// Random parameters, with GroupNorm γ, β perturbed away from 1, 0 so their gradients matter.
@@ -256,11 +270,9 @@ fn random_rows(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
 
 #[test]
 fn forward_matches_pytorch_semantics_reference() {
-    for (cond_dim, film_scale, levels) in [(2, true, 3), (0, false, 2), (0, true, 1)] {
-        let mut arch = small_arch(cond_dim, film_scale, levels);
-        if levels == 1 {
-            arch.kernel_size = 1; // every convolution 1×1: the no-im2col path
-        }
+    for (cond_dim, film_scale, levels) in [(2, true, 3), (0, false, 2), (0, true, 1), (1, true, 4)]
+    {
+        let arch = test_arch(cond_dim, film_scale, levels);
         let m = model(&arch, 7);
         let t = torch_tensors(&m);
         let reference = Ref { t: &t, arch: &arch };
@@ -321,11 +333,9 @@ fn weighted_loss(
 
 #[test]
 fn gradients_of_every_tensor_match_finite_differences() {
-    for (cond_dim, film_scale, levels) in [(2, true, 3), (0, false, 2), (1, true, 1)] {
-        let mut arch = small_arch(cond_dim, film_scale, levels);
-        if levels == 1 {
-            arch.kernel_size = 1;
-        }
+    for (cond_dim, film_scale, levels) in [(2, true, 3), (0, false, 2), (1, true, 1), (0, true, 4)]
+    {
+        let arch = test_arch(cond_dim, film_scale, levels);
         let lay = Layout::new(&arch);
         let p = random_params(&lay, 3);
         let mut rng = ChaCha8Rng::seed_from_u64(4);
@@ -544,4 +554,37 @@ fn every_batch_size_gives_a_row_bitwise_the_same_result() {
             );
         }
     }
+}
+
+#[test]
+fn convolutions_at_short_horizons_run_only_their_live_taps() {
+    let arch = test_arch(0, true, 4);
+    let lay = Layout::new(&arch);
+    let mut seen = [false; 3];
+    for c in lay.convs().into_iter().filter(|c| c.taps == 5) {
+        // A same-padded 5-tap kernel at t steps reads real input only through taps
+        // 2 − (t − 1) ..= 2 + (t − 1).
+        match c.t_in {
+            1 => {
+                assert_eq!(c.live, 2..3, "{c:?}");
+                assert!(c.is_pointwise(), "one live tap reading its own step: {c:?}");
+                seen[0] = true;
+            }
+            2 => {
+                assert_eq!(c.live, 1..4, "{c:?}");
+                assert!(!c.is_pointwise());
+                seen[1] = true;
+            }
+            _ => {
+                assert_eq!(c.live, 0..5, "{c:?}");
+                seen[2] = true;
+            }
+        }
+        assert_eq!(c.cols(), c.live.len() * c.inp);
+        assert_eq!(c.weight_cols(), 5 * c.inp);
+    }
+    assert_eq!(
+        seen, [true; 3],
+        "the 4-level net has convolutions at 1, 2 and ≥ 4 steps"
+    );
 }

@@ -108,22 +108,35 @@ pub struct Conv {
     /// (first tap, first source step, taps in the run): im2col copies each run at once and never
     /// writes the padding taps (their columns stay at the zero the buffer was allocated with).
     pub runs: Vec<Vec<(usize, usize, usize)>>,
+    /// The taps that some output step reads from a valid input step. The others only ever read
+    /// padding, so im2col leaves them out and the GEMMs use only the columns
+    /// `live.start·in..live.end·in` of `Wm` (why: at these plans' short horizons the deepest
+    /// levels run at 1–2 steps, where a 5-tap kernel reads 1–3 real steps — without this most of
+    /// their FLOPs would multiply padding zeros). Exact: the left-out products are 0.
+    pub live: std::ops::Range<usize>,
 }
 
 impl Conv {
-    /// A 1×1 convolution: its im2col is the input itself, so it runs on the input directly.
+    /// A convolution whose one live tap reads output step t's own input step (a 1×1 convolution,
+    /// or a wider kernel at a horizon of 1): its im2col is the input itself, so it runs on the
+    /// input directly.
     pub fn is_pointwise(&self) -> bool {
-        self.taps == 1
+        self.live.len() == 1
             && self.t_in == self.t_out
             && self
                 .runs
                 .iter()
                 .enumerate()
-                .all(|(t, r)| r[..] == [(0, t, 1)])
+                .all(|(t, r)| r[..] == [(self.live.start, t, 1)])
     }
 
-    /// Width of an im2col row: taps × input channels.
+    /// Width of an im2col row: live taps × input channels.
     pub fn cols(&self) -> usize {
+        self.live.len() * self.inp
+    }
+
+    /// Width of a `Wm` row: all taps × input channels.
+    pub fn weight_cols(&self) -> usize {
         self.taps * self.inp
     }
 }
@@ -243,6 +256,14 @@ fn gather_table(g: Geometry, t_in: usize) -> (usize, usize, Vec<i32>) {
     }
 }
 
+/// The smallest tap range covering every run (`0..0` if no tap ever reads an input step).
+fn live_taps(runs: &[Vec<(usize, usize, usize)>]) -> std::ops::Range<usize> {
+    let all = runs.iter().flatten();
+    let lo = all.clone().map(|&(q, _, _)| q).min().unwrap_or(0);
+    let hi = all.map(|&(q, _, n)| q + n).max().unwrap_or(0);
+    lo..hi.max(lo)
+}
+
 struct Builder {
     tensors: Vec<TensorSlot>,
     total: usize,
@@ -273,7 +294,7 @@ impl Builder {
 
     fn conv(&mut self, prefix: &str, inp: usize, out: usize, g: Geometry, t_in: usize) -> Conv {
         let (taps, t_out, src) = gather_table(g, t_in);
-        let runs = src
+        let runs: Vec<Vec<(usize, usize, usize)>> = src
             .chunks_exact(taps)
             .map(|row| {
                 let mut v: Vec<(usize, usize, usize)> = Vec::new();
@@ -289,6 +310,7 @@ impl Builder {
                 v
             })
             .collect();
+        let live = live_taps(&runs);
         let (kind, fan_in) = match g {
             Geometry::Up => (
                 TensorKind::ConvTransposeWeight { inp, out, k: taps },
@@ -311,6 +333,7 @@ impl Builder {
             t_out,
             src,
             runs,
+            live,
         }
     }
 
@@ -553,7 +576,7 @@ impl Layout {
     }
 
     /// Multiply-add FLOPs (2 per MAC) of one sample's convolutions as the GEMMs run them
-    /// (transposed ones with their structural zeros).
+    /// (live taps only; transposed ones with their structural zeros).
     pub fn conv_flops(&self) -> f64 {
         self.convs()
             .iter()

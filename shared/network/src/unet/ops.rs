@@ -1,12 +1,16 @@
 //! The U-Net's layers as GEMMs and fused passes, forward and backward, on row-major activations
 //! `(samples·steps) × channels` (one row per plan step, channels contiguous).
 //!
-//! - Convolutions: `cols = im2col(x)` (rows × taps·in) then `y = cols · Wmᵀ + b`; backward
-//!   `dWm = dyᵀ · cols`, `dcols = dy · Wm`, `dx = col2im(dcols)` (scatter-add over the taps).
+//! - Convolutions: `cols = im2col(x)` (rows × live taps·in) then `y = cols · Wmᵀ + b` over the
+//!   live columns of `Wm` ([`Conv::live`]: taps that only ever read padding are left out);
+//!   backward `dWm = dyᵀ · cols` (0 for the dead taps), `dcols = dy · Wm`, `dx = col2im(dcols)`
+//!   (scatter-add over the taps).
 //!   Transposed convolutions use the same gather with the taps that hit no input left at 0.
 //! - GroupNorm + Mish in one pass over per-channel coefficients; FiLM as a broadcast over steps.
 
-use crate::gemm::{col_sum, input_grad, linear, weight_grad};
+use faer::MatRef;
+
+use crate::gemm::{col_sum, gemm, input_grad, linear, rm, rm_mut, weight_grad};
 use crate::simd::{
     add_bias, add_col_sq_devs, add_col_sums, affine_mish, affine_mish_out, mish, mish_grad,
     scale_shift_rows, shift_rows,
@@ -17,45 +21,54 @@ use super::layout::{Conv, Lin, Norm};
 /// PyTorch's GroupNorm ε.
 pub const GN_EPS: f32 = 1e-5;
 
-/// Gathers the taps of every output step: `cols` ((b·t_out) × taps·in) from `x` ((b·t_in) × in),
-/// one copy per run of consecutive taps ([`Conv::runs`]). Padding taps are **not written**:
-/// `cols` must be a buffer used by this convolution only and allocated zeroed, so those columns
-/// hold 0 from the start (why: at the short horizons of these plans most output steps touch
-/// the padding, and re-zeroing it cost more than the copies).
+/// Gathers the live taps ([`Conv::live`]) of every output step: `cols` ((b·t_out) × live·in)
+/// from `x` ((b·t_in) × in), one copy per run of consecutive taps ([`Conv::runs`]). Padding taps
+/// are **not written**: `cols` must be a buffer used by this convolution only and allocated
+/// zeroed, so those columns hold 0 from the start (why: at the short horizons of these plans most
+/// output steps touch the padding, and re-zeroing it cost more than the copies).
 pub fn im2col(conv: &Conv, x: &[f32], samples: usize, cols: &mut [f32]) {
-    let (ci, taps) = (conv.inp, conv.taps);
-    let w = taps * ci;
+    let (ci, lo) = (conv.inp, conv.live.start);
+    let w = conv.cols();
     for s in 0..samples {
         let xs = &x[s * conv.t_in * ci..(s + 1) * conv.t_in * ci];
         let cs = &mut cols[s * conv.t_out * w..(s + 1) * conv.t_out * w];
         for (row, runs) in cs.chunks_exact_mut(w).zip(&conv.runs) {
             for &(q, src, n) in runs {
-                row[q * ci..(q + n) * ci].copy_from_slice(&xs[src * ci..(src + n) * ci]);
+                row[(q - lo) * ci..(q - lo + n) * ci]
+                    .copy_from_slice(&xs[src * ci..(src + n) * ci]);
             }
         }
     }
 }
 
-/// Scatter-adds `dcols` back onto the input rows: `dx += col2im(dcols)` (or `=` when not
-/// `accumulate`).
+/// Scatter-adds `dcols` ((b·t_out) × live·in) back onto the input rows: `dx += col2im(dcols)`
+/// (or `=` when not `accumulate`).
 pub fn col2im(conv: &Conv, dcols: &[f32], samples: usize, dx: &mut [f32], accumulate: bool) {
-    let (ci, taps) = (conv.inp, conv.taps);
+    let (ci, taps, w) = (conv.inp, conv.taps, conv.cols());
     let n = samples * conv.t_in * ci;
     if !accumulate {
         dx[..n].iter_mut().for_each(|v| *v = 0.0);
     }
     for s in 0..samples {
         let xs = &mut dx[s * conv.t_in * ci..(s + 1) * conv.t_in * ci];
-        let cs = &dcols[s * conv.t_out * taps * ci..(s + 1) * conv.t_out * taps * ci];
-        for (g, &src) in cs.chunks_exact(ci).zip(&conv.src) {
-            if src >= 0 {
-                let i = src as usize * ci;
-                for (d, v) in xs[i..i + ci].iter_mut().zip(g) {
-                    *d += *v;
+        let cs = &dcols[s * conv.t_out * w..(s + 1) * conv.t_out * w];
+        for (t, row) in cs.chunks_exact(w).enumerate() {
+            let srcs = &conv.src[t * taps + conv.live.start..t * taps + conv.live.end];
+            for (g, &src) in row.chunks_exact(ci).zip(srcs) {
+                if src >= 0 {
+                    let i = src as usize * ci;
+                    for (d, v) in xs[i..i + ci].iter_mut().zip(g) {
+                        *d += *v;
+                    }
                 }
             }
         }
     }
+}
+
+/// The live columns of `Wm`: out × live·in, a column block of the out × taps·in matrix.
+fn live_weight<'a>(conv: &Conv, p: &'a [f32]) -> MatRef<'a, f32> {
+    rm(&p[conv.w..], conv.out, conv.weight_cols()).subcols(conv.live.start * conv.inp, conv.cols())
 }
 
 /// `y = im2col(x) · Wmᵀ + b`; keeps `cols` for the backward pass (a 1×1 convolution reads `x`
@@ -76,14 +89,11 @@ pub fn conv_forward(
         cols
     };
     let y = &mut y[..rows * conv.out];
-    linear(
-        y,
+    gemm(
+        rm_mut(y, rows, conv.out),
         false,
-        &cols[..rows * conv.cols()],
-        rows,
-        &p[conv.w..conv.w + conv.out * conv.cols()],
-        conv.cols(),
-        conv.out,
+        rm(cols, rows, conv.cols()),
+        live_weight(conv, p).transpose(),
     );
     add_bias(y, &p[conv.b..conv.b + conv.out]);
 }
@@ -105,24 +115,24 @@ pub fn conv_backward(
     let rows = samples * conv.t_out;
     let (k, o) = (conv.cols(), conv.out);
     let dy = &dy[..rows * o];
-    weight_grad(
-        &mut grads[conv.w..conv.w + o * k],
-        dy,
-        &cols[..rows * k],
-        rows,
-        k,
-        o,
+    let dw = &mut grads[conv.w..conv.w + o * conv.weight_cols()];
+    if k < conv.weight_cols() {
+        // The taps that only read padding get no gradient.
+        dw.iter_mut().for_each(|v| *v = 0.0);
+    }
+    gemm(
+        rm_mut(dw, o, conv.weight_cols()).subcols_mut(conv.live.start * conv.inp, k),
+        false,
+        rm(dy, rows, o).transpose(),
+        rm(cols, rows, k),
     );
     col_sum(dy, o, &mut grads[conv.b..conv.b + o]);
     if let Some((dx, accumulate)) = dx {
-        input_grad(
-            &mut dcols[..rows * k],
+        gemm(
+            rm_mut(dcols, rows, k),
             false,
-            dy,
-            rows,
-            &p[conv.w..conv.w + o * k],
-            k,
-            o,
+            rm(dy, rows, o),
+            live_weight(conv, p),
         );
         col2im(conv, dcols, samples, dx, accumulate);
     }
