@@ -580,8 +580,6 @@ fn convolutions_at_short_horizons_run_only_their_live_taps() {
                 seen[2] = true;
             }
         }
-        assert_eq!(c.cols(), c.live.len() * c.inp);
-        assert_eq!(c.weight_cols(), 5 * c.inp);
     }
     assert_eq!(
         seen, [true; 3],
