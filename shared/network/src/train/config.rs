@@ -73,6 +73,12 @@ pub struct TrainConfig {
     /// so checkpoints of runs without weights keep resuming.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub loss_weights: Vec<LossWeight>,
+    /// What the network's ε-prediction regresses onto: the drawn noise (the default, the
+    /// denoising loss) or its expectation under a KDE of the training rows (distillation, see
+    /// [`crate::train::teacher`]). Omitted from the serialised config when `sampled` so older
+    /// checkpoints keep resuming.
+    #[serde(skip_serializing_if = "EpsTarget::is_sampled")]
+    pub target: EpsTarget,
     /// Fit min-max statistics on the training rows (Diffusion Policy style). `false` stores the
     /// identity map (min −1, max 1), for data already in the sampler's units (e.g. the Donut).
     pub normalize: bool,
@@ -82,6 +88,32 @@ pub struct TrainConfig {
 
 fn is_zero(v: &f64) -> bool {
     *v == 0.0
+}
+
+/// The regression target of the ε-prediction (TOML: `[target] kind = "kde"  std = 0.04
+/// stride = 2`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case", tag = "kind", deny_unknown_fields)]
+pub enum EpsTarget {
+    /// The ε that noised the row (the denoising loss; its minimiser is E[ε | x_τ]).
+    #[default]
+    Sampled,
+    /// E[ε | x_τ] under a Gaussian KDE of every `stride`-th training row with kernel std `std`
+    /// (normalised units): the same minimiser for that smoothed data, without the drawn noise's
+    /// variance. Costs 2 × components × x_dim multiply-adds per row on top of the network.
+    /// Needs clean inpainted coordinates (`inpaint_noise = 0`).
+    Kde {
+        /// Kernel std (normalised units), in (0, 1].
+        std: f64,
+        /// Every `stride`-th training row is a component (≥ 1).
+        stride: usize,
+    },
+}
+
+impl EpsTarget {
+    fn is_sampled(&self) -> bool {
+        *self == EpsTarget::Sampled
+    }
 }
 
 /// A loss weight on some x coordinates (TOML: `[[loss_weights]] coords = [4, 5]  weight = 10.0`).
@@ -163,6 +195,7 @@ impl Default for TrainConfig {
             inpaint: Vec::new(),
             inpaint_noise: 0.0,
             loss_weights: Vec::new(),
+            target: EpsTarget::Sampled,
             normalize: true,
             progress: true,
         }
@@ -245,6 +278,19 @@ impl TrainConfig {
                 self.inpaint_noise.to_string(),
                 "needs inpainted coordinates (`inpaint`) to act on",
             );
+        }
+        if let EpsTarget::Kde { std, stride } = self.target {
+            unit("target.std", std, 0.0, 1.0, true, false)?;
+            if stride == 0 {
+                return bad("target.stride", "0".into(), "must be at least 1");
+            }
+            if self.inpaint_noise > 0.0 {
+                return bad(
+                    "inpaint_noise",
+                    self.inpaint_noise.to_string(),
+                    "must be 0 with a KDE target (the teacher conditions on clean inpainted values)",
+                );
+            }
         }
         let mut seen = vec![false; x_dim];
         for &d in &self.inpaint {

@@ -18,6 +18,7 @@ pub mod data;
 pub mod net;
 pub mod nets;
 pub mod optim;
+pub mod teacher;
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -29,7 +30,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
-pub use config::{LossWeight, NetKind, TrainConfig, TrainError, UnetShape};
+pub use config::{EpsTarget, LossWeight, NetKind, TrainConfig, TrainError, UnetShape};
 pub use data::Dataset;
 
 use crate::arch::Architecture;
@@ -504,6 +505,20 @@ fn run<N: TrainNet + Sync>(
         inpaint_noise,
     };
     let train_b = builder(&xt, &ct, config.inpaint_noise as f32);
+    let teacher = match config.target {
+        EpsTarget::Sampled => None,
+        EpsTarget::Kde { std, stride } => {
+            let t = teacher::KdeTeacher::new(&xt, xd, stride, std, &config.inpaint)?;
+            tracing::info!(
+                components = t.components(),
+                std,
+                "regressing onto the KDE's E[eps | x_t]"
+            );
+            Some(t)
+        }
+    };
+    let alpha_bar: Vec<f64> = (0..t_max).map(|t| schedule.alpha_bar(t)).collect();
+    let mut batch_ab = vec![0.0f64; config.batch_size];
     // Validation measures the network as it samples: with the conditioning clean.
     let val_b = builder(&xv, &cv, 0.0);
 
@@ -645,6 +660,14 @@ fn run<N: TrainNet + Sync>(
                 t,
                 &mut rng,
             );
+        }
+        if let Some(teacher) = &teacher {
+            // The drawn ε stays drawn (the rng stream is the same as a sampled-target run's);
+            // only what the loss compares against changes.
+            for (ab, &t) in batch_ab.iter_mut().zip(&taus) {
+                *ab = alpha_bar[t];
+            }
+            teacher.eps(&batch_ab, &bx, &mut target, opts.threads);
         }
         let loss = {
             let (params, weights) = (&run.params, &loss_weights[..]);

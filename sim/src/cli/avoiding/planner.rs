@@ -75,16 +75,22 @@ pub(super) fn load_planner(a: &EvalArgs) -> anyhow::Result<LoadedPlanner> {
             // Checked here first so that an error names the `--kde-` flag the user typed.
             check_style(&demo_args.style(), "--kde-")?;
             let demos = make_demos(&demo_args)?;
+            anyhow::ensure!(
+                a.kde_std.is_finite() && a.kde_std > 0.0,
+                "--kde-std must be a positive number (normalised plan units), got {}",
+                a.kde_std
+            );
             let rows = demo_windows(&demos, 2);
             let (den, codec) =
-                kde_denoiser(&rows, 0.04, &COND_COORDS, NoiseSchedule::cosine(100)?)?;
+                kde_denoiser(&rows, a.kde_std, &COND_COORDS, NoiseSchedule::cosine(100)?)?;
             anyhow::ensure!(!a.via_service, "--via-service needs --planner model");
             Ok(LoadedPlanner {
                 den: Box::new(Inpainting::new(den, COND_COORDS.to_vec())?),
                 codec,
                 label: format!(
-                    "kde({} windows, std 0.04, passes {:?}, delay share {}, late share {} at levels {}..={}, late gaps {:?})",
+                    "kde({} windows, std {}, passes {:?}, delay share {}, late share {} at levels {}..={}, late gaps {:?})",
                     rows.len() / X_DIM,
+                    a.kde_std,
                     a.kde_passes,
                     a.kde_delay_share,
                     a.kde_late_share,

@@ -105,6 +105,10 @@ pub(super) struct EvalArgs {
     /// --late-gaps`).
     #[arg(long, value_enum, default_value_t = LateGapsFlag::Any)]
     pub(super) kde_late_gaps: LateGapsFlag,
+    /// `--planner kde`: the kernel's std (normalised plan units, > 0): how far apart two
+    /// windows' states may be and still share their continuations.
+    #[arg(long, default_value_t = 0.04)]
+    pub(super) kde_std: f64,
     /// Print one JSON object instead of the table.
     #[arg(long)]
     pub(super) json: bool,

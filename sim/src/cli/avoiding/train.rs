@@ -13,7 +13,8 @@ use jm2d_avoiding::scenario::Scenario;
 use jm2d_network::PlannerNet;
 use jm2d_network::io::ScheduleMeta;
 use jm2d_network::train::{
-    Dataset, LossWeight, NetKind, RunOptions, Selector, TrainConfig, UnetShape, train_planner,
+    Dataset, EpsTarget, LossWeight, NetKind, RunOptions, Selector, TrainConfig, UnetShape,
+    train_planner,
 };
 use serde_json::json;
 
@@ -81,6 +82,16 @@ pub struct TrainArgs {
     /// Peak learning rate (default: the config's; lower it to fine-tune).
     #[arg(long)]
     pub(super) lr: Option<f64>,
+    /// Distil: regress the ε-prediction onto E[ε | x_τ] under a Gaussian KDE of the training
+    /// windows with this kernel std (normalised units; `--planner kde` uses 0.04) instead of
+    /// onto the drawn ε (`TrainConfig::target`). Same minimiser for the KDE's data, without the
+    /// drawn noise's variance; costs 2 × components × 48 multiply-adds per row.
+    #[arg(long)]
+    pub(super) distil_std: Option<f64>,
+    /// With `--distil-std`: every this many training windows is a KDE component (`--planner kde`
+    /// uses every 2nd window of its demonstrations).
+    #[arg(long, default_value_t = 2, requires = "distil_std")]
+    pub(super) distil_stride: usize,
     /// Episodes of each selection check.
     #[arg(long, default_value_t = 24)]
     pub(super) select_episodes: usize,
@@ -160,6 +171,12 @@ pub fn train(a: &TrainArgs) -> anyhow::Result<()> {
     if let Some(lr) = a.lr {
         config.lr = lr;
         config.min_lr = config.min_lr.min(lr);
+    }
+    if let Some(std) = a.distil_std {
+        config.target = EpsTarget::Kde {
+            std,
+            stride: a.distil_stride,
+        };
     }
     config.seed = a.demos.seed;
     let data = Dataset::new(rows, X_DIM, Vec::new(), 0)?;
