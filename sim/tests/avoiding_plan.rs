@@ -89,6 +89,11 @@ fn bad_state_and_several_scenarios_are_refused() {
             &state[..],
             "--kde-late-from",
         ),
+        (
+            &["--planner", "kde", "--kde-std", "0", "--scenarios", "both"][..],
+            &state[..],
+            "--kde-std",
+        ),
     ] {
         let args: Vec<&str> = ["avoiding", "plan"]
             .iter()

@@ -222,6 +222,18 @@ pub(super) fn modes_cmd(a: &EvalArgs) -> anyhow::Result<()> {
     let mut ids: Vec<usize> = modes.iter().map(|m| m.id()).collect();
     ids.sort_unstable();
     ids.dedup();
+    // Which gap the successful rollouts took at each level (shares of them, left to right): where
+    // a planner's modes collapse, not only how many remain.
+    let gap_shares: Vec<Vec<f64>> = (0..3)
+        .map(|level| {
+            let mut counts = vec![0usize; jm2d_avoiding::modes::GAPS[level]];
+            for m in &modes {
+                counts[m.0[level]] += 1;
+            }
+            let n = modes.len().max(1) as f64;
+            counts.iter().map(|c| *c as f64 / n).collect()
+        })
+        .collect();
     // Successful rollouts a Table 2 scenario admits, over all rollouts: the most an exact
     // reweighting of this planner's own plans could keep there (compare `avoiding demos`).
     let successful: Vec<&[[f64; 2]]> = cells[0]
@@ -238,6 +250,7 @@ pub(super) fn modes_cmd(a: &EvalArgs) -> anyhow::Result<()> {
             "{}",
             json!({"success": s.success, "collisions": s.collisions, "episodes": s.episodes,
                 "mode_entropy": s.mode_entropy, "modes_seen": ids.len(),
+                "gap_shares": gap_shares,
                 "admitted": admitted_json(&admitted),
                 "config": eval_config(a, &planner, &settings, trials,
                     extras_json(&cells, "method"), &png), "wall_s": wall})
@@ -250,6 +263,18 @@ pub(super) fn modes_cmd(a: &EvalArgs) -> anyhow::Result<()> {
             s.collisions,
             s.mode_entropy,
             ids.len()
+        );
+        let shares: Vec<String> = gap_shares
+            .iter()
+            .enumerate()
+            .map(|(l, g)| {
+                let g: Vec<String> = g.iter().map(|v| format!("{v:.2}")).collect();
+                format!("level {}: {}", l + 1, g.join(" / "))
+            })
+            .collect();
+        println!(
+            "gaps taken by the successful rollouts (left to right): {}",
+            shares.join("; ")
         );
         println!("{}", admitted_line(&admitted));
         println!(

@@ -1,0 +1,48 @@
+//! `jm2d-sim avoiding modes` with the shipped Avoiding planner: the success, the modes seen and
+//! which gap the successful rollouts took at each obstacle level.
+
+mod common;
+
+use common::sim_json;
+
+#[test]
+fn modes_report_the_gap_shares_of_every_level() {
+    let dir = std::env::temp_dir().join(format!("jm2d-avoiding-modes-{}", std::process::id()));
+    let out = sim_json(&[
+        "avoiding",
+        "modes",
+        "--seeds",
+        "1",
+        "--episodes",
+        "3",
+        "--out-dir",
+        dir.to_str().expect("utf-8 temp dir"),
+        "--json",
+    ]);
+    let success = out["success"].as_f64().expect("success");
+    let modes_seen = out["modes_seen"].as_u64().expect("modes_seen") as usize;
+    let shares = out["gap_shares"].as_array().expect("gap_shares");
+    assert_eq!(shares.len(), 3, "one row per obstacle level: {out}");
+    for (level, (row, gaps)) in shares.iter().zip([2, 3, 4]).enumerate() {
+        let row: Vec<f64> = row
+            .as_array()
+            .expect("a level's shares")
+            .iter()
+            .map(|v| v.as_f64().expect("a share"))
+            .collect();
+        assert_eq!(row.len(), gaps, "level {level}: {row:?}");
+        let total: f64 = row.iter().sum();
+        if success > 0.0 {
+            assert!((total - 1.0).abs() < 1e-9, "level {level} sums to {total}");
+            // Every gap some rollout took belongs to a seen mode.
+            let taken = row.iter().filter(|v| **v > 0.0).count();
+            assert!(
+                taken >= 1 && taken <= modes_seen,
+                "level {level}: {row:?}, {modes_seen} modes"
+            );
+        } else {
+            assert_eq!(total, 0.0);
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
