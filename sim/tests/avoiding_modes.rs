@@ -46,3 +46,48 @@ fn modes_report_the_gap_shares_of_every_level() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn a_lag_conditioned_planner_trains_and_plans() {
+    // A few steps only: the wiring (the lag as cond_dim 2 in training, computed from the
+    // inpainted state when sampling), not the planner's quality.
+    let dir = std::env::temp_dir().join(format!("jm2d-avoiding-lag-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    let model = dir.join("lag.safetensors");
+    let model_s = model.to_str().expect("utf-8 temp dir");
+    let trained = sim_json(&[
+        "train",
+        "avoiding",
+        "--per-mode",
+        "1",
+        "--lag-cond",
+        "--steps",
+        "5",
+        "--select-every",
+        "0",
+        "--model",
+        model_s,
+        "--json",
+    ]);
+    assert!(trained["bytes"].as_u64().expect("bytes") > 0, "{trained}");
+    let out = sim_json(&[
+        "avoiding",
+        "plan",
+        "--model",
+        model_s,
+        "--scenarios",
+        "both",
+        "--methods",
+        "planner",
+        "--state",
+        "0.525",
+        "-0.28",
+        "0.525",
+        "-0.28",
+        "--proposals",
+        "2",
+        "--json",
+    ]);
+    assert_eq!(out["proposals"].as_array().expect("proposals").len(), 2);
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -25,12 +25,21 @@ pub struct DenoiserArgs {
 }
 
 pub fn run(a: DenoiserArgs) -> anyhow::Result<()> {
-    let model = jm2d_service::model::load_denoiser(&a.model)
-        .with_context(|| format!("loading {}", a.model.display()))?;
-    let denoiser: Box<dyn Denoiser> = if a.inpaint_avoiding {
-        Box::new(Inpainting::new(model, COND_COORDS.to_vec())?)
+    let is_network = a.model.extension().is_some_and(|e| e == "safetensors");
+    let denoiser: Box<dyn Denoiser> = if a.inpaint_avoiding && is_network {
+        // A trained planner may take s_0's lag as its condition: the wrapper needs its
+        // normalisation, so load it as a network.
+        let model = jm2d_network::load_denoiser(&a.model)
+            .with_context(|| format!("loading {}", a.model.display()))?;
+        Box::new(super::avoiding::planner_denoiser(model)?.0)
     } else {
-        Box::new(model)
+        let model = jm2d_service::model::load_denoiser(&a.model)
+            .with_context(|| format!("loading {}", a.model.display()))?;
+        if a.inpaint_avoiding {
+            Box::new(Inpainting::new(model, COND_COORDS.to_vec())?)
+        } else {
+            model
+        }
     };
     DenoiserWorker::new(denoiser).run(&a.worker)?;
     Ok(())

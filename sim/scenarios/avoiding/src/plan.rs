@@ -123,6 +123,66 @@ pub fn actions(x: &[f64]) -> Vec<Action> {
 pub struct Inpainting<D> {
     inner: D,
     coords: Vec<usize>,
+    /// The inner network's global condition, computed from the inpainted state (see
+    /// [`LagCond`]); `None` for an inner network without a condition.
+    lag: Option<LagCond>,
+}
+
+/// The lag of a raw state, desired − current (m, x then y): the plant's velocity, since the
+/// current position follows the desired one through a first-order lag.
+pub fn lag_of(s: &[f64]) -> [f64; 2] {
+    [s[0] - s[2], s[1] - s[3]]
+}
+
+/// The lag desired − current of s_0 as an explicit condition of the planner network (cond_dim
+/// 2, in the network's own min-max units). Why: inpainted, the lag is the difference of two
+/// input coordinates 0.01 m apart (~0.04 normalised units), and a network fed only s_0 learns
+/// to follow it less sharply than its data does (measured with `avoiding plan`: from the
+/// crossing between the first two rows the trained nets head against their momentum 4–8 times
+/// in 24 where the KDE of their data does 1–3), so between rows its closed loop loses its
+/// heading and drifts straight, into the second row's centre gap. Given as its own condition,
+/// normalised to [−1, 1], the lag is a first-class input.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LagCond {
+    /// The plan's codec (for the raw state of a normalised s_0).
+    plan: PlanCodec,
+    /// Raw lag (m) → the network's condition units.
+    cond: PlanCodec,
+}
+
+impl LagCond {
+    /// From the plan's codec and the network's condition limits (raw m, 2 values each).
+    pub fn new(plan: PlanCodec, cond_min: &[f32], cond_max: &[f32]) -> Result<Self, DenoiseError> {
+        for (field, v) in [("cond_min", cond_min), ("cond_max", cond_max)] {
+            if v.len() != 2 {
+                return Err(DenoiseError::Shape {
+                    field,
+                    expected: 2,
+                    got: v.len(),
+                });
+            }
+        }
+        if plan.dim() < COND_COORDS.len() {
+            return Err(DenoiseError::Shape {
+                field: "plan codec",
+                expected: X_DIM,
+                got: plan.dim(),
+            });
+        }
+        Ok(Self {
+            plan,
+            cond: PlanCodec::from_min_max(cond_min, cond_max),
+        })
+    }
+
+    /// The condition row (2) of a normalised s_0 row (4).
+    fn of_normalised_state(&self, s: &[f32], out: &mut [f32]) {
+        let mut raw = [0.0f64; 4];
+        for (c, v) in raw.iter_mut().enumerate() {
+            *v = (s[c] as f64 - self.plan.offset[s_idx(0, c)]) / self.plan.scale[s_idx(0, c)];
+        }
+        self.cond.normalize(&lag_of(&raw), out);
+    }
 }
 
 impl<D: Denoiser> Inpainting<D> {
@@ -142,7 +202,35 @@ impl<D: Denoiser> Inpainting<D> {
                 got: *c,
             });
         }
-        Ok(Self { inner, coords })
+        Ok(Self {
+            inner,
+            coords,
+            lag: None,
+        })
+    }
+
+    /// s_0 inpainted at [`COND_COORDS`] and its lag given to the inner network as its
+    /// condition (inner cond_dim 2, trained on [`lag_of`] of each window's s_0).
+    pub fn with_lag(inner: D, lag: LagCond) -> Result<Self, DenoiseError> {
+        if inner.cond_dim() != 2 {
+            return Err(DenoiseError::Shape {
+                field: "inner.cond_dim",
+                expected: 2,
+                got: inner.cond_dim(),
+            });
+        }
+        if inner.x_dim() != X_DIM {
+            return Err(DenoiseError::Shape {
+                field: "inner.x_dim",
+                expected: X_DIM,
+                got: inner.x_dim(),
+            });
+        }
+        Ok(Self {
+            inner,
+            coords: COND_COORDS.to_vec(),
+            lag: Some(lag),
+        })
     }
 
     pub fn inner(&self) -> &D {
@@ -178,7 +266,17 @@ impl<D: Denoiser> Denoiser for Inpainting<D> {
                 xin[r * xd + c] = cond[r * cd + j];
             }
         }
-        self.inner.predict_eps(level, &xin, &[], eps)?;
+        let inner_cond: Vec<f32> = match &self.lag {
+            None => Vec::new(),
+            Some(lag) => {
+                let mut out = vec![0.0f32; rows * 2];
+                for (s, o) in cond.chunks_exact(cd).zip(out.chunks_exact_mut(2)) {
+                    lag.of_normalised_state(s, o);
+                }
+                out
+            }
+        };
+        self.inner.predict_eps(level, &xin, &inner_cond, eps)?;
         let sa = level.alpha_bar.sqrt();
         let sb = (1.0 - level.alpha_bar).max(f64::MIN_POSITIVE).sqrt();
         for r in 0..rows {
@@ -245,5 +343,87 @@ mod tests {
         den.predict_eps(level, &x[..3], &cond[..2], &mut e1)
             .expect("ok");
         assert_eq!(e1[1], eps[1]);
+    }
+
+    /// Echoes its condition into ε coordinates 10 and 11 (everything else 0).
+    struct CondEcho(NoiseSchedule);
+    impl Denoiser for CondEcho {
+        fn x_dim(&self) -> usize {
+            X_DIM
+        }
+        fn cond_dim(&self) -> usize {
+            2
+        }
+        fn train_schedule(&self) -> &NoiseSchedule {
+            &self.0
+        }
+        fn predict_eps(
+            &self,
+            _: NoiseLevel,
+            _: &[f32],
+            cond: &[f32],
+            eps: &mut [f32],
+        ) -> Result<(), DenoiseError> {
+            eps.iter_mut().for_each(|e| *e = 0.0);
+            for (r, c) in cond.chunks_exact(2).enumerate() {
+                eps[r * X_DIM + 10] = c[0];
+                eps[r * X_DIM + 11] = c[1];
+            }
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn the_lag_condition_is_desired_minus_current_in_the_networks_units() {
+        let (lo, hi) = (vec![0.2f32; X_DIM], vec![0.8f32; X_DIM]);
+        let codec = PlanCodec::from_min_max(&lo, &hi);
+        let lag = LagCond::new(codec.clone(), &[-0.01, -0.02], &[0.01, 0.02]).expect("lag");
+        let den = Inpainting::with_lag(CondEcho(NoiseSchedule::cosine(20).expect("valid")), lag)
+            .expect("valid");
+        assert_eq!(den.cond_dim(), 4, "the caller still gives s_0");
+        // Two states: moving right and up (lag +0.005, +0.01), and left (−0.01, 0).
+        let states = [[0.50, 0.10, 0.495, 0.09], [0.40, 0.30, 0.41, 0.30]];
+        let cond: Vec<f32> = states.iter().flat_map(|s| codec.cond(s)).collect();
+        let x = vec![0.0f32; 2 * X_DIM];
+        let mut eps = vec![0.0f32; 2 * X_DIM];
+        let level = NoiseLevel {
+            timestep: 3,
+            alpha_bar: 0.5,
+        };
+        den.predict_eps(level, &x, &cond, &mut eps).expect("ok");
+        // Raw lag ↦ 2 (v − min)/(max − min) − 1 over the condition limits.
+        for (r, want) in [[0.5f32, 0.5], [-1.0, 0.0]].iter().enumerate() {
+            for k in 0..2 {
+                let got = eps[r * X_DIM + 10 + k];
+                assert!(
+                    (got - want[k]).abs() < 1e-4,
+                    "row {r} lag {k}: {got} vs {}",
+                    want[k]
+                );
+            }
+        }
+        // An inner network without a condition is refused, and so is a wrong limit width.
+        let gmm = Gmm::new(vec![Component {
+            weight: 1.0,
+            mean: vec![0.0; X_DIM],
+            std: 0.2,
+        }])
+        .expect("valid");
+        let plain = GmmDenoiser::new(gmm, NoiseSchedule::cosine(20).expect("valid"));
+        let lag = LagCond::new(codec.clone(), &[-0.01, -0.02], &[0.01, 0.02]).expect("lag");
+        assert!(matches!(
+            Inpainting::with_lag(plain, lag),
+            Err(DenoiseError::Shape {
+                field: "inner.cond_dim",
+                ..
+            })
+        ));
+        assert!(matches!(
+            LagCond::new(codec, &[-0.01], &[0.01, 0.02]),
+            Err(DenoiseError::Shape {
+                field: "cond_min",
+                ..
+            })
+        ));
     }
 }

@@ -21,6 +21,7 @@ use clap::{Args, Subcommand};
 use commands::{ablation_cmd, eval_cmd, modes_cmd};
 use cost::{CostArgs, plan_cost_cmd};
 use demos::{DemoArgs, demos_cmd};
+pub(crate) use planner::planner_denoiser;
 use probe::{ProbeArgs, probe_cmd};
 use setup::EvalArgs;
 pub use train::{TrainArgs, train};

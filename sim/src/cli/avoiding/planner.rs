@@ -3,7 +3,8 @@
 
 use anyhow::{Context, bail};
 use jm2d_avoiding::kde::{demo_windows, kde_denoiser};
-use jm2d_avoiding::plan::{COND_COORDS, Inpainting, PlanCodec, X_DIM};
+use jm2d_avoiding::plan::{COND_COORDS, Inpainting, LagCond, PlanCodec, X_DIM};
+use jm2d_network::PlannerNet;
 use jm2d_shared::{Denoiser, Jm2dConfig, NoiseSchedule};
 
 use super::demos::{DemoArgs, check_style, make_demos};
@@ -20,21 +21,40 @@ pub(super) struct LoadedPlanner {
     pub(super) service: Option<jm2d_client::ServiceProcess>,
 }
 
+/// The denoiser a trained Avoiding planner samples through and its plan codec: s_0 inpainted,
+/// and for a network trained with `--lag-cond` (cond_dim 2) s_0's lag as its condition.
+pub(crate) fn planner_denoiser(
+    model: PlannerNet,
+) -> anyhow::Result<(Inpainting<PlannerNet>, PlanCodec)> {
+    if model.x_dim() != X_DIM {
+        bail!(
+            "the planner has x_dim {}, the Avoiding plan needs {X_DIM}",
+            model.x_dim()
+        );
+    }
+    let norm = model.normalization().clone();
+    let codec = PlanCodec::from_min_max(&norm.x.min, &norm.x.max);
+    let den = match model.cond_dim() {
+        0 => Inpainting::new(model, COND_COORDS.to_vec())?,
+        2 => Inpainting::with_lag(
+            model,
+            LagCond::new(codec.clone(), &norm.cond.min, &norm.cond.max)?,
+        )?,
+        d => bail!(
+            "the planner has cond_dim {d}; an Avoiding planner takes 0 (s_0 inpainted) or 2 (s_0's lag, `train avoiding --lag-cond`)"
+        ),
+    };
+    Ok((den, codec))
+}
+
 pub(super) fn load_planner(a: &EvalArgs) -> anyhow::Result<LoadedPlanner> {
     match a.planner {
         PlannerKind::Model => {
             let model = jm2d_network::load_denoiser(&a.model)
                 .with_context(|| format!("loading the planner {}", a.model.display()))?;
-            if model.x_dim() != X_DIM {
-                bail!(
-                    "model {} has x_dim {}, the Avoiding plan needs {X_DIM}",
-                    a.model.display(),
-                    model.x_dim()
-                );
-            }
             let norm = model.normalization().x.clone();
-            let codec = PlanCodec::from_min_max(&norm.min, &norm.max);
-            let den = Inpainting::new(model, COND_COORDS.to_vec())?;
+            let (den, codec) = planner_denoiser(model)
+                .with_context(|| format!("the planner {}", a.model.display()))?;
             let service = if a.via_service {
                 Some(
                     jm2d_sim::service_run::SimService {

@@ -8,7 +8,7 @@ use anyhow::Context;
 use clap::Args;
 use jm2d_avoiding::kde::demo_windows;
 use jm2d_avoiding::methods::{Method, MethodSettings};
-use jm2d_avoiding::plan::{COND_COORDS, H, Inpainting, PlanCodec, X_DIM, a_idx};
+use jm2d_avoiding::plan::{COND_COORDS, H, X_DIM, a_idx, lag_of};
 use jm2d_avoiding::scenario::Scenario;
 use jm2d_network::PlannerNet;
 use jm2d_network::io::ScheduleMeta;
@@ -22,7 +22,7 @@ use crate::cli::net_flags::{ArchFlag, UnetFlags};
 
 use super::demos::{DemoArgs, make_demos_and_sets};
 use super::grid::run_grid;
-use super::planner::LoadedPlanner;
+use super::planner::{LoadedPlanner, planner_denoiser};
 
 /// Options of planner training.
 #[derive(Debug, Args)]
@@ -92,6 +92,11 @@ pub struct TrainArgs {
     /// uses every 2nd window of its demonstrations).
     #[arg(long, default_value_t = 2, requires = "distil_std")]
     pub(super) distil_stride: usize,
+    /// Give the network s_0's lag (desired − current, the plant's velocity) as a global
+    /// condition (cond_dim 2, FiLM) besides the inpainted s_0 (`jm2d_avoiding::plan::LagCond`
+    /// says why); sampling computes it from the inpainted state.
+    #[arg(long)]
+    pub(super) lag_cond: bool,
     /// Episodes of each selection check.
     #[arg(long, default_value_t = 24)]
     pub(super) select_episodes: usize,
@@ -179,7 +184,19 @@ pub fn train(a: &TrainArgs) -> anyhow::Result<()> {
         };
     }
     config.seed = a.demos.seed;
-    let data = Dataset::new(rows, X_DIM, Vec::new(), 0)?;
+    let (cond, cond_dim) = if a.lag_cond {
+        let c: Vec<f32> = rows
+            .chunks_exact(X_DIM)
+            .flat_map(|w| {
+                let s: Vec<f64> = w[..4].iter().map(|v| *v as f64).collect();
+                lag_of(&s).map(|v| v as f32)
+            })
+            .collect();
+        (c, 2)
+    } else {
+        (Vec::new(), 0)
+    };
+    let data = Dataset::new(rows, X_DIM, cond, cond_dim)?;
     tracing::info!(
         rows = n,
         steps = config.steps,
@@ -218,7 +235,7 @@ pub fn train(a: &TrainArgs) -> anyhow::Result<()> {
     if let Some(dir) = a.model.parent() {
         std::fs::create_dir_all(dir)?;
     }
-    let meta = json!({"scenario": "avoiding", "paused_at": report.paused_at, "demos": demos.len(), "per_mode": a.demos.per_mode, "passes": jm2d_avoiding::expert::PassDensity::from(a.demos.passes), "late_share": a.demos.late_share, "late_levels": a.demos.late_levels, "late_from": a.demos.late_from, "delay_share": a.demos.delay_share, "late_gaps": a.demos.style().late_gaps,
+    let meta = json!({"scenario": "avoiding", "paused_at": report.paused_at, "demos": demos.len(), "per_mode": a.demos.per_mode, "passes": jm2d_avoiding::expert::PassDensity::from(a.demos.passes), "late_share": a.demos.late_share, "late_levels": a.demos.late_levels, "late_from": a.demos.late_from, "delay_share": a.demos.delay_share, "late_gaps": a.demos.style().late_gaps, "lag_cond": a.lag_cond,
         // The set's contents, not only its path: a later edit of the file cannot change the record.
         "extra_demos": extra.iter().map(|(path, set)| json!({"path": path, "set": set})).collect::<Vec<_>>(),
         "expert_seed": a.demos.seed, "windows": n, "init_from": a.init_from, "config": config, "report": report,
@@ -261,9 +278,7 @@ pub(super) fn selection_score(
     settings: &MethodSettings,
     episodes: usize,
 ) -> f64 {
-    let norm = model.normalization().x.clone();
-    let codec = PlanCodec::from_min_max(&norm.min, &norm.max);
-    let den = match Inpainting::new(model.clone(), COND_COORDS.to_vec()) {
+    let (den, codec) = match planner_denoiser(model.clone()) {
         Ok(d) => d,
         Err(e) => {
             tracing::warn!(error = %e, "selection check: cannot wrap the planner");
