@@ -10,7 +10,9 @@
 //! One step: draw `batch_size` training rows, a timestep τ ~ U{0..T−1} and noise ε ~ N(0, I) per
 //! row, form x_τ = √ᾱ_τ x₀ + √(1−ᾱ_τ) ε in normalised units (inpainted coordinates set to their
 //! clean x₀), predict ε̂ = ε_θ(x_τ, τ, cond), and minimise mean (ε̂ − ε)² over the non-inpainted
-//! coordinates.
+//! coordinates. With `target = kde` ([`EpsTarget::Kde`]) the target is not the drawn ε but
+//! E[ε | x_τ] under a Gaussian KDE of the training rows ([`teacher::KdeTeacher`]): the same
+//! minimiser for that data, without the drawn noise's variance.
 
 pub mod checkpoint;
 pub mod config;
