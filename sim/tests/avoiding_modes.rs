@@ -50,7 +50,8 @@ fn modes_report_the_gap_shares_of_every_level() {
 #[test]
 fn a_lag_conditioned_planner_trains_and_plans() {
     // A few steps only: the wiring (the lag as cond_dim 2 in training, computed from the
-    // inpainted state when sampling), not the planner's quality.
+    // inpainted state when sampling, in process and in the service's worker), not the
+    // planner's quality.
     let dir = std::env::temp_dir().join(format!("jm2d-avoiding-lag-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("temp dir");
     let model = dir.join("lag.safetensors");
@@ -89,5 +90,30 @@ fn a_lag_conditioned_planner_trains_and_plans() {
         "--json",
     ]);
     assert_eq!(out["proposals"].as_array().expect("proposals").len(), 2);
+    // Through the service the denoiser worker computes the same lag condition: one JM2D plan
+    // equals the in-process one.
+    let jm2d = |extra: &[&str]| {
+        let mut args = vec![
+            "avoiding",
+            "plan",
+            "--model",
+            model_s,
+            "--scenarios",
+            "both",
+            "--methods",
+            "jm2d",
+            "--state",
+            "0.525",
+            "-0.28",
+            "0.525",
+            "-0.28",
+            "--proposals",
+            "1",
+            "--json",
+        ];
+        args.extend_from_slice(extra);
+        sim_json(&args)["proposals"].clone()
+    };
+    assert_eq!(jm2d(&[]), jm2d(&["--via-service"]));
     let _ = std::fs::remove_dir_all(&dir);
 }
