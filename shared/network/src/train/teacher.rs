@@ -109,7 +109,8 @@ impl KdeTeacher {
 
     /// ε targets (rows × x_dim) for inputs `x` (rows × x_dim, known coordinates clean) whose row
     /// r was noised to `alpha_bar[r]`, split over `threads` row shards. The known coordinates'
-    /// targets are written 0 (they carry no loss).
+    /// targets are written 0 (they carry no loss). Panics when `x` or `eps` is not
+    /// `alpha_bar.len()` × x_dim (the trainer sizes them; a mismatch is a bug, not input).
     pub fn eps(&self, alpha_bar: &[f64], x: &[f32], eps: &mut [f32], threads: usize) {
         let d = self.dim;
         let rows = alpha_bar.len();
