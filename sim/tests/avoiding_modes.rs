@@ -71,28 +71,8 @@ fn a_lag_conditioned_planner_trains_and_plans() {
         "--json",
     ]);
     assert!(trained["bytes"].as_u64().expect("bytes") > 0, "{trained}");
-    let out = sim_json(&[
-        "avoiding",
-        "plan",
-        "--model",
-        model_s,
-        "--scenarios",
-        "both",
-        "--methods",
-        "planner",
-        "--state",
-        "0.525",
-        "-0.28",
-        "0.525",
-        "-0.28",
-        "--proposals",
-        "2",
-        "--json",
-    ]);
-    assert_eq!(out["proposals"].as_array().expect("proposals").len(), 2);
-    // Through the service the denoiser worker computes the same lag condition: one JM2D plan
-    // equals the in-process one.
-    let jm2d = |extra: &[&str]| {
+    // One state's proposals (the start, under Both) of `method`, in process or as `extra` says.
+    let plan = |method: &str, proposals: &str, extra: &[&str]| {
         let mut args = vec![
             "avoiding",
             "plan",
@@ -101,19 +81,31 @@ fn a_lag_conditioned_planner_trains_and_plans() {
             "--scenarios",
             "both",
             "--methods",
-            "jm2d",
+            method,
             "--state",
             "0.525",
             "-0.28",
             "0.525",
             "-0.28",
             "--proposals",
-            "1",
+            proposals,
             "--json",
         ];
         args.extend_from_slice(extra);
         sim_json(&args)["proposals"].clone()
     };
-    assert_eq!(jm2d(&[]), jm2d(&["--via-service"]));
+    assert_eq!(
+        plan("planner", "2", &[])
+            .as_array()
+            .expect("proposals")
+            .len(),
+        2
+    );
+    // Through the service the denoiser worker computes the same lag condition: one JM2D plan
+    // equals the in-process one.
+    assert_eq!(
+        plan("jm2d", "1", &[]),
+        plan("jm2d", "1", &["--via-service"])
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -177,10 +177,10 @@ impl LagCond {
 
     /// The condition row (2) of a normalised s_0 row (4).
     fn of_normalised_state(&self, s: &[f32], out: &mut [f32]) {
+        // s_0 is the plan's first four coordinates (COND_COORDS = 0..4), so the plan codec's
+        // leading dimensions denormalise it.
         let mut raw = [0.0f64; 4];
-        for (c, v) in raw.iter_mut().enumerate() {
-            *v = (s[c] as f64 - self.plan.offset[s_idx(0, c)]) / self.plan.scale[s_idx(0, c)];
-        }
+        self.plan.denormalize(s, &mut raw);
         self.cond.normalize(&lag_of(&raw), out);
     }
 }

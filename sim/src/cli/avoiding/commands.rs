@@ -224,9 +224,11 @@ pub(super) fn modes_cmd(a: &EvalArgs) -> anyhow::Result<()> {
     ids.dedup();
     // Which gap the successful rollouts took at each level (shares of them, left to right): where
     // a planner's modes collapse, not only how many remain.
-    let gap_shares: Vec<Vec<f64>> = (0..3)
-        .map(|level| {
-            let mut counts = vec![0usize; jm2d_avoiding::modes::GAPS[level]];
+    let gap_shares: Vec<Vec<f64>> = jm2d_avoiding::modes::GAPS
+        .iter()
+        .enumerate()
+        .map(|(level, &gaps)| {
+            let mut counts = vec![0usize; gaps];
             for m in &modes {
                 counts[m.0[level]] += 1;
             }

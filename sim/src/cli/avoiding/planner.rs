@@ -94,12 +94,12 @@ pub(super) fn load_planner(a: &EvalArgs) -> anyhow::Result<LoadedPlanner> {
             };
             // Checked here first so that an error names the `--kde-` flag the user typed.
             check_style(&demo_args.style(), "--kde-")?;
-            let demos = make_demos(&demo_args)?;
             anyhow::ensure!(
                 a.kde_std.is_finite() && a.kde_std > 0.0,
                 "--kde-std must be a positive number (normalised plan units), got {}",
                 a.kde_std
             );
+            let demos = make_demos(&demo_args)?;
             let rows = demo_windows(&demos, 2);
             let (den, codec) =
                 kde_denoiser(&rows, a.kde_std, &COND_COORDS, NoiseSchedule::cosine(100)?)?;
